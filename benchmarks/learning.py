@@ -4,7 +4,8 @@ Both learn to track the same clips (the bundled deepmimic set; the peer reads th
 dm_control's HDF5 format, our importer's export) for the same wall-clock budget, side by side, each
 pinned to one of the two cores, so neither takes the other's time. Both evaluate their deterministic
 policy periodically: tracking reward per step and normalised episode length (episode steps over the
-steps left in the clip at its start). The peer's clock stops while it evaluates; ours does not (its
+steps left in the clip at its start), from random starts as in training and from each clip's first
+frame (whole clips; from random starts even an untrained policy scores about 0.5). The peer's clock stops while it evaluates; ours does not (its
 `wall_s` counts its evaluations), which can only understate us.
 
     python -m benchmarks.learning --seconds 3600 --out bench_out/learning
@@ -60,13 +61,29 @@ def run_ours(seconds: float, run_dir: Path, seed: int, eval_every: int, num_envs
         print(f"[ours] stopped after {seconds:.0f} s", flush=True)
 
 
-def read_rows(path: Path, time_col: str, reward_col: str, length_col: str) -> list[tuple]:
-    """(seconds, reward per step, normalised episode length) of each evaluation row of a CSV."""
+FIGURES = (
+    ("reward_per_step", "tracking reward per step, random starts"),
+    ("norm_episode_length", "normalised episode length, random starts"),
+    ("clip_reward_per_step", "tracking reward per step, whole clips"),
+    ("clip_norm_episode_length", "normalised episode length, whole clips"),
+)
+"""The evaluation figures compared: from random starts (as in training; an untrained policy scores a
+normalised length of about 0.5 there) and from each clip's first frame (the fraction of the whole
+clips tracked)."""
+
+OUR_COLUMNS = ("wall_s", "eval/reward_per_step", "eval/normalised_episode_length",
+               "eval/clip/reward_per_step", "eval/clip/normalised_episode_length")  # fmt: skip
+PEER_COLUMNS = ("seconds", "reward_per_step", "normalised_episode_length",
+                "clip_reward_per_step", "clip_normalised_episode_length")  # fmt: skip
+
+
+def read_rows(path: Path, columns: tuple[str, ...]) -> list[tuple]:
+    """(seconds, *FIGURES) of each evaluation row of a CSV, read from `columns` (time first)."""
     rows = []
     with open(path) as f:
         for r in csv.DictReader(f):
-            if r.get(reward_col):
-                rows.append((float(r[time_col]), float(r[reward_col]), float(r[length_col])))
+            if r.get(columns[1]):
+                rows.append(tuple(float(r[c]) if r.get(c) else math.nan for c in columns))
     return rows
 
 
@@ -76,40 +93,41 @@ def plot(ours: list[tuple], peer: list[tuple], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-    for ax, i, label in ((axes[0], 1, "tracking reward per step"), (axes[1], 2, "normalised episode length")):  # fmt: skip
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7), sharex=True)
+    for ax, (i, (_, label)) in zip(axes.flat, enumerate(FIGURES, start=1), strict=True):
         for rows, name in ((ours, "comic V-MPO (ours)"), (peer, "SB3 PPO on dm_control")):
             if rows:
                 ax.plot([r[0] / 60 for r in rows], [r[i] for r in rows], marker=".", label=name)
-        ax.set_xlabel("wall-clock minutes (one core each)")
-        ax.set_ylabel(label)
+        ax.set_ylabel(label, fontsize=9)
         ax.grid(alpha=0.3)
-    axes[1].legend()
+    for ax in axes[1]:
+        ax.set_xlabel("wall-clock minutes (one core each)")
+    axes[0, 1].legend()
     fig.suptitle("Tracking the bundled deepmimic clips: equal wall-clock")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
 
 
-def summary(ours: list[tuple], peer: list[tuple]) -> dict[str, float]:
-    def last(rows, i):
-        return rows[-1][i] if rows else math.nan
+def summary(ours: list[tuple], peer: list[tuple], window_s: float = 900.0) -> dict[str, float]:
+    """Per figure: the last evaluation, the best, and the mean over the last `window_s` seconds of
+    each learner; and ours over the peer's for the last and the last-window mean."""
 
-    def best(rows, i):
-        return max(r[i] for r in rows) if rows else math.nan
+    def tail(rows: list[tuple]) -> list[tuple]:
+        return [r for r in rows if r[0] >= rows[-1][0] - window_s] if rows else []
 
-    out = {
-        "ours_reward_per_step_final": last(ours, 1),
-        "peer_reward_per_step_final": last(peer, 1),
-        "ours_norm_episode_length_final": last(ours, 2),
-        "peer_norm_episode_length_final": last(peer, 2),
-        "ours_norm_episode_length_best": best(ours, 2),
-        "peer_norm_episode_length_best": best(peer, 2),
-        "ours_seconds": last(ours, 0),
-        "peer_seconds": last(peer, 0),
-    }
-    out["norm_episode_length_ratio_final"] = (
-        out["ours_norm_episode_length_final"] / out["peer_norm_episode_length_final"]
-    )
+    def mean(rows: list[tuple], i: int) -> float:
+        vals = [r[i] for r in rows if not math.isnan(r[i])]
+        return sum(vals) / len(vals) if vals else math.nan
+
+    out: dict[str, float] = {"ours_seconds": ours[-1][0] if ours else math.nan,
+                             "peer_seconds": peer[-1][0] if peer else math.nan}  # fmt: skip
+    for i, (name, _) in enumerate(FIGURES, start=1):
+        for who, rows in (("ours", ours), ("peer", peer)):
+            out[f"{who}_{name}_final"] = rows[-1][i] if rows else math.nan
+            out[f"{who}_{name}_best"] = max((r[i] for r in rows), default=math.nan)
+            out[f"{who}_{name}_last15min"] = mean(tail(rows), i)
+        for kind in ("final", "last15min"):
+            out[f"{name}_ratio_{kind}"] = out[f"ours_{name}_{kind}"] / out[f"peer_{name}_{kind}"]
     return out
 
 
@@ -165,18 +183,16 @@ def main(argv: list[str] | None = None) -> None:
         proc.wait()
     print(f"both learners done in {time.time() - t0:.0f} s")
 
-    ours = read_rows(out / "ours" / "metrics.csv", "wall_s", "eval/reward_per_step",
-                     "eval/normalised_episode_length")  # fmt: skip
-    peer = read_rows(out / "peer.csv", "seconds", "reward_per_step", "normalised_episode_length")
+    ours = read_rows(out / "ours" / "metrics.csv", OUR_COLUMNS)
+    peer = read_rows(out / "peer.csv", PEER_COLUMNS)
     plot(ours, peer, out / "learning.png")
-    print(
-        f"{'minutes':>8} {'ours r/step':>12} {'ours len':>9} | {'peer r/step':>12} {'peer len':>9}"
-    )
+    print(f"{'minutes':>8} {'ours r/step':>11} {'len':>6} {'clip len':>8} | "
+          f"{'peer r/step':>11} {'len':>6} {'clip len':>8}")  # fmt: skip
     for k in range(max(len(ours), len(peer))):
         o = ours[k] if k < len(ours) else None
         q = peer[k] if k < len(peer) else None
-        left = f"{o[0] / 60:8.1f} {o[1]:12.3f} {o[2]:9.3f}" if o else " " * 31
-        right = f"{q[0] / 60:6.1f}m {q[1]:12.3f} {q[2]:9.3f}" if q else ""
+        left = f"{o[0] / 60:8.1f} {o[1]:11.3f} {o[2]:6.3f} {o[4]:8.3f}" if o else " " * 36
+        right = f"{q[0] / 60:6.1f}m {q[1]:11.3f} {q[2]:6.3f} {q[4]:8.3f}" if q else ""
         print(f"{left} | {right}")
     print(f"plot: {out / 'learning.png'}")
     print(json.dumps(summary(ours, peer)))

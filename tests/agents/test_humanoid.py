@@ -30,6 +30,17 @@ def test_spec_of_tracking_task(tracking_tasks):
     assert spec.reward_terms == tracking_tasks[0].reward_terms
 
 
+def test_whole_clip_task_has_one_env_per_clip_from_frame_zero(tracking_tasks):
+    from comic.tasks.toy import ToyTrackingTask
+
+    clip_task = tr.whole_clip_task(tracking_tasks[1])
+    assert clip_task is not None and clip_task.num_envs == 2
+    clip_task.reset(seed=0)
+    np.testing.assert_array_equal(clip_task.clip_index, [0, 1])  # type: ignore[attr-defined]
+    np.testing.assert_array_equal(clip_task.start_step, 0)  # type: ignore[attr-defined]
+    assert tr.whole_clip_task(ToyTrackingTask(4)) is None
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("arch", ARCHITECTURES)
 def test_updates_on_humanoid_without_nan(arch, tracking_tasks, tmp_path):
@@ -54,6 +65,9 @@ def test_updates_on_humanoid_without_nan(arch, tracking_tasks, tmp_path):
         if k != "eval/body_pos_error_cm" or has_err:
             assert np.isfinite(v), (k, v)
     assert 0.0 < out["eval/normalised_episode_length"] <= 1.0
+    # the whole-clip evaluation: each of the 2 clips once from its first frame
+    assert 0.0 < out["eval/clip/normalised_episode_length"] <= 1.0
+    assert 1.0 <= out["eval/clip/episode_length"] <= 37 - 6
     ck = tr.load_checkpoint(tr.latest_checkpoint(tmp_path / arch))
     for leaf in jax.tree_util.tree_leaves(ck["train_state"]):
         assert np.all(np.isfinite(leaf))

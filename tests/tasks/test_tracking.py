@@ -119,6 +119,25 @@ def test_truncation_at_clip_end_then_auto_reset(task, lib2020):
     np.testing.assert_allclose(ts.reward, terms)
 
 
+def test_start_at_clip_start_tracks_whole_clips(lib2020):
+    task = TrackingTask(lib2020, TrackingConfig(num_envs=5, nthread=1, start_at_clip_start=True))
+    task.reset(seed=3)
+    # environment i tracks clip i mod 2 from its first frame, in the reference pose
+    np.testing.assert_array_equal(task.clip_index, [0, 1, 0, 1, 0])
+    np.testing.assert_array_equal(task.time_step, 0)
+    np.testing.assert_array_equal(task.sim.qpos, task.ref.qpos[task.ref.offset[task.clip_index]])
+    last = lib2020.num_frames - 5 - 1
+    ts = task.step(pd_actions(task))
+    # the longest the episode could be is the whole clip but its lookahead
+    np.testing.assert_array_equal(ts.info["max_episode_length"], last[task.clip_index])
+    # finished episodes restart at frame 0 of some clip
+    task.reset_to(np.arange(5), task.clip_index, last[task.clip_index] - 1)
+    ts = task.step(pd_actions(task))
+    assert ts.truncated.all()
+    np.testing.assert_array_equal(task.time_step, 0)
+    np.testing.assert_array_equal(task.start_step, 0)
+
+
 def test_termination_when_error_exceeds_threshold(lib2020):
     task = TrackingTask(lib2020, TrackingConfig(num_envs=4, nthread=2, termination_threshold=0.05))
     task.reset(seed=1)

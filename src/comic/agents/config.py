@@ -62,6 +62,10 @@ class TrainConfig:
     """Environment steps between evaluations of the mean policy (0 disables periodic evaluation)."""
     eval_envs: int = 32
     """Environments (one episode each) per evaluation."""
+    eval_whole_clips: bool = True
+    """Each evaluation also tracks every clip once from its first frame (tracking task), logged as
+    eval/clip/...: there the normalised episode length is the fraction of the whole clips tracked.
+    (From random starts, as in training, even an untrained policy scores about 0.5.)"""
     log_every_updates: int = 10
     """Learner updates between rows of metrics.csv."""
     checkpoint_minutes: float = 5.0

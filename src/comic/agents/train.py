@@ -89,6 +89,18 @@ def build_task(config: TaskConfig, num_envs: int) -> BatchedTask:
     return TrackingTask(library, TrackingConfig(num_envs=num_envs))  # type: ignore[return-value]
 
 
+def whole_clip_task(task: BatchedTask) -> BatchedTask | None:
+    """A copy of a tracking task whose episodes start at each clip's first frame, one environment
+    per clip (`TrackingConfig.start_at_clip_start`); None for other tasks."""
+    from comic.tasks.tracking import TrackingTask
+
+    if not isinstance(task, TrackingTask):
+        return None
+    n = int(np.count_nonzero(task._start_counts))
+    config = dataclasses.replace(task.config, num_envs=n, start_at_clip_start=True)
+    return TrackingTask(task.library, config)  # type: ignore[return-value]
+
+
 def episode_max_lengths(task: BatchedTask) -> np.ndarray | None:
     """[B] the most steps each environment's current episode can last, for tasks that expose their
     episode starts (the tracking task: `start_step`, `clip_index`, `ref.num_frames`,
@@ -439,9 +451,21 @@ def _metric_columns(terms: tuple[str, ...]) -> list[str]:
     train += [f"reward/{k}" for k in terms]
     train += [f"learner/{f}" for f in Diagnostics._fields]
     train += ["time/physics_frac", "time/inference_frac", "time/learn_frac"]
-    ev = ["reward_per_step", "normalised_episode_length", "episode_length", "body_pos_error_cm"]
-    ev += [f"reward/{k}" for k in terms]
-    return train + [f"eval/{c}" for c in ev]
+    return train + [f"eval/{k}" for k in _eval_keys(terms)]
+
+
+EVAL_FIGURES = (
+    "reward_per_step",
+    "normalised_episode_length",
+    "episode_length",
+    "body_pos_error_cm",
+)
+"""The headline figures of an evaluation, also logged for the whole-clip one as 'clip/<figure>'."""
+
+
+def _eval_keys(terms: tuple[str, ...]) -> list[str]:
+    """The evaluation figures logged (under 'eval/'): headline, per reward term, whole-clip."""
+    return [*EVAL_FIGURES, *[f"reward/{t}" for t in terms], *[f"clip/{k}" for k in EVAL_FIGURES]]
 
 
 def _check_resume_config(saved: TrainConfig, config: TrainConfig) -> None:
@@ -477,6 +501,7 @@ def train(
             f"task has {task.num_envs} environments, config.num_envs is {config.num_envs}"
         )
     eval_task = eval_task if eval_task is not None else build_task(config.task, config.eval_envs)
+    clip_task = whole_clip_task(eval_task) if config.eval_whole_clips else None
     spec = spec_from_task(task)
     networks, update, _, eval_step = agent_functions(config.network, spec, config.vmpo)
     assert update is not None
@@ -584,6 +609,12 @@ def train(
                     seed=config.seed + 7919 * updates,
                     step_fn=eval_step,
                 )
+                if clip_task is not None:
+                    eval_metrics |= _whole_clip_metrics(
+                        evaluate_policy(
+                            networks, state.params, state.obs_stats, clip_task, 0, step_fn=eval_step
+                        )
+                    )
                 while next_eval <= env_steps:
                     next_eval += config.eval_every_steps
             # Rows fall only on the update schedule (not at a segment's end), so a resumed run
@@ -625,6 +656,12 @@ def train(
         seed=config.seed + 104729,
         step_fn=eval_step,
     )
+    if clip_task is not None:
+        final |= _whole_clip_metrics(
+            evaluate_policy(
+                networks, state.params, state.obs_stats, clip_task, 0, step_fn=eval_step
+            )
+        )
     summary = {
         "env_steps": env_steps,
         "updates": updates,
@@ -633,6 +670,11 @@ def train(
     }
     _atomic_write(run_dir / "final_eval.json", json.dumps(json_safe(summary), indent=2).encode())
     return summary
+
+
+def _whole_clip_metrics(m: dict[str, float]) -> dict[str, float]:
+    """The headline figures of a whole-clip evaluation, as 'clip/<figure>'."""
+    return {f"clip/{k}": m[k] for k in EVAL_FIGURES}
 
 
 def _truncate_csv(path: Path, rows: int, columns: list[str]) -> None:
@@ -686,13 +728,7 @@ def _window_row(
         row[f"reward/{k}"] = sum(s.term_sums[k] for s in stats) / max(steps, 1)
     for f in Diagnostics._fields:
         row[f"learner/{f}"] = float(np.mean([getattr(d, f) for d in window["diag"]]))
-    for k in (
-        "reward_per_step",
-        "normalised_episode_length",
-        "episode_length",
-        "body_pos_error_cm",
-        *[f"reward/{t}" for t in terms],
-    ):
+    for k in _eval_keys(terms):
         row[f"eval/{k}"] = eval_metrics.get(k, "")
     return row
 
@@ -723,6 +759,11 @@ def evaluate(
     networks, _, _, eval_step = agent_functions(config.network, spec_from_task(task), None)
     ts = jax.tree_util.tree_map(jnp.asarray, ck["train_state"])
     out = evaluate_policy(networks, ts.params, ts.obs_stats, task, seed=seed, step_fn=eval_step)
+    clip_task = whole_clip_task(task)
+    if clip_task is not None:
+        out |= _whole_clip_metrics(
+            evaluate_policy(networks, ts.params, ts.obs_stats, clip_task, 0, step_fn=eval_step)
+        )
     return {"env_steps": float(ck["env_steps"]), **out}
 
 

@@ -82,6 +82,11 @@ class TrackingConfig:
     """Episodes start at least `max(ref_steps) + min_steps` frames before a clip's end (dm_control's
     `min_steps`). The default excludes exactly each clip's last 10 frames, as the paper says and as
     `ClipLibrary.sample_starts` does; dm_control's own default, 10, excludes the last 15."""
+    start_at_clip_start: bool = False
+    """Every episode starts at a clip's first frame (dm_control's `always_init_at_clip_start`), so
+    the normalised episode length is the fraction of the whole clip tracked. `reset` gives
+    environment i the i-th usable clip (cycling), so an evaluation with as many environments as
+    clips tracks each clip once; auto-resets pick a usable clip uniformly."""
     body_error_multiplier: float = 1.0
     """Weight of the body-position part of the tracking error (dm_control's default)."""
     physics_timestep: float = PHYSICS_TIMESTEP
@@ -316,7 +321,11 @@ class TrackingTask:
         """Start every environment afresh at a random start frame (seeded)."""
         self._rng = np.random.default_rng(seed)
         B = self.num_envs
-        clip, frame = sample_starts(self._rng, self._start_counts, B)
+        if self.config.start_at_clip_start:
+            usable = np.flatnonzero(self._start_counts)
+            clip, frame = usable[np.arange(B) % usable.size], np.zeros(B, np.int64)
+        else:
+            clip, frame = sample_starts(self._rng, self._start_counts, B)
         self.reset_to(np.arange(B), clip, frame)
         zeros = np.zeros(B)
         obs = self._obs
@@ -332,6 +341,13 @@ class TrackingTask:
                 zeros, np.zeros(B, bool), zeros, self._last_step[self.clip_index] - self.start_step
             ),
         )
+
+    def _sample_starts(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """`n` random episode starts (clip index [n], frame [n]) under the configured start rule."""
+        if self.config.start_at_clip_start:
+            clip = self._rng.choice(np.flatnonzero(self._start_counts), size=n)
+            return clip, np.zeros(n, np.int64)
+        return sample_starts(self._rng, self._start_counts, n)
 
     def reset_to(
         self,
@@ -434,7 +450,7 @@ class TrackingTask:
         if done.any():
             self._obs = {k: v.copy() for k, v in obs.items()}
             ids = np.flatnonzero(done)
-            clip, frame = sample_starts(self._rng, self._start_counts, ids.size)
+            clip, frame = self._sample_starts(ids.size)
             self.reset_to(ids, clip, frame)
         else:
             self._obs = obs

@@ -1,0 +1,46 @@
+"""The learning benchmark's reading of both learners' CSVs and its summary, on hand-made rows."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+
+from benchmarks.learning import OUR_COLUMNS, PEER_COLUMNS, read_rows, summary
+
+
+def test_read_rows_keeps_evaluation_rows_in_figure_order(tmp_path):
+    path = tmp_path / "metrics.csv"
+    cols = ["env_steps", *OUR_COLUMNS]
+    path.write_text(
+        ",".join(cols) + "\n"
+        "10,5.0,,,,\n"  # a training row without evaluation
+        "20,60.0,0.2,0.5,0.1,0.25\n"
+        "30,120.0,0.3,0.6,,\n"  # no whole-clip figures: NaN
+    )
+    rows = read_rows(path, OUR_COLUMNS)
+    assert rows[0] == (60.0, 0.2, 0.5, 0.1, 0.25)
+    assert rows[1][:3] == (120.0, 0.3, 0.6) and math.isnan(rows[1][3])
+
+
+def test_summary_last_best_window_mean_and_ratios():
+    ours = [(0.0, 0.1, 0.5, 0.1, 0.2), (1000.0, 0.3, 0.7, 0.2, 0.4), (1800.0, 0.2, 0.6, 0.3, 0.6)]
+    peer = [(0.0, 0.1, 0.5, 0.1, 0.1), (1800.0, 0.2, 0.8, 0.1, 0.3)]
+    s = summary(ours, peer, window_s=900.0)
+    assert s["ours_clip_norm_episode_length_final"] == 0.6
+    assert s["ours_norm_episode_length_best"] == 0.7
+    # last 900 s of ours: the rows at 1000 and 1800 s
+    assert s["ours_clip_norm_episode_length_last15min"] == pytest.approx(0.5)
+    assert s["peer_clip_norm_episode_length_last15min"] == pytest.approx(0.3)
+    assert s["clip_norm_episode_length_ratio_final"] == pytest.approx(2.0)
+    assert s["norm_episode_length_ratio_final"] == pytest.approx(0.75)
+    assert s["ours_seconds"] == 1800.0
+
+
+def test_peer_script_writes_the_columns_read():
+    import benchmarks
+
+    src = (Path(benchmarks.__file__).parent / "peer" / "sb3_tracking.py").read_text()
+    for col in PEER_COLUMNS:
+        assert f'"{col}"' in src, col
