@@ -1,12 +1,13 @@
 """End-to-end training throughput on this machine (`comic bench train`).
 
-Trains the default configuration (cpu preset, mlp low level, 64 environments, unrolls of 32) on the
-bundled deepmimic clips for a fixed number of learner updates, after a warm-up that compiles, and
+Trains the default configuration (cpu preset, mlp low level, 64 environments, the default unroll
+length) on the bundled deepmimic clips for a fixed number of environment steps, after a warm-up of
+10 learner updates that compiles, and
 reports environment steps per second with how the time splits between physics (the batched task's
 step), policy inference and learning. Side by side in the same run: physics alone (the same task
 stepped with random actions, no networks), so the ratio says what the agent costs on top.
 
-    comic bench train            # or: python -m benchmarks.train --updates 30
+    comic bench train            # or: python -m benchmarks.train --steps 61440
 """
 
 from __future__ import annotations
@@ -37,12 +38,15 @@ def physics_only(num_envs: int, steps: int) -> float:
     return steps * num_envs / (time.perf_counter() - t0)
 
 
-def bench_train(updates: int = 30, num_envs: int = 64, unroll: int = 32, **vmpo) -> dict:
-    """Figures of one training run of `updates` learner updates (+ 10 warm-up updates)."""
+def bench_train(steps: int = 61440, num_envs: int = 64, unroll: int | None = None, **vmpo) -> dict:
+    """Figures of one training run of about `steps` environment steps (+ 10 warm-up updates);
+    `unroll` None takes the default unroll length."""
     from comic.agents.config import TrainConfig
     from comic.agents.train import train
     from comic.agents.vmpo import VMPOConfig
 
+    unroll = unroll or TrainConfig.unroll_length
+    updates = max(steps // (num_envs * unroll) // 5, 1) * 5
     with tempfile.TemporaryDirectory() as d:
         config = TrainConfig(
             vmpo=VMPOConfig(**vmpo),
@@ -67,7 +71,7 @@ def bench_train(updates: int = 30, num_envs: int = 64, unroll: int = 32, **vmpo)
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--updates", type=int, default=30)
+    p.add_argument("--steps", type=int, default=61440, help="measured env steps (after warm-up)")
     p.add_argument("--num-envs", type=int, default=64)
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
     from comic.agents.vmpo import VMPOConfig
@@ -80,7 +84,7 @@ def main(argv: list[str] | None = None) -> None:
     if default.epochs * default.minibatches == 1:
         variants = {"default": {}}
     for name, kw in variants.items():
-        r = bench_train(args.updates, args.num_envs, **kw)
+        r = bench_train(args.steps, args.num_envs, **kw)
         print(f"train [{name}]: {r['steps_per_s']:8.0f} env steps/s; time: physics "
               f"{r['physics_frac']:.2f}, inference {r['inference_frac']:.2f}, learning "
               f"{r['learn_frac']:.2f}; ratio to task alone {r['steps_per_s'] / phys:.2f}")  # fmt: skip

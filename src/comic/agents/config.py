@@ -50,8 +50,10 @@ class TrainConfig:
     """V-MPO hyperparameters, beta included."""
     num_envs: int = 64
     """B, environments stepped together by the actor."""
-    unroll_length: int = 32
-    """T, steps per environment in each learner batch [T, B]."""
+    unroll_length: int = 8
+    """T, steps per environment in each learner batch [T, B]. Short unrolls mean more learner steps
+    (and target syncs) per environment step at the same cost per step: on the deepmimic data, 10
+    minutes on one core reached the training episode length that T = 32 reached in 20."""
     total_steps: int = 10_000_000
     """Environment steps to train for (all environments together)."""
     seed: int = 0

@@ -781,7 +781,7 @@ def train_cli(
     steps: int = 10_000_000,
     seed: int = 0,
     num_envs: int = 64,
-    unroll_length: int = 32,
+    unroll_length: int = 8,
     preset: Preset = "cpu",
     run_dir: str = "runs/comic",
     resume: bool = False,

@@ -51,9 +51,12 @@ def _softplus_inverse(y: float) -> float:
 class VMPOConfig:
     """Hyperparameters of the V-MPO learner.
 
-    The defaults suit one learner step per [32, 64] batch on CPU: on the deepmimic data (cpu preset)
-    they lengthened episodes within 400k steps where lr 3e-4, bounds (0.01, 1e-4) and a target
-    period of 10 did not move in 430k. Paper-scale batches may want V-MPO's smaller values.
+    The defaults suit one learner step per small [8, 64] batch on CPU. On the deepmimic data (cpu
+    preset, one core, 10-minute trials) progress per environment step followed the number of
+    target syncs: [32, 64] batches with a target period of 5 learnt at half the speed of [8, 64]
+    with 3 or [4, 64] with 2-5; 16 gradient steps per batch or 4x wider KL bounds did not help, and
+    a target period of 1 (no active KL bound) collapsed. Earlier, lr 3e-4, bounds (0.01, 1e-4) and a
+    target period of 10 did not move in 430k steps. Paper-scale batches may want V-MPO's values.
     """
 
     discount: float = 0.99
@@ -86,7 +89,7 @@ class VMPOConfig:
     """Adam step size of the dual variables (temperature and KL multipliers)."""
     max_grad_norm: float = 40.0
     """Global gradient-norm clip of the network gradients."""
-    target_period: int = 5
+    target_period: int = 3
     """Learner steps (batches) between copies of the online parameters into the target network."""
     epochs: int = 1
     """Passes over each batch; with `minibatches`, the gradient steps taken per batch are
