@@ -96,7 +96,7 @@ def whole_clip_task(task: BatchedTask) -> BatchedTask | None:
 
     if not isinstance(task, TrackingTask):
         return None
-    n = int(np.count_nonzero(task._start_counts))
+    n = task.usable_clips.size
     config = dataclasses.replace(task.config, num_envs=n, start_at_clip_start=True)
     return TrackingTask(task.library, config)  # type: ignore[return-value]
 
@@ -306,6 +306,15 @@ class Actor:
 # ---------------------------------------------------------------------------------------------
 
 
+EVAL_FIGURES = (
+    "reward_per_step",
+    "normalised_episode_length",
+    "episode_length",
+    "body_pos_error_cm",
+)
+"""The headline figures of an evaluation, also logged for the whole-clip one as 'clip/<figure>'."""
+
+
 def evaluate_policy(
     networks: Networks,
     params: Params,
@@ -370,6 +379,24 @@ def evaluate_policy(
         "episodes": float(b - active.sum()),
     }
     out.update({f"reward/{k}": v / max(n, 1.0) for k, v in term_sums.items()})
+    return out
+
+
+def evaluate_with_whole_clips(
+    networks: Networks,
+    params: Params,
+    obs_stats: ObsStats,
+    task: BatchedTask,
+    clip_task: BatchedTask | None,
+    seed: int,
+    step_fn: Callable[..., Any] | None = None,
+) -> dict[str, float]:
+    """`evaluate_policy` on `task`, and on `clip_task` (a `whole_clip_task`; its episodes are fixed,
+    so it takes no seed) with its headline figures added as 'clip/<figure>'."""
+    out = evaluate_policy(networks, params, obs_stats, task, seed, step_fn=step_fn)
+    if clip_task is not None:
+        whole = evaluate_policy(networks, params, obs_stats, clip_task, 0, step_fn=step_fn)
+        out |= {f"clip/{k}": whole[k] for k in EVAL_FIGURES}
     return out
 
 
@@ -452,15 +479,6 @@ def _metric_columns(terms: tuple[str, ...]) -> list[str]:
     train += [f"learner/{f}" for f in Diagnostics._fields]
     train += ["time/physics_frac", "time/inference_frac", "time/learn_frac"]
     return train + [f"eval/{k}" for k in _eval_keys(terms)]
-
-
-EVAL_FIGURES = (
-    "reward_per_step",
-    "normalised_episode_length",
-    "episode_length",
-    "body_pos_error_cm",
-)
-"""The headline figures of an evaluation, also logged for the whole-clip one as 'clip/<figure>'."""
 
 
 def _eval_keys(terms: tuple[str, ...]) -> list[str]:
@@ -601,20 +619,15 @@ def train(
             bar.update(config.steps_per_update)
             do_eval = env_steps >= next_eval
             if do_eval:
-                eval_metrics = evaluate_policy(
+                eval_metrics = evaluate_with_whole_clips(
                     networks,
                     state.params,
                     state.obs_stats,
                     eval_task,
+                    clip_task,
                     seed=config.seed + 7919 * updates,
                     step_fn=eval_step,
                 )
-                if clip_task is not None:
-                    eval_metrics |= _whole_clip_metrics(
-                        evaluate_policy(
-                            networks, state.params, state.obs_stats, clip_task, 0, step_fn=eval_step
-                        )
-                    )
                 while next_eval <= env_steps:
                     next_eval += config.eval_every_steps
             # Rows fall only on the update schedule (not at a segment's end), so a resumed run
@@ -648,20 +661,15 @@ def train(
         writer.close()
         csv_file.close()
 
-    final = evaluate_policy(
+    final = evaluate_with_whole_clips(
         networks,
         state.params,
         state.obs_stats,
         eval_task,
+        clip_task,
         seed=config.seed + 104729,
         step_fn=eval_step,
     )
-    if clip_task is not None:
-        final |= _whole_clip_metrics(
-            evaluate_policy(
-                networks, state.params, state.obs_stats, clip_task, 0, step_fn=eval_step
-            )
-        )
     summary = {
         "env_steps": env_steps,
         "updates": updates,
@@ -670,11 +678,6 @@ def train(
     }
     _atomic_write(run_dir / "final_eval.json", json.dumps(json_safe(summary), indent=2).encode())
     return summary
-
-
-def _whole_clip_metrics(m: dict[str, float]) -> dict[str, float]:
-    """The headline figures of a whole-clip evaluation, as 'clip/<figure>'."""
-    return {f"clip/{k}": m[k] for k in EVAL_FIGURES}
 
 
 def _truncate_csv(path: Path, rows: int, columns: list[str]) -> None:
@@ -758,12 +761,9 @@ def evaluate(
     task = task if task is not None else build_task(config.task, num_envs or config.eval_envs)
     networks, _, _, eval_step = agent_functions(config.network, spec_from_task(task), None)
     ts = jax.tree_util.tree_map(jnp.asarray, ck["train_state"])
-    out = evaluate_policy(networks, ts.params, ts.obs_stats, task, seed=seed, step_fn=eval_step)
-    clip_task = whole_clip_task(task)
-    if clip_task is not None:
-        out |= _whole_clip_metrics(
-            evaluate_policy(networks, ts.params, ts.obs_stats, clip_task, 0, step_fn=eval_step)
-        )
+    out = evaluate_with_whole_clips(
+        networks, ts.params, ts.obs_stats, task, whole_clip_task(task), seed, eval_step
+    )
     return {"env_steps": float(ck["env_steps"]), **out}
 
 

@@ -322,7 +322,7 @@ class TrackingTask:
         self._rng = np.random.default_rng(seed)
         B = self.num_envs
         if self.config.start_at_clip_start:
-            usable = np.flatnonzero(self._start_counts)
+            usable = self.usable_clips
             clip, frame = usable[np.arange(B) % usable.size], np.zeros(B, np.int64)
         else:
             clip, frame = sample_starts(self._rng, self._start_counts, B)
@@ -342,10 +342,15 @@ class TrackingTask:
             ),
         )
 
+    @property
+    def usable_clips(self) -> np.ndarray:
+        """Indices of the clips long enough to start an episode in (see `min_steps`)."""
+        return np.flatnonzero(self._start_counts)
+
     def _sample_starts(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """`n` random episode starts (clip index [n], frame [n]) under the configured start rule."""
         if self.config.start_at_clip_start:
-            clip = self._rng.choice(np.flatnonzero(self._start_counts), size=n)
+            clip = self._rng.choice(self.usable_clips, size=n)
             return clip, np.zeros(n, np.int64)
         return sample_starts(self._rng, self._start_counts, n)
 
