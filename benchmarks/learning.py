@@ -5,8 +5,9 @@ dm_control's HDF5 format, our importer's export) for the same wall-clock budget,
 pinned to one of the two cores, so neither takes the other's time. Both evaluate their deterministic
 policy periodically: tracking reward per step and normalised episode length (episode steps over the
 steps left in the clip at its start), from random starts as in training and from each clip's first
-frame (whole clips; from random starts even an untrained policy scores about 0.5). The peer's clock stops while it evaluates; ours does not (its
-`wall_s` counts its evaluations), which can only understate us.
+frame (whole clips; from random starts even an untrained policy scores about 0.5). The peer's clock
+stops while it evaluates; ours does not (its `wall_s` counts its evaluations), which can only
+understate us.
 
     python -m benchmarks.learning --seconds 3600 --out bench_out/learning
 
@@ -115,8 +116,11 @@ def summary(ours: list[tuple], peer: list[tuple], window_s: float = 900.0) -> di
     def tail(rows: list[tuple]) -> list[tuple]:
         return [r for r in rows if r[0] >= rows[-1][0] - window_s] if rows else []
 
+    def values(rows: list[tuple], i: int) -> list[float]:
+        return [r[i] for r in rows if not math.isnan(r[i])]
+
     def mean(rows: list[tuple], i: int) -> float:
-        vals = [r[i] for r in rows if not math.isnan(r[i])]
+        vals = values(rows, i)
         return sum(vals) / len(vals) if vals else math.nan
 
     out: dict[str, float] = {"ours_seconds": ours[-1][0] if ours else math.nan,
@@ -124,7 +128,7 @@ def summary(ours: list[tuple], peer: list[tuple], window_s: float = 900.0) -> di
     for i, (name, _) in enumerate(FIGURES, start=1):
         for who, rows in (("ours", ours), ("peer", peer)):
             out[f"{who}_{name}_final"] = rows[-1][i] if rows else math.nan
-            out[f"{who}_{name}_best"] = max((r[i] for r in rows), default=math.nan)
+            out[f"{who}_{name}_best"] = max(values(rows, i), default=math.nan)
             out[f"{who}_{name}_last15min"] = mean(tail(rows), i)
         for kind in ("final", "last15min"):
             out[f"{name}_ratio_{kind}"] = out[f"ours_{name}_{kind}"] / out[f"peer_{name}_{kind}"]
