@@ -101,17 +101,6 @@ def whole_clip_task(task: BatchedTask) -> BatchedTask | None:
     return TrackingTask(task.library, config)  # type: ignore[return-value]
 
 
-def episode_max_lengths(task: BatchedTask) -> np.ndarray | None:
-    """[B] the most steps each environment's current episode can last, for tasks that expose their
-    episode starts (the tracking task: `start_step`, `clip_index`, `ref.num_frames`,
-    `max_ref_step`); None otherwise. Read it before the step that may end the episode."""
-    try:
-        last = task.ref.num_frames[task.clip_index] - task.max_ref_step - 1  # type: ignore[attr-defined]
-        return np.asarray(last - task.start_step, np.float64)  # type: ignore[attr-defined]
-    except AttributeError:
-        return None
-
-
 def reward_contributions(
     ts: TimeStep, terms: tuple[str, ...], weights: dict[str, float] | None
 ) -> np.ndarray:
@@ -328,7 +317,7 @@ def evaluate_policy(
 
     Returns the average tracking reward per step, each reward term per step, the mean episode
     length, the episode length normalised by the longest the episode could have been (the task's
-    info['max_episode_length'] at its end, or `episode_max_lengths`; NaN if neither), the mean body
+    info['max_episode_length'] at its end; NaN if the task gives none), the mean body
     position error in cm (info['body_pos_error'], metres; NaN if absent), over those episodes.
     `step_fn`: a `make_policy_step(networks, deterministic=True)` to reuse (saves a compile).
     """
@@ -351,7 +340,6 @@ def evaluate_policy(
         action, _, carry, key = step(
             params, obs_stats, {g: obs[g] for g in POLICY_GROUPS}, carry, first, key
         )
-        bound = episode_max_lengths(task)
         ts = task.step(np.clip(np.asarray(action), -1.0, 1.0))
         steps += 1
         length += active
@@ -362,9 +350,8 @@ def evaluate_policy(
             err_sum += float(np.sum(np.asarray(ts.info["body_pos_error"])[active]))
             err_n += int(active.sum())
         done = (np.asarray(ts.terminated) | np.asarray(ts.truncated)) & active
-        if "max_episode_length" in ts.info:
+        if done.any() and "max_episode_length" in ts.info:
             bound = np.asarray(ts.info["max_episode_length"], np.float64)
-        if done.any() and bound is not None:
             norm_len[done] = np.minimum(length[done] / np.maximum(bound[done], 1.0), 1.0)
         active &= ~done
         first = np.asarray(ts.terminated) | np.asarray(ts.truncated)
