@@ -48,7 +48,8 @@ def run_ours(seconds: float, run_dir: Path, seed: int, eval_every: int, num_envs
         eval_every_steps=eval_every,
         progress=False,
     )
-    task = TrackingTask(lib, TrackingConfig(num_envs=num_envs, nthread=1))
+    imitate = config.vmpo.imitation_weight > 0
+    task = TrackingTask(lib, TrackingConfig(num_envs=num_envs, nthread=1, reference_action=imitate))
     eval_task = TrackingTask(lib, TrackingConfig(num_envs=config.eval_envs, nthread=1))
 
     def stop(signum, frame):
@@ -78,6 +79,29 @@ PEER_COLUMNS = ("seconds", "reward_per_step", "normalised_episode_length",
                 "clip_reward_per_step", "clip_normalised_episode_length")  # fmt: skip
 
 
+def teacher_figures(seed: int, num_envs: int = 32) -> tuple[float, ...]:
+    """The FIGURES of the open-loop teacher, no learning: every position target at the next frame's
+    reference joint angle (`TrackingConfig.reference_action`), the line a learner has to pass."""
+    from comic.agents.train import evaluate_actions, whole_clip_task
+    from comic.mocap.data import open_library
+    from comic.tasks.tracking import TrackingConfig, TrackingTask
+
+    config = TrackingConfig(num_envs=num_envs, nthread=1, reference_action=True)
+    task = TrackingTask(open_library("deepmimic"), config)
+    clip_task = whole_clip_task(task)
+    assert clip_task is not None
+
+    def teacher(obs, first):
+        return obs["reference_action"]
+
+    starts = evaluate_actions(task, teacher, seed)
+    whole = evaluate_actions(clip_task, teacher, 0)
+    return tuple(
+        (whole if column.startswith("eval/clip/") else starts)[column.rsplit("/", 1)[-1]]
+        for column in OUR_COLUMNS[1:]
+    )
+
+
 def read_rows(path: Path, columns: tuple[str, ...]) -> list[tuple]:
     """(seconds, *FIGURES) of each evaluation row of a CSV, read from `columns` (time first)."""
     rows = []
@@ -88,7 +112,9 @@ def read_rows(path: Path, columns: tuple[str, ...]) -> list[tuple]:
     return rows
 
 
-def plot(ours: list[tuple], peer: list[tuple], path: Path) -> None:
+def plot(
+    ours: list[tuple], peer: list[tuple], path: Path, teacher: tuple[float, ...] | None = None
+) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -99,6 +125,8 @@ def plot(ours: list[tuple], peer: list[tuple], path: Path) -> None:
         for rows, name in ((ours, "comic V-MPO (ours)"), (peer, "SB3 PPO on dm_control")):
             if rows:
                 ax.plot([r[0] / 60 for r in rows], [r[i] for r in rows], marker=".", label=name)
+        if teacher is not None:
+            ax.axhline(teacher[i - 1], color="gray", ls="--", label="open-loop reference pose")
         ax.set_ylabel(label, fontsize=9)
         ax.grid(alpha=0.3)
     for ax in axes[1]:
@@ -109,9 +137,14 @@ def plot(ours: list[tuple], peer: list[tuple], path: Path) -> None:
     fig.savefig(path, dpi=120)
 
 
-def summary(ours: list[tuple], peer: list[tuple], window_s: float = 900.0) -> dict[str, float]:
+def summary(
+    ours: list[tuple],
+    peer: list[tuple],
+    window_s: float = 900.0,
+    teacher: tuple[float, ...] | None = None,
+) -> dict[str, float]:
     """Per figure: the last evaluation, the best, and the mean over the last `window_s` seconds of
-    each learner; and ours over the peer's for the last and the last-window mean."""
+    each learner; ours over the peer's for the last and the last-window mean; the teacher's."""
 
     def tail(rows: list[tuple]) -> list[tuple]:
         return [r for r in rows if r[0] >= rows[-1][0] - window_s] if rows else []
@@ -132,6 +165,8 @@ def summary(ours: list[tuple], peer: list[tuple], window_s: float = 900.0) -> di
             out[f"{who}_{name}_last15min"] = mean(tail(rows), i)
         for kind in ("final", "last15min"):
             out[f"{name}_ratio_{kind}"] = out[f"ours_{name}_{kind}"] / out[f"peer_{name}_{kind}"]
+        if teacher is not None:
+            out[f"teacher_{name}"] = teacher[i - 1]
     return out
 
 
@@ -189,7 +224,8 @@ def main(argv: list[str] | None = None) -> None:
 
     ours = read_rows(out / "ours" / "metrics.csv", OUR_COLUMNS)
     peer = read_rows(out / "peer.csv", PEER_COLUMNS)
-    plot(ours, peer, out / "learning.png")
+    teacher = teacher_figures(args.seed)
+    plot(ours, peer, out / "learning.png", teacher)
     print(f"{'minutes':>8} {'ours r/step':>11} {'len':>6} {'clip len':>8} | "
           f"{'peer r/step':>11} {'len':>6} {'clip len':>8}")  # fmt: skip
     for k in range(max(len(ours), len(peer))):
@@ -199,7 +235,9 @@ def main(argv: list[str] | None = None) -> None:
         right = f"{q[0] / 60:6.1f}m {q[1]:11.3f} {q[2]:6.3f} {q[4]:8.3f}" if q else ""
         print(f"{left} | {right}")
     print(f"plot: {out / 'learning.png'}")
-    print(json.dumps(summary(ours, peer)))
+    print("open-loop reference pose (no learning): " + ", ".join(
+        f"{name} {v:.3f}" for (name, _), v in zip(FIGURES, teacher, strict=True)))  # fmt: skip
+    print(json.dumps(summary(ours, peer, teacher=teacher)))
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 
 import jax
@@ -11,6 +12,7 @@ import pytest
 from comic.agents import train as tr
 from comic.agents.config import TaskConfig, TrainConfig
 from comic.agents.networks import ARCHITECTURES, NetworkConfig, spec_from_task
+from comic.agents.vmpo import VMPOConfig
 
 
 @pytest.fixture(scope="module")
@@ -18,8 +20,19 @@ def tracking_tasks(lib2020):
     from comic.tasks.tracking import TrackingConfig, TrackingTask
 
     return (
-        TrackingTask(lib2020, TrackingConfig(num_envs=4, nthread=1)),
+        TrackingTask(lib2020, TrackingConfig(num_envs=4, nthread=1, reference_action=True)),
         TrackingTask(lib2020, TrackingConfig(num_envs=2, nthread=1)),
+    )
+
+
+def _config(run_dir, arch="mlp", width=16, **kw) -> TrainConfig:
+    """A tiny humanoid run: 4 environments, unrolls of 8, no evaluation, no progress bar."""
+    base = dict(num_envs=4, unroll_length=8, eval_every_steps=0, eval_envs=2, progress=False)
+    return TrainConfig(
+        task=TaskConfig(name="tracking"),
+        network=NetworkConfig(architecture=arch, width=width, latent_size=8),
+        run_dir=str(run_dir),
+        **(base | kw),
     )
 
 
@@ -45,17 +58,8 @@ def test_whole_clip_task_has_one_env_per_clip_from_frame_zero(tracking_tasks):
 @pytest.mark.parametrize("arch", ARCHITECTURES)
 def test_updates_on_humanoid_without_nan(arch, tracking_tasks, tmp_path):
     task, eval_task = tracking_tasks
-    cfg = TrainConfig(
-        task=TaskConfig(name="tracking"),
-        network=NetworkConfig(architecture=arch, width=16, latent_size=8),
-        num_envs=4,
-        unroll_length=8,
-        total_steps=3 * 32,
-        run_dir=str(tmp_path / arch),
-        eval_every_steps=64,
-        eval_envs=2,
-        log_every_updates=1,
-        progress=False,
+    cfg = _config(
+        tmp_path / arch, arch, total_steps=3 * 32, eval_every_steps=64, log_every_updates=1
     )
     out = tr.train(cfg, task=task, eval_task=eval_task)
     assert out["updates"] == 3
@@ -79,17 +83,7 @@ def test_updates_on_humanoid_without_nan(arch, tracking_tasks, tmp_path):
 def test_resume_on_humanoid_is_exact(tracking_tasks, tmp_path):
     """The tracking task's get_state/set_state make a resumed run equal an uninterrupted one."""
     task, eval_task = tracking_tasks
-    cfg = TrainConfig(
-        task=TaskConfig(name="tracking"),
-        network=NetworkConfig(architecture="lstm", width=16, latent_size=8),
-        num_envs=4,
-        unroll_length=8,
-        total_steps=4 * 32,
-        run_dir=str(tmp_path / "full"),
-        eval_every_steps=0,
-        eval_envs=2,
-        progress=False,
-    )
+    cfg = _config(tmp_path / "full", "lstm", total_steps=4 * 32)
     tr.train(cfg, task=task, eval_task=eval_task)
     part = dataclasses.replace(cfg, run_dir=str(tmp_path / "part"), total_steps=2 * 32)
     tr.train(part, task=task, eval_task=eval_task)
@@ -101,3 +95,23 @@ def test_resume_on_humanoid_is_exact(tracking_tasks, tmp_path):
     full = tr.load_checkpoint(tr.latest_checkpoint(tmp_path / "full"))["train_state"]
     resumed = tr.load_checkpoint(tr.latest_checkpoint(tmp_path / "part"))["train_state"]
     jax.tree_util.tree_map(np.testing.assert_array_equal, full, resumed)
+
+
+def test_imitation_pulls_the_policy_to_the_reference_pose_teacher(tracking_tasks, tmp_path):
+    """Same seed, same first batch: with the imitation loss the policy's mode nears the teacher's
+    action; without it (weight 0) the loss is still logged and stays put."""
+    task, eval_task = tracking_tasks
+    losses = {}
+    for weight in (0.0, 20.0):
+        cfg = _config(
+            tmp_path / f"w{weight}",
+            total_steps=30 * 32,
+            log_every_updates=1,
+            vmpo=VMPOConfig(imitation_weight=weight, imitation_updates=0),
+        )
+        tr.train(cfg, task=task, eval_task=eval_task)
+        with open(tmp_path / f"w{weight}" / "metrics.csv") as f:
+            losses[weight] = [float(r["learner/imitation_loss"]) for r in csv.DictReader(f)]
+        assert len(losses[weight]) == 30 and np.isfinite(losses[weight]).all()
+    assert losses[0.0][0] == losses[20.0][0]
+    assert np.mean(losses[20.0][-5:]) < 0.7 * np.mean(losses[0.0][-5:]), losses

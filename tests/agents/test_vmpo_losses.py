@@ -162,3 +162,52 @@ def test_config_validation():
         vmpo.VMPOConfig(top_k_fraction=0.0)
     with pytest.raises(ValueError, match="discount"):
         vmpo.VMPOConfig(discount=1.5)
+
+
+def test_imitation_weight_decays_linearly_to_zero():
+    cfg = vmpo.VMPOConfig(imitation_weight=2.0, imitation_updates=100)
+    assert [float(cfg.imitation_weight_at(s)) for s in (0, 25, 100, 400)] == [2.0, 1.5, 0.0, 0.0]
+    never = vmpo.VMPOConfig(imitation_weight=0.5, imitation_updates=0)
+    assert float(never.imitation_weight_at(10**6)) == 0.5
+    with pytest.raises(ValueError, match="imitation_weight"):
+        vmpo.VMPOConfig(imitation_weight=-1.0)
+    with pytest.raises(ValueError, match="imitation_updates"):
+        vmpo.VMPOConfig(imitation_updates=-1)
+
+
+def test_imitation_loss_is_the_squared_distance_of_the_mode_to_the_teacher():
+    from comic.agents import networks as nw
+
+    spec = nw.AgentSpec(proprio_size=3, reference_size=4, action_size=2, reward_terms=("a", "b"))
+    n = nw.make_networks(nw.NetworkConfig(width=16, latent_size=4), spec)
+    params = n.init(jax.random.PRNGKey(0))
+    t, b = 3, 2
+    rng = np.random.default_rng(0)
+    obs = {
+        "proprio": jnp.asarray(rng.normal(size=(t, b, 3)), jnp.float32),
+        "reference": jnp.asarray(rng.normal(size=(t, b, 4)), jnp.float32),
+    }
+    teacher = jnp.asarray(rng.uniform(-1, 1, size=(t, b, 2)), jnp.float32)
+    zeros = jnp.zeros((t, b))
+    traj = vmpo.Trajectory(
+        obs=obs | {"reference_action": teacher},
+        next_obs=obs,
+        action=jnp.zeros((t, b, 2)),
+        latent_noise=jnp.zeros((t, b, 4)),  # z is the encoder mean
+        reward_terms=jnp.ones((t, b, 2)),
+        terminated=zeros,
+        truncated=zeros,
+        first=zeros.at[0].set(1.0),
+        carry=(),
+    )
+    cfg = vmpo.VMPOConfig()
+    z = n.encode(params, obs).mean
+    mean = n.low_level_unroll(params, obs["proprio"], z, traj.first, ()).mean
+    expected = np.mean(np.sum((np.asarray(mean) - np.asarray(teacher)) ** 2, axis=-1))
+    loss0, diag = vmpo.agent_loss(params, _duals(), params, traj, n, cfg, 0.0)
+    loss3, _ = vmpo.agent_loss(params, _duals(), params, traj, n, cfg, 3.0)
+    assert float(diag.imitation_loss) == pytest.approx(expected, rel=1e-5)
+    assert float(loss3 - loss0) == pytest.approx(3.0 * expected, rel=1e-4)
+    no_teacher = traj._replace(obs=obs)
+    _, diag = vmpo.agent_loss(params, _duals(), params, no_teacher, n, cfg, 3.0)
+    assert np.isnan(diag.imitation_loss)

@@ -27,6 +27,19 @@ def pd_actions(task: TrackingTask) -> np.ndarray:
     return np.clip((2 * target - (jr[:, 1] + jr[:, 0])) / (jr[:, 1] - jr[:, 0]), lo, hi)
 
 
+def test_reference_action_targets_the_next_reference_pose(lib2020):
+    task = TrackingTask(lib2020, TrackingConfig(num_envs=4, nthread=1, reference_action=True))
+    assert task.obs_shapes["reference_action"] == (task.action_size,)
+    ts = task.reset(seed=3)
+    for _ in range(4):  # the reset rows, then whole-batch steps
+        np.testing.assert_allclose(ts.obs["reference_action"], pd_actions(task), atol=1e-6)
+        ts = task.step(ts.obs["reference_action"])
+    assert not ts.terminated.any()  # the teacher tracks the first few frames
+    plain = TrackingTask(lib2020, TrackingConfig(num_envs=1, nthread=1))
+    assert "reference_action" not in plain.obs_shapes
+    assert "reference_action" not in plain.reset(seed=0).obs
+
+
 def test_start_counts_leave_lookahead_and_min_steps():
     np.testing.assert_array_equal(start_counts(np.array([37, 15, 16, 5]), 5, 10), [22, 0, 1, 0])
 

@@ -76,8 +76,9 @@ RUN_CONTROL_FIELDS = ("total_steps", "progress", "checkpoint_minutes", "keep_che
 # ---------------------------------------------------------------------------------------------
 
 
-def build_task(config: TaskConfig, num_envs: int) -> BatchedTask:
-    """The batched task named by `config` with `num_envs` environments."""
+def build_task(config: TaskConfig, num_envs: int, reference_action: bool = False) -> BatchedTask:
+    """The batched task named by `config` with `num_envs` environments; `reference_action` adds
+    the tracking task's teacher observation (for `VMPOConfig.imitation_weight`)."""
     if config.name == "toy":
         from comic.tasks.toy import ToyTaskConfig, ToyTrackingTask
 
@@ -86,7 +87,8 @@ def build_task(config: TaskConfig, num_envs: int) -> BatchedTask:
     from comic.tasks.tracking import TrackingConfig, TrackingTask
 
     library = open_library(config.dataset, config.subset)
-    return TrackingTask(library, TrackingConfig(num_envs=num_envs))  # type: ignore[return-value]
+    tracking = TrackingConfig(num_envs=num_envs, reference_action=reference_action)
+    return TrackingTask(library, tracking)  # type: ignore[return-value]
 
 
 def whole_clip_task(task: BatchedTask) -> BatchedTask | None:
@@ -313,20 +315,40 @@ def evaluate_policy(
     max_steps: int = 100_000,
     step_fn: Callable[..., Any] | None = None,
 ) -> dict[str, float]:
-    """Run the mean policy (z = encoder mean, the mode of pi_LL) for one episode per environment.
+    """Run the mean policy (z = encoder mean, the mode of pi_LL) for one episode per environment;
+    the figures are `evaluate_actions`'.
+    `step_fn`: a `make_policy_step(networks, deterministic=True)` to reuse (saves a compile)."""
+    step = step_fn if step_fn is not None else make_policy_step(networks, deterministic=True)
+    carry: Any = networks.initial_carry(task.num_envs)
+    key = jax.random.key(seed)
+
+    def act(obs: dict[str, np.ndarray], first: np.ndarray) -> np.ndarray:
+        nonlocal carry, key
+        action, _, carry, key = step(
+            params, obs_stats, {g: obs[g] for g in POLICY_GROUPS}, carry, first, key
+        )
+        return np.asarray(action)
+
+    return evaluate_actions(task, act, seed, max_steps)
+
+
+def evaluate_actions(
+    task: BatchedTask,
+    act: Callable[[dict[str, np.ndarray], np.ndarray], np.ndarray],
+    seed: int,
+    max_steps: int = 100_000,
+) -> dict[str, float]:
+    """Run `act(obs, first) -> action [B, A]` (flattened observation groups; first [B]: the
+    observation starts an episode) for one episode per environment.
 
     Returns the average tracking reward per step, each reward term per step, the mean episode
     length, the episode length normalised by the longest the episode could have been (the task's
     info['max_episode_length'] at its end; NaN if the task gives none), the mean body
     position error in cm (info['body_pos_error'], metres; NaN if absent), over those episodes.
-    `step_fn`: a `make_policy_step(networks, deterministic=True)` to reuse (saves a compile).
     """
-    step = step_fn if step_fn is not None else make_policy_step(networks, deterministic=True)
     shapes = dict(task.obs_shapes)
     b = task.num_envs
     ts = task.reset(seed)
-    carry: Any = networks.initial_carry(b)
-    key = jax.random.key(seed)
     first = np.ones(b, bool)
     active = np.ones(b, bool)
     length = np.zeros(b)
@@ -336,11 +358,8 @@ def evaluate_policy(
     norm_len = np.full(b, np.nan)
     steps = 0
     while active.any() and steps < max_steps:
-        obs = flatten_obs(ts.obs, shapes)
-        action, _, carry, key = step(
-            params, obs_stats, {g: obs[g] for g in POLICY_GROUPS}, carry, first, key
-        )
-        ts = task.step(np.clip(np.asarray(action), -1.0, 1.0))
+        action = act(flatten_obs(ts.obs, shapes), first)
+        ts = task.step(np.clip(action, -1.0, 1.0))
         steps += 1
         length += active
         reward_sum += float(np.sum(ts.reward[active]))
@@ -500,7 +519,8 @@ def train(
                 f"{run_dir} already holds a run: pass resume=True (--resume) or another run_dir"
             )
         _check_resume_config(saved, config)
-    task = task if task is not None else build_task(config.task, config.num_envs)
+    imitate = config.vmpo.imitation_weight > 0
+    task = task if task is not None else build_task(config.task, config.num_envs, imitate)
     if task.num_envs != config.num_envs:
         raise ValueError(
             f"task has {task.num_envs} environments, config.num_envs is {config.num_envs}"
@@ -774,6 +794,8 @@ def train_cli(
     resume: bool = False,
     task: TaskName = "tracking",
     eval_every_steps: int = 500_000,
+    imitation: float = VMPOConfig.imitation_weight,
+    imitation_updates: int = VMPOConfig.imitation_updates,
 ) -> None:
     """Learn a skill space by tracking motion capture with V-MPO (paper section 3).
 
@@ -792,11 +814,18 @@ def train_cli(
       resume: continue the run in run_dir from its newest checkpoint.
       task: tracking (the humanoid) or toy (the point-mass task, for a quick check).
       eval_every_steps: environment steps between evaluations of the mean policy.
+      imitation: weight of the imitation loss towards the reference-pose teacher (tracking only;
+        0 is pure V-MPO, as in the paper).
+      imitation_updates: learner steps over which the imitation weight decays to 0 (0: never).
     """
     config = TrainConfig(
         task=TaskConfig(name=task, dataset=data, subset=subset),
         network=NetworkConfig(architecture=architecture, latent_size=latent_size, preset=preset),
-        vmpo=VMPOConfig(beta=beta),
+        vmpo=VMPOConfig(
+            beta=beta,
+            imitation_weight=imitation if task == "tracking" else 0.0,
+            imitation_updates=imitation_updates,
+        ),
         num_envs=num_envs,
         unroll_length=unroll_length,
         total_steps=steps,

@@ -12,6 +12,9 @@ by a jitted `update` on a `TrainState` pytree:
   `mixture` low level a third bound on the mixture weights (on-policy RHPO).
 - `latent_kl_loss`: beta * KL(pi_HL(z | s, s_ref) || N(0, I)) (eq. 1).
 - for the `product` low level, an extra fixed-weight KL(pi_target || pi) regulariser (section 3).
+- an imitation loss (our addition, not the paper's; weight 0 turns it off): the squared distance of
+  the policy's mode to a teacher action the task observes, every position target at the next
+  reference pose; its weight decays to 0, and V-MPO alone takes it from there.
 
 The policy pi(a | s, s_ref) marginalises z; we follow the reparameterised route: the actor draws
 z = mu + sigma * eps and stores eps, the learner rebuilds z from eps under the online (gradient) and
@@ -96,6 +99,18 @@ class VMPOConfig:
     epochs * minibatches (more learning per environment step, as on-policy methods on a CPU want)."""
     minibatches: int = 1
     """Minibatches per pass, split along the environments (whole unrolls stay together)."""
+    imitation_weight: float = 1.0
+    """Weight of the imitation loss: the squared distance (summed over actions) of the policy's
+    mode to the task's 'reference_action' observation, a teacher that puts every position target
+    at the next frame's reference joint angle (`TrackingConfig.reference_action`). Tasks without
+    that observation (the toy task) learn by V-MPO alone, as does a weight of 0 (the paper's
+    recipe). On the deepmimic data the teacher alone tracks 57% of the whole clips, more than
+    either V-MPO or PPO reached in an hour from scratch; imitating it gets there in about 3
+    minutes on one core (BENCHMARKS.md)."""
+    imitation_updates: int = 10_000
+    """Learner steps over which the imitation weight decays linearly to 0, leaving the reward to
+    improve on the teacher (0: it never decays). 10,000 steps of [8, 64] batches are 5.1M
+    environment steps."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.discount <= 1.0:
@@ -117,12 +132,21 @@ class VMPOConfig:
         ):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("beta", "product_kl_weight", "value_loss_weight"):
+        for name in ("beta", "product_kl_weight", "value_loss_weight", "imitation_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         for name in ("target_period", "epochs", "minibatches"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.imitation_updates < 0:
+            raise ValueError(f"imitation_updates must be >= 0, got {self.imitation_updates}")
+
+    def imitation_weight_at(self, step: chex.Array) -> chex.Array:
+        """The imitation weight after `step` learner steps (linear decay, see `imitation_updates`)."""
+        if self.imitation_updates == 0:
+            return jnp.float32(self.imitation_weight)
+        left = 1.0 - jnp.asarray(step, jnp.float32) / self.imitation_updates
+        return self.imitation_weight * jnp.clip(left, 0.0, 1.0)
 
 
 class Trajectory(NamedTuple):
@@ -183,6 +207,8 @@ class Diagnostics(NamedTuple):
     value_loss: chex.Array
     latent_kl: chex.Array
     product_kl: chex.Array
+    imitation_loss: chex.Array
+    """Squared distance of the policy's mode to the reference action (NaN without a teacher)."""
     temperature: chex.Array
     alpha_mean: chex.Array
     alpha_cov: chex.Array
@@ -347,8 +373,10 @@ def agent_loss(
     traj: Trajectory,
     networks: Networks,
     config: VMPOConfig,
+    imitation_weight: chex.Array | float = 0.0,
 ) -> tuple[chex.Array, Diagnostics]:
-    """Total loss of one unroll: V-MPO policy + value + beta-KL (+ product KL regulariser).
+    """Total loss of one unroll: V-MPO policy + value + beta-KL (+ product KL regulariser)
+    (+ imitation_weight * imitation loss, where traj.obs has 'reference_action').
     `traj` holds observations already normalised (`normalize_obs`)."""
     chex.assert_rank(traj.terminated, 2)
     arch = networks.config.architecture
@@ -391,12 +419,19 @@ def agent_loss(
         product_kl = jnp.mean(dists.gaussian_kl(target_dist, dist))
     else:
         product_kl = jnp.zeros(())
+    if "reference_action" in traj.obs:
+        teacher = traj.obs["reference_action"]
+        imitation = jnp.mean(jnp.sum((dists.mode(dist) - teacher) ** 2, axis=-1))
+    else:
+        imitation = jnp.full((), jnp.nan)
     loss = (
         p_loss
         + config.value_loss_weight * v_loss
         + kl_loss_latent
         + config.product_kl_weight * product_kl
     )
+    if "reference_action" in traj.obs:
+        loss = loss + imitation_weight * imitation
 
     total_returns = jnp.sum(returns, axis=-1)
     total_values = jnp.sum(values, axis=-1)
@@ -411,6 +446,7 @@ def agent_loss(
         value_loss=v_loss,
         latent_kl=latent_kl,
         product_kl=product_kl,
+        imitation_loss=imitation,
         temperature=pos.temperature,
         alpha_mean=pos.alpha_mean,
         alpha_cov=pos.alpha_cov,
@@ -475,10 +511,10 @@ def make_update(networks: Networks, config: VMPOConfig) -> Any:
     opt, dual_opt = make_optimizers(config)
     grad_fn = jax.grad(agent_loss, argnums=(0, 1), has_aux=True)
 
-    def sgd_step(carry, minibatch: Trajectory, target_params: Params):
+    def sgd_step(carry, minibatch: Trajectory, target_params: Params, imitation_weight):
         params, duals, opt_state, dual_opt_state = carry
         (g_params, g_duals), diag = grad_fn(
-            params, duals, target_params, minibatch, networks, config
+            params, duals, target_params, minibatch, networks, config, imitation_weight
         )
         updates, opt_state = opt.update(g_params, opt_state, params)
         params = optax.apply_updates(params, updates)
@@ -496,8 +532,9 @@ def make_update(networks: Networks, config: VMPOConfig) -> Any:
         )
         carry = (state.params, state.duals, state.opt_state, state.dual_opt_state)
         num_envs = traj.terminated.shape[1]
+        w = config.imitation_weight_at(state.step)
         if config.epochs * config.minibatches == 1:
-            carry, diag = sgd_step(carry, traj, state.target_params)
+            carry, diag = sgd_step(carry, traj, state.target_params, w)
         else:
             if num_envs % config.minibatches:
                 raise ValueError(f"{num_envs} environments do not split into {config.minibatches}")
@@ -509,7 +546,7 @@ def make_update(networks: Networks, config: VMPOConfig) -> Any:
             idx = perms.reshape(config.epochs * config.minibatches, -1)
 
             def body(c, i):
-                return sgd_step(c, take_envs(traj, i), state.target_params)
+                return sgd_step(c, take_envs(traj, i), state.target_params, w)
 
             carry, diags = jax.lax.scan(body, carry, idx)
             diag = jax.tree_util.tree_map(lambda x: jnp.mean(x, axis=0), diags)

@@ -107,6 +107,10 @@ class TrackingConfig:
     """Start the constraint solver from the last step's accelerations (MuJoCo's default, and
     dm_control's: trajectories stay bit-identical to its); False sets mjDSBL_WARMSTART, which was
     up to ~10-20% faster on falling humanoids, about equal on tracking ones (BENCHMARKS.md)."""
+    reference_action: bool = False
+    """Add the observation group 'reference_action' [B, nu]: the action whose position targets
+    are the reference joint angles of the frame this step leads to (`reference_actions`). The
+    policy does not see it; the learner's imitation loss uses it as a teacher (`VMPOConfig`)."""
     acc_sensors_at_new_state: bool = True
     """Accelerometer, touch and torque read at the new state under the applied control (one
     `mj_forward` per control step, as dm_control); False: from the last substep (~8% faster)."""
@@ -186,6 +190,16 @@ class Reference:
         )
 
 
+def reference_actions(model: mujoco.MjModel, qpos: np.ndarray) -> np.ndarray:
+    """Actions [F, nu] whose position targets are the joint angles of `qpos` [F, nq], clipped to
+    [-1, 1]: the inverse of the position actuators' force law gain * u + b0 - kp * q = 0."""
+    joints = model.actuator_trnid[:, 0]
+    target = qpos[:, model.jnt_qposadr[joints]]
+    gain, bias0 = model.actuator_gainprm[:, 0], model.actuator_biasprm[:, 0]
+    kp = -model.actuator_biasprm[:, 1]
+    return np.clip((kp * target - bias0) / gain, -1.0, 1.0)
+
+
 def start_counts(num_frames: np.ndarray, max_ref_step: int, min_steps: int) -> np.ndarray:
     """[C] number of valid start frames per clip: frames 0 .. T - max_ref_step - min_steps - 1."""
     return np.maximum(np.asarray(num_frames) - max_ref_step - min_steps, 0)
@@ -250,7 +264,8 @@ class TrackingTask:
     the clip's last usable frame), 'clip_index' [B] and 'time_step' [B] (after any reset) and
     'faults' [B] bool.
     Observation groups: 'proprio' and 'reference' [B, n] (`obs_layout` names their parts),
-    'clip_id' [B, 1] int32, 'time_in_clip' [B, 1].
+    'clip_id' [B, 1] int32, 'time_in_clip' [B, 1]; with `TrackingConfig.reference_action`, also
+    'reference_action' [B, nu], the teacher of the imitation loss (not a policy input).
     """
 
     reward_terms = rewards.REWARD_TERMS
@@ -276,6 +291,9 @@ class TrackingTask:
         )
         self.control_timestep = float(library.dt)
         self.ref = Reference.from_library(library)
+        self._reference_action = reference_actions(self.tm.model, self.ref.qpos).astype(
+            config.obs_dtype
+        )
         self.ref_steps = np.asarray(config.ref_steps)
         self.max_ref_step = int(self.ref_steps[-1])
         self._start_counts = start_counts(self.ref.num_frames, self.max_ref_step, config.min_steps)
@@ -314,6 +332,8 @@ class TrackingTask:
             "clip_id": (1,),
             "time_in_clip": (1,),
         }
+        if config.reference_action:
+            self.obs_shapes["reference_action"] = (self.action_size,)
 
     # ----------------------------------------------------------------------------------- episodes
 
@@ -578,6 +598,10 @@ class TrackingTask:
         }
         out["clip_id"] = named["clip_id"].astype(np.int32)
         out["time_in_clip"] = named["time_in_clip"].astype(self.obs_dtype)
+        if self.config.reference_action:
+            sel = slice(None) if rows is None else rows
+            next_frame = self.ref.offset[self.clip_index[sel]] + self.time_step[sel] + 1
+            out["reference_action"] = self._reference_action[next_frame]
         return out
 
     def named_observations(
