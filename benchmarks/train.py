@@ -5,7 +5,8 @@ length) on the bundled deepmimic clips for a fixed number of environment steps, 
 10 learner updates that compiles, and
 reports environment steps per second with how the time splits between physics (the batched task's
 step), policy inference and learning. Side by side in the same run: physics alone (the same task
-stepped with random actions, no networks), so the ratio says what the agent costs on top.
+stepped with random actions, no networks), so the ratio says what the agent costs on top; and the
+run without the imitation teacher (`--imitation 0`), for what the teacher costs.
 
     comic bench train            # or: python -m benchmarks.train --steps 61440
 """
@@ -80,9 +81,11 @@ def main(argv: list[str] | None = None) -> None:
     phys = physics_only(args.num_envs, 200)
     print(f"task alone, random actions, {args.num_envs} envs: {phys:8.0f} steps/s")
     out = {"task_only_steps_per_s": phys}
-    variants = {"default": {}, "one_step_per_batch": {"epochs": 1, "minibatches": 1}}
-    if default.epochs * default.minibatches == 1:
-        variants = {"default": {}}
+    variants: dict[str, dict] = {"default": {}}
+    if default.epochs * default.minibatches > 1:
+        variants["one_step_per_batch"] = {"epochs": 1, "minibatches": 1}
+    if default.imitation_weight > 0:
+        variants["no_teacher"] = {"imitation_weight": 0.0}  # the paper's pure V-MPO
     for name, kw in variants.items():
         r = bench_train(args.steps, args.num_envs, **kw)
         print(f"train [{name}]: {r['steps_per_s']:8.0f} env steps/s; time: physics "
