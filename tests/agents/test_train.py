@@ -147,6 +147,11 @@ def test_config_json_round_trip_and_validation(tmp_path):
     assert config_from_dict(json.loads(json.dumps(config_to_dict(cfg)))) == cfg
     with pytest.raises(ValueError, match="unknown"):
         config_from_dict({**config_to_dict(cfg), "learning_rat": 1.0})
+    # a run saved before the imitation teacher existed resumes without it
+    old = config_to_dict(cfg)
+    del old["vmpo"]["imitation_weight"], old["vmpo"]["imitation_updates"]
+    assert config_from_dict(old).vmpo.imitation_weight == 0.0
+    assert cfg.vmpo.imitation_weight == 1.0
     with pytest.raises(ValueError, match="num_envs"):
         _config(tmp_path, num_envs=0)
 

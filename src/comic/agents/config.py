@@ -110,8 +110,15 @@ def config_to_dict(config: TrainConfig) -> dict[str, Any]:
     return dataclasses.asdict(config)
 
 
+ADDED_FIELDS: dict[str, dict[str, Any]] = {"vmpo": {"imitation_weight": 0.0}}
+"""Fields added after runs were first saved, with the value those runs had where their new default
+differs: a run saved before the imitation teacher existed resumes without it."""
+
+
 def config_from_dict(d: dict[str, Any]) -> TrainConfig:
-    """Inverse of `config_to_dict`; unknown keys are an error (naming the key)."""
+    """Inverse of `config_to_dict`; unknown keys are an error (naming the key); fields missing
+    from an older run's dict take their `ADDED_FIELDS` value, else their default."""
+    d = {k: ({**ADDED_FIELDS[k], **v} if k in ADDED_FIELDS else v) for k, v in d.items()}
 
     def build(cls: type, values: dict[str, Any]) -> Any:
         names = {f.name: f for f in dataclasses.fields(cls)}
