@@ -419,18 +419,16 @@ def agent_loss(
         product_kl = jnp.mean(dists.gaussian_kl(target_dist, dist))
     else:
         product_kl = jnp.zeros(())
-    if "reference_action" in traj.obs:
-        teacher = traj.obs["reference_action"]
-        imitation = jnp.mean(jnp.sum((dists.mode(dist) - teacher) ** 2, axis=-1))
-    else:
-        imitation = jnp.full((), jnp.nan)
     loss = (
         p_loss
         + config.value_loss_weight * v_loss
         + kl_loss_latent
         + config.product_kl_weight * product_kl
     )
+    imitation = jnp.full((), jnp.nan)
     if "reference_action" in traj.obs:
+        teacher = traj.obs["reference_action"]
+        imitation = jnp.mean(jnp.sum((dists.mode(dist) - teacher) ** 2, axis=-1))
         loss = loss + imitation_weight * imitation
 
     total_returns = jnp.sum(returns, axis=-1)

@@ -291,8 +291,10 @@ class TrackingTask:
         )
         self.control_timestep = float(library.dt)
         self.ref = Reference.from_library(library)
-        self._reference_action = reference_actions(self.tm.model, self.ref.qpos).astype(
-            config.obs_dtype
+        self._reference_action = (
+            reference_actions(self.tm.model, self.ref.qpos).astype(config.obs_dtype)
+            if config.reference_action
+            else None
         )
         self.ref_steps = np.asarray(config.ref_steps)
         self.max_ref_step = int(self.ref_steps[-1])
@@ -598,7 +600,7 @@ class TrackingTask:
         }
         out["clip_id"] = named["clip_id"].astype(np.int32)
         out["time_in_clip"] = named["time_in_clip"].astype(self.obs_dtype)
-        if self.config.reference_action:
+        if self._reference_action is not None:
             sel = slice(None) if rows is None else rows
             next_frame = self.ref.offset[self.clip_index[sel]] + self.time_step[sel] + 1
             out["reference_action"] = self._reference_action[next_frame]
