@@ -34,7 +34,7 @@ HERE = Path(__file__).resolve().parent
 def run_ours(seconds: float, run_dir: Path, seed: int, eval_every: int, num_envs: int) -> None:
     """comic train on one core for `seconds` of wall clock (then interrupted like a Ctrl-C)."""
     from comic.agents.config import TaskConfig, TrainConfig
-    from comic.agents.train import train
+    from comic.agents.train import tracking_config, train
     from comic.mocap.data import open_library
     from comic.tasks.tracking import TrackingConfig, TrackingTask
 
@@ -49,7 +49,10 @@ def run_ours(seconds: float, run_dir: Path, seed: int, eval_every: int, num_envs
         progress=False,
     )
     imitate = config.vmpo.imitation_weight > 0
-    task = TrackingTask(lib, TrackingConfig(num_envs=num_envs, nthread=1, reference_action=imitate))
+    task_config = tracking_config(
+        config.task, num_envs=num_envs, nthread=1, reference_action=imitate
+    )
+    task = TrackingTask(lib, task_config)
     eval_task = TrackingTask(lib, TrackingConfig(num_envs=config.eval_envs, nthread=1))
 
     def stop(signum, frame):
@@ -80,8 +83,8 @@ PEER_COLUMNS = ("seconds", "reward_per_step", "normalised_episode_length",
 
 
 def teacher_figures(seed: int, num_envs: int = 32) -> tuple[float, ...]:
-    """The FIGURES of the open-loop teacher, no learning: every position target at the next frame's
-    reference joint angle (`TrackingConfig.reference_action`), the line a learner has to pass."""
+    """The FIGURES of the default imitation teacher alone, no learning: PD position targets toward
+    the reference joint angles (`TrackingConfig.reference_action`), the line a learner has to pass."""
     from comic.agents.train import evaluate_actions, whole_clip_task
     from comic.mocap.data import open_library
     from comic.tasks.tracking import TrackingConfig, TrackingTask
@@ -126,7 +129,9 @@ def plot(
             if rows:
                 ax.plot([r[0] / 60 for r in rows], [r[i] for r in rows], marker=".", label=name)
         if teacher is not None:
-            ax.axhline(teacher[i - 1], color="gray", ls="--", label="open-loop reference pose")
+            ax.axhline(
+                teacher[i - 1], color="gray", ls="--", label="reference-pose PD teacher alone"
+            )
         ax.set_ylabel(label, fontsize=9)
         ax.grid(alpha=0.3)
     for ax in axes[1]:
@@ -235,7 +240,7 @@ def main(argv: list[str] | None = None) -> None:
         right = f"{q[0] / 60:6.1f}m {q[1]:11.3f} {q[2]:6.3f} {q[4]:8.3f}" if q else ""
         print(f"{left} | {right}")
     print(f"plot: {out / 'learning.png'}")
-    print("open-loop reference pose (no learning): " + ", ".join(
+    print("the teacher alone (no learning): " + ", ".join(
         f"{name} {v:.3f}" for (name, _), v in zip(FIGURES, teacher, strict=True)))  # fmt: skip
     print(json.dumps(summary(ours, peer, teacher=teacher)))
 

@@ -152,6 +152,11 @@ def test_config_json_round_trip_and_validation(tmp_path):
     del old["vmpo"]["imitation_weight"], old["vmpo"]["imitation_updates"]
     assert config_from_dict(old).vmpo.imitation_weight == 0.0
     assert cfg.vmpo.imitation_weight == 1.0
+    # one saved before the teacher had feedback resumes with the open-loop teacher
+    del old["task"]["teacher_kp"], old["task"]["teacher_kd"], old["task"]["teacher_lookahead"]
+    task = config_from_dict(old).task
+    assert (task.teacher_lookahead, task.teacher_kp, task.teacher_kd) == (1, 0.0, 0.0)
+    assert (cfg.task.teacher_lookahead, cfg.task.teacher_kp, cfg.task.teacher_kd) == (2, 1.0, 1.0)
     with pytest.raises(ValueError, match="num_envs"):
         _config(tmp_path, num_envs=0)
 

@@ -15,26 +15,54 @@ def task(lib2020):
     return TrackingTask(lib2020, TrackingConfig(num_envs=8, nthread=2))
 
 
-def pd_actions(task: TrackingTask) -> np.ndarray:
-    """[B, nu] position targets at the next reference frame (tracks well for a few steps)."""
+def pd_actions(
+    task: TrackingTask, lookahead: int = 1, kp: float = 0.0, kd: float = 0.0
+) -> np.ndarray:
+    """[B, nu] position targets at the reference frame `lookahead` ahead, plus kp times the joint
+    error and kd * dt times the joint speed error; the actuators' [-1, 1] spans each joint's range
+    (lookahead 1 without feedback tracks well for a few steps)."""
     body, ref = task.body, task.ref
     g = ref.offset[task.clip_index] + np.minimum(
-        task.time_step + 1, ref.num_frames[task.clip_index] - 1
+        task.time_step + lookahead, ref.num_frames[task.clip_index] - 1
     )
-    target = ref.qpos[g, 7:][:, body.actuator_joint_ids]
+    ids = body.actuator_joint_ids
+    target = ref.qpos[g, 7:][:, ids]
+    target = target + kp * (target - task.sim.qpos[:, 7:][:, ids])
+    target = target + kd * 0.03 * (ref.qvel[g, 6:][:, ids] - task.sim.qvel[:, 6:][:, ids])
     lo, hi = task.tm.model.actuator_ctrlrange.T
     jr = task.tm.model.jnt_range[task.tm.model.actuator_trnid[:, 0]]
     return np.clip((2 * target - (jr[:, 1] + jr[:, 0])) / (jr[:, 1] - jr[:, 0]), lo, hi)
 
 
-def test_reference_action_targets_the_next_reference_pose(lib2020):
-    task = TrackingTask(lib2020, TrackingConfig(num_envs=4, nthread=1, reference_action=True))
+@pytest.mark.parametrize("lookahead, kp, kd", [(1, 0.0, 0.0), (2, 1.0, 1.0), (3, 0.5, 2.0)])
+def test_reference_action_is_the_pd_teacher(lib2020, lookahead, kp, kd):
+    config = TrackingConfig(
+        num_envs=4, nthread=1, reference_action=True,
+        teacher_lookahead=lookahead, teacher_kp=kp, teacher_kd=kd,
+    )  # fmt: skip
+    task = TrackingTask(lib2020, config)
     assert task.obs_shapes["reference_action"] == (task.action_size,)
+    assert task.control_timestep == pytest.approx(0.03)
     ts = task.reset(seed=3)
-    for _ in range(4):  # the reset rows, then whole-batch steps
-        np.testing.assert_allclose(ts.obs["reference_action"], pd_actions(task), atol=1e-6)
-        ts = task.step(ts.obs["reference_action"])
+    rng = np.random.default_rng(0)
+    for i in range(6):  # the reset rows, then whole-batch steps
+        expected = pd_actions(task, lookahead, kp, kd)
+        np.testing.assert_allclose(ts.obs["reference_action"], expected, atol=1e-6)
+        if i > 0 and kp + kd > 0:  # after a step the state is off the reference: feedback acts
+            assert np.abs(expected - pd_actions(task, lookahead)).max() > 1e-3
+        noise = rng.normal(0, 0.05, expected.shape) if i == 2 else 0.0
+        ts = task.step(np.clip(ts.obs["reference_action"] + noise, -1, 1))
     assert not ts.terminated.any()  # the teacher tracks the first few frames
+
+
+def test_teacher_config_is_checked():
+    with pytest.raises(ValueError, match="teacher_lookahead"):
+        TrackingConfig(teacher_lookahead=0)
+    with pytest.raises(ValueError, match="teacher_kp"):
+        TrackingConfig(teacher_kd=-1.0)
+
+
+def test_reference_action_is_absent_by_default(lib2020):
     plain = TrackingTask(lib2020, TrackingConfig(num_envs=1, nthread=1))
     assert "reference_action" not in plain.obs_shapes
     assert "reference_action" not in plain.reset(seed=0).obs

@@ -12,6 +12,7 @@ from typing import Any, Literal
 
 from comic.agents.networks import NetworkConfig
 from comic.agents.vmpo import VMPOConfig
+from comic.tasks.tracking import TrackingConfig
 
 TaskName = Literal["tracking", "toy"]
 
@@ -28,6 +29,12 @@ class TaskConfig:
     """Clip subset of the data set (e.g. 'walk_tiny', 'locomotion_small'); None takes all clips."""
     toy_num_clips: int = 4
     """Number of reference circles of the toy task."""
+    teacher_lookahead: int = TrackingConfig.teacher_lookahead
+    """The imitation teacher's target frame, control steps ahead (`TrackingConfig`)."""
+    teacher_kp: float = TrackingConfig.teacher_kp
+    """The teacher's feedback on the joint angle error (`TrackingConfig`; 0 with kd 0: open loop)."""
+    teacher_kd: float = TrackingConfig.teacher_kd
+    """The teacher's feedback on the joint speed error (`TrackingConfig`)."""
 
     def __post_init__(self) -> None:
         if self.name not in ("tracking", "toy"):
@@ -110,9 +117,13 @@ def config_to_dict(config: TrainConfig) -> dict[str, Any]:
     return dataclasses.asdict(config)
 
 
-ADDED_FIELDS: dict[str, dict[str, Any]] = {"vmpo": {"imitation_weight": 0.0}}
+ADDED_FIELDS: dict[str, dict[str, Any]] = {
+    "vmpo": {"imitation_weight": 0.0},
+    "task": {"teacher_lookahead": 1, "teacher_kp": 0.0, "teacher_kd": 0.0},
+}
 """Fields added after runs were first saved, with the value those runs had where their new default
-differs: a run saved before the imitation teacher existed resumes without it."""
+differs: a run saved before the imitation teacher existed resumes without it, one saved before the
+teacher had feedback resumes with the open-loop teacher."""
 
 
 def config_from_dict(d: dict[str, Any]) -> TrainConfig:

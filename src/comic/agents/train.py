@@ -63,6 +63,7 @@ from comic.agents.vmpo import (
     init_train_state,
     make_update,
 )
+from comic.tasks.tracking import TrackingConfig
 from comic.tasks.types import BatchedTask, TimeStep
 
 POLICY_GROUPS = ("proprio", "reference")
@@ -84,11 +85,21 @@ def build_task(config: TaskConfig, num_envs: int, reference_action: bool = False
 
         return ToyTrackingTask(num_envs, ToyTaskConfig(num_clips=config.toy_num_clips))  # type: ignore[return-value]
     from comic.mocap.data import open_library
-    from comic.tasks.tracking import TrackingConfig, TrackingTask
+    from comic.tasks.tracking import TrackingTask
 
     library = open_library(config.dataset, config.subset)
-    tracking = TrackingConfig(num_envs=num_envs, reference_action=reference_action)
+    tracking = tracking_config(config, num_envs=num_envs, reference_action=reference_action)
     return TrackingTask(library, tracking)  # type: ignore[return-value]
+
+
+def tracking_config(config: TaskConfig, **fields: Any) -> TrackingConfig:
+    """The `TrackingConfig` of `config`'s teacher, with `fields` (num_envs, nthread, ...)."""
+    return TrackingConfig(
+        teacher_lookahead=config.teacher_lookahead,
+        teacher_kp=config.teacher_kp,
+        teacher_kd=config.teacher_kd,
+        **fields,
+    )
 
 
 def whole_clip_task(task: BatchedTask) -> BatchedTask | None:

@@ -101,12 +101,12 @@ class VMPOConfig:
     """Minibatches per pass, split along the environments (whole unrolls stay together)."""
     imitation_weight: float = 1.0
     """Weight of the imitation loss: the squared distance (summed over actions) of the policy's
-    mode to the task's 'reference_action' observation, a teacher that puts every position target
-    at the next frame's reference joint angle (`TrackingConfig.reference_action`). Tasks without
-    that observation (the toy task) learn by V-MPO alone, as does a weight of 0 (the paper's
-    recipe). On the deepmimic data the teacher alone tracks 57% of the whole clips, more than
-    either V-MPO or PPO reached in an hour from scratch; imitating it gets there in about 3
-    minutes on one core (BENCHMARKS.md)."""
+    mode to the task's 'reference_action' observation, a PD teacher that puts every position
+    target at the reference joint angle two frames ahead, with feedback on the current joint
+    error (`TrackingConfig.reference_action`). Tasks without that observation (the toy task)
+    learn by V-MPO alone, as does a weight of 0 (the paper's recipe). On the deepmimic data the
+    teacher alone tracks 66% of the whole clips (57% without feedback), more than either V-MPO or
+    PPO reached in an hour from scratch (BENCHMARKS.md)."""
     imitation_updates: int = 10_000
     """Learner steps over which the imitation weight decays linearly to 0, leaving the reward to
     improve on the teacher (0: it never decays). 10,000 steps of [8, 64] batches are 5.1M

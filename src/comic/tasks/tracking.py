@@ -108,9 +108,18 @@ class TrackingConfig:
     dm_control's: trajectories stay bit-identical to its); False sets mjDSBL_WARMSTART, which was
     up to ~10-20% faster on falling humanoids, about equal on tracking ones (BENCHMARKS.md)."""
     reference_action: bool = False
-    """Add the observation group 'reference_action' [B, nu]: the action whose position targets
-    are the reference joint angles of the frame this step leads to (`reference_actions`). The
-    policy does not see it; the learner's imitation loss uses it as a teacher (`VMPOConfig`)."""
+    """Add the observation group 'reference_action' [B, nu], the teacher of the learner's
+    imitation loss (`VMPOConfig`; the policy does not see it): the action whose position targets
+    are `teacher_actions` of the reference frame `teacher_lookahead` ahead, with feedback on the
+    current joint angles and speeds (`teacher_kp`, `teacher_kd`)."""
+    teacher_lookahead: int = 2
+    """The teacher targets the reference frame this many control steps ahead (1: the frame the
+    step leads to)."""
+    teacher_kp: float = 1.0
+    """The teacher's targets overshoot the reference angle by this times the joint's current
+    error (0: open loop)."""
+    teacher_kd: float = 1.0
+    """... and by this times the joint speed error times the control timestep."""
     acc_sensors_at_new_state: bool = True
     """Accelerometer, touch and torque read at the new state under the applied control (one
     `mj_forward` per control step, as dm_control); False: from the last substep (~8% faster)."""
@@ -126,6 +135,12 @@ class TrackingConfig:
             raise ValueError(f"termination_threshold must be > 0, got {self.termination_threshold}")
         if self.min_steps < 1:
             raise ValueError(f"min_steps must be >= 1, got {self.min_steps}")
+        if self.teacher_lookahead < 1:
+            raise ValueError(f"teacher_lookahead must be >= 1, got {self.teacher_lookahead}")
+        if not (self.teacher_kp >= 0 and self.teacher_kd >= 0):
+            raise ValueError(
+                f"teacher_kp and teacher_kd must be >= 0, got {self.teacher_kp}, {self.teacher_kd}"
+            )
         if not self.physics_timestep > 0:
             raise ValueError(f"physics_timestep must be > 0, got {self.physics_timestep}")
         for group, names, known in (
@@ -190,14 +205,33 @@ class Reference:
         )
 
 
-def reference_actions(model: mujoco.MjModel, qpos: np.ndarray) -> np.ndarray:
-    """Actions [F, nu] whose position targets are the joint angles of `qpos` [F, nq], clipped to
-    [-1, 1]: the inverse of the position actuators' force law gain * u + b0 - kp * q = 0."""
-    joints = model.actuator_trnid[:, 0]
-    target = qpos[:, model.jnt_qposadr[joints]]
+def position_actions(model: mujoco.MjModel, target: np.ndarray) -> np.ndarray:
+    """Actions [n, nu] whose position targets are the angles `target` [n, nu] of the actuated
+    joints, clipped to [-1, 1]: the inverse of the position actuators' force law
+    gain * u + b0 - kp * q = 0."""
     gain, bias0 = model.actuator_gainprm[:, 0], model.actuator_biasprm[:, 0]
     kp = -model.actuator_biasprm[:, 1]
     return np.clip((kp * target - bias0) / gain, -1.0, 1.0)
+
+
+def teacher_actions(
+    model: mujoco.MjModel,
+    ref_qpos: np.ndarray,
+    ref_qvel: np.ndarray,
+    qpos: np.ndarray,
+    qvel: np.ndarray,
+    kp: float,
+    kd: float,
+    dt: float,
+) -> np.ndarray:
+    """Actions [n, nu] of a PD teacher: position targets at the reference joint angles
+    (`ref_qpos` [n, nq]) plus kp times the current error of each actuated joint (`qpos` [n, nq])
+    plus kd * dt times its speed error (`ref_qvel`, `qvel` [n, nv]); kp = kd = 0 is open loop."""
+    joints = model.actuator_trnid[:, 0]
+    q, v = model.jnt_qposadr[joints], model.jnt_dofadr[joints]
+    target = ref_qpos[:, q]
+    target = target + kp * (target - qpos[:, q]) + kd * dt * (ref_qvel[:, v] - qvel[:, v])
+    return position_actions(model, target)
 
 
 def start_counts(num_frames: np.ndarray, max_ref_step: int, min_steps: int) -> np.ndarray:
@@ -291,11 +325,6 @@ class TrackingTask:
         )
         self.control_timestep = float(library.dt)
         self.ref = Reference.from_library(library)
-        self._reference_action = (
-            reference_actions(self.tm.model, self.ref.qpos).astype(config.obs_dtype)
-            if config.reference_action
-            else None
-        )
         self.ref_steps = np.asarray(config.ref_steps)
         self.max_ref_step = int(self.ref_steps[-1])
         self._start_counts = start_counts(self.ref.num_frames, self.max_ref_step, config.min_steps)
@@ -600,11 +629,24 @@ class TrackingTask:
         }
         out["clip_id"] = named["clip_id"].astype(np.int32)
         out["time_in_clip"] = named["time_in_clip"].astype(self.obs_dtype)
-        if self._reference_action is not None:
-            sel = slice(None) if rows is None else rows
-            next_frame = self.ref.offset[self.clip_index[sel]] + self.time_step[sel] + 1
-            out["reference_action"] = self._reference_action[next_frame]
+        if self.config.reference_action:
+            out["reference_action"] = self._teacher(rows)
         return out
+
+    def _teacher(self, rows: np.ndarray | None) -> np.ndarray:
+        """'reference_action' for `rows` (None: all): `teacher_actions` toward the reference
+        frame `teacher_lookahead` ahead (at most the clip's last), from the current state."""
+        c = self.config
+        sel = slice(None) if rows is None else rows
+        clip = self.clip_index[sel]
+        frame = np.minimum(self.time_step[sel] + c.teacher_lookahead, self.ref.num_frames[clip] - 1)
+        g = self.ref.offset[clip] + frame
+        sim = self.sim
+        action = teacher_actions(
+            self.tm.model, self.ref.qpos[g], self.ref.qvel[g], sim.qpos[sel], sim.qvel[sel],
+            c.teacher_kp, c.teacher_kd, self.control_timestep,
+        )  # fmt: skip
+        return action.astype(self.obs_dtype)
 
     def named_observations(
         self, f: WalkerFeatures, rows: np.ndarray | None
