@@ -82,23 +82,24 @@ PEER_COLUMNS = ("seconds", "reward_per_step", "normalised_episode_length",
                 "clip_reward_per_step", "clip_normalised_episode_length")  # fmt: skip
 
 
-def teacher_figures(seed: int, num_envs: int = 32) -> tuple[float, ...]:
-    """The FIGURES of the default imitation teacher alone, no learning: PD position targets toward
-    the reference joint angles (`TrackingConfig.reference_action`), the line a learner has to pass."""
+def teacher_figures(seed: int, num_envs: int = 32, **teacher: float) -> tuple[float, ...]:
+    """The FIGURES of the imitation teacher alone, no learning: PD position targets toward the
+    reference joint angles (`TrackingConfig.reference_action`; `teacher` overrides its
+    teacher_lookahead, teacher_kp, teacher_kd), the line a learner has to pass."""
     from comic.agents.train import evaluate_actions, whole_clip_task
     from comic.mocap.data import open_library
     from comic.tasks.tracking import TrackingConfig, TrackingTask
 
-    config = TrackingConfig(num_envs=num_envs, nthread=1, reference_action=True)
+    config = TrackingConfig(num_envs=num_envs, nthread=1, reference_action=True, **teacher)  # type: ignore[arg-type]
     task = TrackingTask(open_library("deepmimic"), config)
     clip_task = whole_clip_task(task)
     assert clip_task is not None
 
-    def teacher(obs, first):
+    def act(obs, first):
         return obs["reference_action"]
 
-    starts = evaluate_actions(task, teacher, seed)
-    whole = evaluate_actions(clip_task, teacher, 0)
+    starts = evaluate_actions(task, act, seed)
+    whole = evaluate_actions(clip_task, act, 0)
     return tuple(
         (whole if column.startswith("eval/clip/") else starts)[column.rsplit("/", 1)[-1]]
         for column in OUR_COLUMNS[1:]

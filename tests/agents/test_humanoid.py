@@ -11,7 +11,13 @@ import pytest
 
 from comic.agents import train as tr
 from comic.agents.config import TaskConfig, TrainConfig
-from comic.agents.networks import ARCHITECTURES, NetworkConfig, spec_from_task
+from comic.agents.networks import (
+    ARCHITECTURES,
+    NetworkConfig,
+    init_obs_stats,
+    make_networks,
+    spec_from_task,
+)
 from comic.agents.vmpo import VMPOConfig
 
 
@@ -115,3 +121,16 @@ def test_imitation_pulls_the_policy_to_the_reference_pose_teacher(tracking_tasks
         assert len(losses[weight]) == 30 and np.isfinite(losses[weight]).all()
     assert losses[0.0][0] == losses[20.0][0]
     assert np.mean(losses[20.0][-5:]) < 0.7 * np.mean(losses[0.0][-5:]), losses
+
+
+def test_actor_keeps_the_teacher_out_of_next_obs(tracking_tasks):
+    """The imitation loss reads the teacher at each step's own state; the value's bootstrap
+    (next_obs) has every other group."""
+    task = tracking_tasks[0]
+    nets = make_networks(NetworkConfig(width=16, latent_size=8), spec_from_task(task))
+    actor = tr.Actor(nets, task)
+    traj, _, _ = actor.unroll(
+        nets.init(jax.random.key(0)), init_obs_stats(nets.spec), actor.initial_state(0), 3
+    )
+    assert traj.obs["reference_action"].shape == (3, 4, 56)
+    assert set(traj.next_obs) == set(traj.obs) - {"reference_action"}

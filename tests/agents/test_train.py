@@ -238,3 +238,30 @@ def test_take_envs_slices_unrolls_and_carry():
     np.testing.assert_array_equal(mb.obs["proprio"][..., 0], x[:, [2, 0]])
     np.testing.assert_array_equal(mb.next_obs["proprio"][1, 0, 0], 100 + x[1, 2])
     np.testing.assert_array_equal(mb.carry[0], [[4, 5], [0, 1]])
+
+
+def test_train_cli_saves_the_teacher_options(tmp_path, capsys):
+    run = tmp_path / "cli"
+    tr.train_cli(
+        task="toy", steps=64, num_envs=8, unroll_length=8, eval_every_steps=0, run_dir=str(run),
+        teacher_lookahead=1, teacher_kp=0.0, teacher_kd=0.5,
+    )  # fmt: skip
+    saved = config_from_dict(json.loads((run / "config.json").read_text()))
+    assert (saved.task.teacher_lookahead, saved.task.teacher_kp, saved.task.teacher_kd) == (
+        1,
+        0,
+        0.5,
+    )
+    assert saved.vmpo.imitation_weight == 0.0  # the toy task has no teacher
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["env_steps"] >= 64
+
+
+def test_train_cli_interrupted_says_how_to_resume(tmp_path, monkeypatch):
+    def interrupted(config, resume=False):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(tr, "train", interrupted)
+    with pytest.raises(
+        SystemExit, match="none yet; continue with: comic train --run-dir .* --resume"
+    ):
+        tr.train_cli(task="toy", run_dir=str(tmp_path / "run"))

@@ -44,3 +44,17 @@ def test_peer_script_writes_the_columns_read():
     src = (Path(benchmarks.__file__).parent / "peer" / "sb3_tracking.py").read_text()
     for col in PEER_COLUMNS:
         assert f'"{col}"' in src, col
+
+
+def test_teacher_sweep_parses_its_option():
+    from benchmarks.teacher import GRID, parse_teacher
+
+    assert parse_teacher("2,1,0.5") == {
+        "teacher_lookahead": 2,
+        "teacher_kp": 1.0,
+        "teacher_kd": 0.5,
+    }
+    assert all(parse_teacher(t) for t in GRID)
+    for bad in ("2,1", "2,1,1,1", "x,1,1", "1.5,0,0"):
+        with pytest.raises(SystemExit, match=f"--teachers '{bad}'"):
+            parse_teacher(bad)

@@ -67,7 +67,11 @@ from comic.tasks.tracking import TrackingConfig
 from comic.tasks.types import BatchedTask, TimeStep
 
 POLICY_GROUPS = ("proprio", "reference")
-"""Observation groups the policy (encoder and low level) sees; the value sees all groups."""
+"""Observation groups the policy (encoder and low level) sees; the value sees all groups but
+`TEACHER_GROUPS`."""
+TEACHER_GROUPS = ("reference_action",)
+"""Observation groups only the imitation loss reads, at the step's own state: the trajectory's
+next_obs (for the value's bootstrap) leaves them out."""
 RUN_CONTROL_FIELDS = ("total_steps", "progress", "checkpoint_minutes", "keep_checkpoints")
 """Config fields a resumed run may change; any other difference is an error."""
 
@@ -243,7 +247,7 @@ class Actor:
             g: np.zeros((length, b, int(np.prod(s)) if s else 1), np.float32)
             for g, s in self.obs_shapes.items()
         }
-        next_buf = {g: np.zeros_like(v) for g, v in obs_buf.items()}
+        next_buf = {g: np.zeros_like(v) for g, v in obs_buf.items() if g not in TEACHER_GROUPS}
         act_buf = np.zeros((length, b, self.task.action_size), np.float32)
         eps_buf = np.zeros((length, b, self.networks.config.latent_size), np.float32)
         rew_buf = np.zeros((length, b, len(self.terms)), np.float32)
@@ -807,6 +811,9 @@ def train_cli(
     eval_every_steps: int = 500_000,
     imitation: float = VMPOConfig.imitation_weight,
     imitation_updates: int = VMPOConfig.imitation_updates,
+    teacher_lookahead: int = TaskConfig.teacher_lookahead,
+    teacher_kp: float = TaskConfig.teacher_kp,
+    teacher_kd: float = TaskConfig.teacher_kd,
 ) -> None:
     """Learn a skill space by tracking motion capture with V-MPO (paper section 3).
 
@@ -828,9 +835,19 @@ def train_cli(
       imitation: weight of the imitation loss towards the reference-pose teacher (tracking only;
         0 is pure V-MPO, as in the paper).
       imitation_updates: learner steps over which the imitation weight decays to 0 (0: never).
+      teacher_lookahead: the teacher targets the reference frame this many steps ahead.
+      teacher_kp: the teacher's feedback on the joint angle error (0 with kd 0: open loop).
+      teacher_kd: the teacher's feedback on the joint speed error, times the control timestep.
     """
     config = TrainConfig(
-        task=TaskConfig(name=task, dataset=data, subset=subset),
+        task=TaskConfig(
+            name=task,
+            dataset=data,
+            subset=subset,
+            teacher_lookahead=teacher_lookahead,
+            teacher_kp=teacher_kp,
+            teacher_kd=teacher_kd,
+        ),
         network=NetworkConfig(architecture=architecture, latent_size=latent_size, preset=preset),
         vmpo=VMPOConfig(
             beta=beta,
@@ -848,7 +865,14 @@ def train_cli(
         # Continue with the saved config; only the step budget comes from the command line.
         saved = config_from_dict(json.loads((Path(run_dir) / "config.json").read_text()))
         config = dataclasses.replace(saved, total_steps=steps)
-    summary = train(config, resume=resume)
+    try:
+        summary = train(config, resume=resume)
+    except KeyboardInterrupt:
+        newest = latest_checkpoint(Path(config.run_dir))
+        raise SystemExit(
+            f"interrupted; newest checkpoint: {newest or 'none yet'}; continue with: "
+            f"comic train --run-dir {config.run_dir} --resume"
+        ) from None
     print(json.dumps(json_safe(summary)))
 
 
