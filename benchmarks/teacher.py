@@ -22,16 +22,18 @@ GRID = ("1,0,0", "1,0.5,0", "2,0.5,0", "2,1,0", "2,0.5,1", "2,1,1", "2,1,2", "3,
 
 def parse_teacher(text: str) -> dict[str, float]:
     """'lookahead,kp,kd' -> TrackingConfig fields; a clear error naming the bad value."""
-    parts = text.split(",")
     try:
-        lookahead, kp, kd = int(parts[0]), float(parts[1]), float(parts[2])
-        if len(parts) != 3:
-            raise ValueError
-    except (ValueError, IndexError):
+        lookahead, kp, kd = text.split(",")
+        fields = {
+            "teacher_lookahead": int(lookahead),
+            "teacher_kp": float(kp),
+            "teacher_kd": float(kd),
+        }
+    except ValueError:
         raise SystemExit(
             f"error: --teachers {text!r}: expected lookahead,kp,kd (e.g. 2,1,1)"
         ) from None
-    return {"teacher_lookahead": lookahead, "teacher_kp": kp, "teacher_kd": kd}
+    return fields
 
 
 def main() -> None:

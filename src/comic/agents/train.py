@@ -63,7 +63,7 @@ from comic.agents.vmpo import (
     init_train_state,
     make_update,
 )
-from comic.tasks.tracking import TrackingConfig
+from comic.tasks.tracking import TrackingConfig, TrackingTask
 from comic.tasks.types import BatchedTask, TimeStep
 
 POLICY_GROUPS = ("proprio", "reference")
@@ -89,7 +89,6 @@ def build_task(config: TaskConfig, num_envs: int, reference_action: bool = False
 
         return ToyTrackingTask(num_envs, ToyTaskConfig(num_clips=config.toy_num_clips))  # type: ignore[return-value]
     from comic.mocap.data import open_library
-    from comic.tasks.tracking import TrackingTask
 
     library = open_library(config.dataset, config.subset)
     tracking = tracking_config(config, num_envs=num_envs, reference_action=reference_action)
@@ -109,8 +108,6 @@ def tracking_config(config: TaskConfig, **fields: Any) -> TrackingConfig:
 def whole_clip_task(task: BatchedTask) -> BatchedTask | None:
     """A copy of a tracking task whose episodes start at each clip's first frame, one environment
     per clip (`TrackingConfig.start_at_clip_start`); None for other tasks."""
-    from comic.tasks.tracking import TrackingTask
-
     if not isinstance(task, TrackingTask):
         return None
     n = task.usable_clips.size

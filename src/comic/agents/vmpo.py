@@ -13,8 +13,8 @@ by a jitted `update` on a `TrainState` pytree:
 - `latent_kl_loss`: beta * KL(pi_HL(z | s, s_ref) || N(0, I)) (eq. 1).
 - for the `product` low level, an extra fixed-weight KL(pi_target || pi) regulariser (section 3).
 - an imitation loss (our addition, not the paper's; weight 0 turns it off): the squared distance of
-  the policy's mode to a teacher action the task observes, every position target at the next
-  reference pose; its weight decays to 0, and V-MPO alone takes it from there.
+  the policy's mode to a teacher action the task observes, PD position targets toward the
+  reference pose a few frames ahead; its weight decays to 0, and V-MPO alone takes it from there.
 
 The policy pi(a | s, s_ref) marginalises z; we follow the reparameterised route: the actor draws
 z = mu + sigma * eps and stores eps, the learner rebuilds z from eps under the online (gradient) and
