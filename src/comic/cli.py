@@ -32,26 +32,46 @@ def run_benchmark(name: str, args: list[str]) -> None:
 
 
 def render(
-    playback: str,
-    out: str = "playback.mp4",
+    playback: str | None = None,
+    run: str | None = None,
+    clip: tuple[str, ...] = (),
+    out: str | None = None,
+    checkpoint: str | None = None,
     data: str = "deepmimic",
     width: int = 640,
     height: int = 480,
 ) -> None:
-    """Render a reference clip to an MP4 (offscreen, MUJOCO_GL=egl).
+    """Render MP4 videos offscreen (MUJOCO_GL=egl): a reference clip (--playback CLIP), or a trained
+    policy tracking clips from their first frames, the reference in translucent blue over it (--run RUN).
 
     Args:
         playback: Clip name to play back (see `comic data list`).
-        out: Output MP4 path.
-        data: Clip data the clip is in (bundled set name, clip directory or file).
+        run: A tracking run directory: render its mean policy on each clip of --clip (default: all).
+        clip: With --run, the clips to render.
+        out: Output MP4 path (--playback; default playback.mp4), or output directory (--run; default
+            RUN/videos).
+        checkpoint: With --run, a checkpoint file of the run (default: the newest).
+        data: Clip data the --playback clip is in (bundled set name, clip directory or file).
         width: Frame width in pixels.
         height: Frame height in pixels.
     """
     from pathlib import Path
 
-    from comic.viz.render import playback as play
+    if (playback is None) == (run is None):
+        raise SystemExit("error: comic render takes one of --playback CLIP or --run RUN")
+    if playback is not None:
+        if clip or checkpoint:
+            raise SystemExit("error: --clip and --checkpoint go with --run, not --playback")
+        from comic.viz.render import playback as play
 
-    play(playback, Path(out), data=data, width=width, height=height)
+        play(playback, Path(out or "playback.mp4"), data=data, width=width, height=height)
+        return
+    from comic.viz.render import policy_videos
+
+    try:
+        policy_videos(run, clip, out, checkpoint, width=width, height=height)  # type: ignore[arg-type]
+    except (FileNotFoundError, ValueError) as e:
+        raise SystemExit(f"error: {e}") from None
 
 
 COMMANDS = {

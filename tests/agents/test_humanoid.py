@@ -134,3 +134,30 @@ def test_actor_keeps_the_teacher_out_of_next_obs(tracking_tasks):
     )
     assert traj.obs["reference_action"].shape == (3, 4, 56)
     assert set(traj.next_obs) == set(traj.obs) - {"reference_action"}
+
+
+def test_rollout_clip_is_the_whole_clip_evaluation_of_that_clip(tracking_tasks, lib2020, tmp_path):
+    """The video's rollout runs the mean policy from the clip's first frame: its lengths are those
+    of the whole-clip evaluation, and its reference is the clip's own frames."""
+    task, eval_task = tracking_tasks
+    run = tmp_path / "run"
+    tr.train(_config(run, total_steps=32), task=task, eval_task=eval_task)
+    ck = tr.load_checkpoint(tr.latest_checkpoint(run))
+    nets = make_networks(NetworkConfig(width=16, latent_size=8), spec_from_task(eval_task))
+    ts = ck["train_state"]
+    whole = tr.evaluate_policy(nets, ts.params, ts.obs_stats, tr.whole_clip_task(eval_task), 0)
+    rollouts = [tr.rollout_clip(run, name, task=eval_task) for name in lib2020.names]
+    assert np.mean([len(r.reward) for r in rollouts]) == whole["episode_length"]
+    assert np.mean([r.tracked for r in rollouts]) == pytest.approx(
+        whole["normalised_episode_length"]
+    )
+    for r, clip in zip(rollouts, lib2020.clips, strict=True):
+        n = len(r.reward)
+        assert r.qpos.shape == r.ref_qpos.shape == (n, 63)
+        np.testing.assert_allclose(r.ref_qpos, clip.qpos[:n])
+        np.testing.assert_allclose(r.qpos[0], clip.qpos[0])
+        assert r.max_length == clip.num_frames - 5 - 1  # the last 5 frames are only references
+        assert 0.0 < r.tracked <= 1.0
+        assert r.terminated == (n < r.max_length)
+    with pytest.raises(ValueError, match="'nope' is not in the run's data"):
+        tr.rollout_clip(run, "nope", task=eval_task)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from comic.viz.render import follow_lookat, render_playback
 
@@ -26,3 +27,60 @@ def test_follow_lookat_trails_the_root():
     out = follow_lookat(xy, smoothing=0.5)
     np.testing.assert_allclose(out[:, 0], [0, 0.5, 1.25, 2.125, 3.0625])
     assert (out[1:, 0] < xy[1:, 0]).all()
+
+
+def test_ghost_is_drawn_over_the_pose(lib2020, body2020, tmp_path):
+    """The reference ghost adds translucent geoms: frames with it differ from frames without it,
+    most where the ghost's pose differs from the body's."""
+    import imageio.v3 as iio
+
+    from comic.viz.render import render_poses
+
+    qpos = lib2020[0].qpos[:3]
+    away = qpos.copy()
+    away[:, 0] += 0.8  # the ghost a step to the side
+    plain = iio.imread(render_poses(body2020, qpos, 30, tmp_path / "a.mp4", width=96, height=64))
+    same = iio.imread(render_poses(body2020, qpos, 30, tmp_path / "b.mp4", qpos, 96, 64))
+    aside = iio.imread(render_poses(body2020, qpos, 30, tmp_path / "c.mp4", away, 96, 64))
+    assert plain.shape == same.shape == aside.shape == (3, 64, 96, 3)
+    diff = lambda a, b: np.abs(a.astype(int) - b.astype(int)).mean()  # noqa: E731
+    assert diff(plain, aside) > diff(plain, same) > 0.0
+    with pytest.raises(ValueError, match="ghost_qpos must be"):
+        render_poses(body2020, qpos, 30, tmp_path / "d.mp4", qpos[:2])
+
+
+def test_comic_render_run_writes_one_video_per_clip(lib2020, tmp_path, capsys):
+    """`comic render --run RUN`: the mean policy of a (tiny) run on each clip, one frame per step
+    it tracked, and its tracked fraction printed."""
+    import imageio.v3 as iio
+
+    from comic.agents.config import TaskConfig, TrainConfig
+    from comic.agents.networks import NetworkConfig
+    from comic.agents.train import rollout_clip, train
+    from comic.cli import render
+
+    lib2020.save(tmp_path / "clips")
+    run = tmp_path / "run"
+    config = TrainConfig(
+        task=TaskConfig(dataset=str(tmp_path / "clips")),
+        network=NetworkConfig(width=16, latent_size=8),
+        num_envs=2,
+        unroll_length=8,
+        total_steps=16,
+        eval_every_steps=0,
+        eval_envs=2,
+        run_dir=str(run),
+        progress=False,
+    )
+    train(config)
+    render(run=str(run), width=96, height=64)
+    printed = capsys.readouterr().out
+    for clip in lib2020.names:
+        frames = iio.imread(run / "videos" / f"{clip}.mp4")
+        rollout = rollout_clip(run, clip)
+        assert frames.shape == (len(rollout.reward), 64, 96, 3)
+        assert f"{clip}: tracked {rollout.tracked:.2f} of the clip" in printed
+    with pytest.raises(SystemExit, match="not in the run's data"):
+        render(run=str(run), clip=("nope",))
+    with pytest.raises(SystemExit, match="one of --playback CLIP or --run RUN"):
+        render()

@@ -330,8 +330,22 @@ def evaluate_policy(
     """Run the mean policy (z = encoder mean, the mode of pi_LL) for one episode per environment;
     the figures are `evaluate_actions`'.
     `step_fn`: a `make_policy_step(networks, deterministic=True)` to reuse (saves a compile)."""
+    act = mean_policy(networks, params, obs_stats, task.num_envs, seed, step_fn)
+    return evaluate_actions(task, act, seed, max_steps)
+
+
+def mean_policy(
+    networks: Networks,
+    params: Params,
+    obs_stats: ObsStats,
+    num_envs: int,
+    seed: int,
+    step_fn: Callable[..., Any] | None = None,
+) -> Callable[[dict[str, np.ndarray], np.ndarray], np.ndarray]:
+    """`act(obs, first) -> action [B, A]` of the mean policy over `num_envs` environments (it
+    carries the recurrent state between calls); `step_fn` as in `evaluate_policy`."""
     step = step_fn if step_fn is not None else make_policy_step(networks, deterministic=True)
-    carry: Any = networks.initial_carry(task.num_envs)
+    carry: Any = networks.initial_carry(num_envs)
     key = jax.random.key(seed)
 
     def act(obs: dict[str, np.ndarray], first: np.ndarray) -> np.ndarray:
@@ -341,7 +355,7 @@ def evaluate_policy(
         )
         return np.asarray(action)
 
-    return evaluate_actions(task, act, seed, max_steps)
+    return act
 
 
 def evaluate_actions(
@@ -768,15 +782,7 @@ def evaluate(
     task: BatchedTask | None = None,
 ) -> dict[str, float]:
     """Evaluate the mean policy of a run's newest (or the given) checkpoint; see `evaluate_policy`."""
-    run_dir = Path(run_dir)
-    cfg_path = run_dir / "config.json"
-    if not cfg_path.exists():
-        raise FileNotFoundError(f"{run_dir}: no config.json, not a comic run directory")
-    config = config_from_dict(json.loads(cfg_path.read_text()))
-    path = Path(checkpoint) if checkpoint is not None else latest_checkpoint(run_dir)
-    if path is None or not path.exists():
-        raise FileNotFoundError(f"{run_dir}: no checkpoint to evaluate")
-    ck = load_checkpoint(path)
+    config, ck = load_run(run_dir, checkpoint)
     task = task if task is not None else build_task(config.task, num_envs or config.eval_envs)
     networks, _, _, eval_step = agent_functions(config.network, spec_from_task(task), None)
     ts = jax.tree_util.tree_map(jnp.asarray, ck["train_state"])
@@ -784,6 +790,94 @@ def evaluate(
         networks, ts.params, ts.obs_stats, task, whole_clip_task(task), seed, eval_step
     )
     return {"env_steps": float(ck["env_steps"]), **out}
+
+
+def load_run(
+    run_dir: str | Path, checkpoint: str | Path | None = None
+) -> tuple[TrainConfig, dict[str, Any]]:
+    """The config of the run in `run_dir` and its newest (or the given) checkpoint."""
+    run_dir = Path(run_dir)
+    cfg_path = run_dir / "config.json"
+    if not cfg_path.exists():
+        raise FileNotFoundError(f"{run_dir}: no config.json, not a comic run directory")
+    config = config_from_dict(json.loads(cfg_path.read_text()))
+    path = Path(checkpoint) if checkpoint is not None else latest_checkpoint(run_dir)
+    if path is None or not path.exists():
+        raise FileNotFoundError(f"{path or run_dir}: no checkpoint to load")
+    return config, load_checkpoint(path)
+
+
+@dataclasses.dataclass(frozen=True)
+class ClipRollout:
+    """The mean policy tracking one clip from its first frame, until the episode ends."""
+
+    clip: str
+    qpos: np.ndarray
+    """[n, nq] the simulated pose at the episode's first n frames (the pose at the step that ended
+    the episode is not kept: the task has reset it)."""
+    ref_qpos: np.ndarray
+    """[n, nq] the reference pose at the same frames."""
+    reward: np.ndarray
+    """[n] the tracking reward of each step."""
+    terminated: bool
+    """The episode ended by a tracking failure (False: it reached the clip's end)."""
+    max_length: int
+    """Steps the episode could have lasted."""
+
+    @property
+    def tracked(self) -> float:
+        """The fraction of the clip tracked: the normalised episode length."""
+        return min(len(self.reward) / max(self.max_length, 1), 1.0)
+
+
+def rollout_clip(
+    run_dir: str | Path,
+    clip: str,
+    checkpoint: str | Path | None = None,
+    task: TrackingTask | None = None,
+) -> ClipRollout:
+    """Run the mean policy of a tracking run's checkpoint on clip `clip` from its first frame, as
+    the whole-clip evaluation does. `task`: a tracking task of the run's clips to use (any number
+    of environments; the first one runs)."""
+    config, ck = load_run(run_dir, checkpoint)
+    if task is None:
+        if config.task.name != "tracking":
+            raise ValueError(f"{run_dir} is a {config.task.name!r} run, not a tracking run")
+        task = build_task(config.task, 1)  # type: ignore[assignment]
+    assert isinstance(task, TrackingTask)
+    names = task.library.names
+    if clip not in names:
+        raise ValueError(f"clip {clip!r} is not in the run's data; its clips: {', '.join(names)}")
+    c = names.index(clip)
+    if c not in task.usable_clips:
+        raise ValueError(f"clip {clip!r} is too short to start an episode in")
+    networks, _, _, eval_step = agent_functions(config.network, spec_from_task(task), None)
+    ts = jax.tree_util.tree_map(jnp.asarray, ck["train_state"])
+    act = mean_policy(networks, ts.params, ts.obs_stats, task.num_envs, 0, eval_step)
+    task.reset(0)
+    n = task.num_envs
+    task.reset_to(np.arange(n), np.full(n, c), np.zeros(n, np.int64))
+    ref_row = task.ref.offset[c]
+    qpos, ref_qpos, reward = [task.sim.qpos[0].copy()], [task.ref.qpos[ref_row]], []
+    shapes: dict[str, tuple[int, ...]] = dict(task.obs_shapes)
+    obs, first = task.obs, np.ones(n, bool)
+    while True:
+        step = task.step(np.clip(act(flatten_obs(obs, shapes), first), -1.0, 1.0))
+        reward.append(float(step.reward[0]))
+        first = np.asarray(step.terminated) | np.asarray(step.truncated)
+        if first[0]:
+            break
+        qpos.append(task.sim.qpos[0].copy())
+        ref_qpos.append(task.ref.qpos[ref_row + task.time_step[0]])
+        obs = step.obs
+    return ClipRollout(
+        clip=clip,
+        qpos=np.array(qpos),
+        ref_qpos=np.array(ref_qpos),
+        reward=np.array(reward),
+        terminated=bool(step.terminated[0]),
+        max_length=int(step.info["max_episode_length"][0]),
+    )
 
 
 def json_safe(d: dict[str, Any]) -> dict[str, Any]:

@@ -1,4 +1,5 @@
-"""Videos of reference clips: `comic render --playback CLIP` (the tracking targets of section 4).
+"""Videos: `comic render --playback CLIP` plays a reference clip (the tracking targets of section 4);
+`comic render --run RUN` shows a trained policy tracking clips, the reference drawn over it.
 
 Rendering is offscreen through EGL (`MUJOCO_GL=egl`, Mesa llvmpipe on CPU-only machines). The camera
 follows the root at a fixed distance, with its height held constant so the floor stays put.
@@ -31,39 +32,83 @@ def render_playback(
     body: Body | None = None,
     width: int = 640,
     height: int = 480,
+) -> Path:
+    """Write an MP4 of `clip` played back kinematically at its own frame rate; returns the path."""
+    body = body or load_body(clip.body_version)
+    if body.version != clip.body_version:
+        raise ValueError(f"clip is for body {clip.body_version}, not {body.version}")
+    return render_poses(body, clip.qpos, 1.0 / clip.dt, path, width=width, height=height)
+
+
+GHOST_RGBA = (0.3, 0.6, 1.0, 0.35)
+"""Colour of the reference pose drawn beside a simulated one: translucent blue."""
+
+
+def render_poses(
+    body: Body,
+    qpos: np.ndarray,
+    fps: float,
+    path: str | Path,
+    ghost_qpos: np.ndarray | None = None,
+    width: int = 640,
+    height: int = 480,
     distance: float = 3.5,
     azimuth: float = 90.0,
     elevation: float = -12.0,
 ) -> Path:
-    """Write an MP4 of `clip` played back kinematically at its own frame rate; returns the path."""
+    """Write an MP4 of the poses `qpos` [T, nq] of `body`, one frame each, with `ghost_qpos`
+    [T, nq] (e.g. the reference being tracked) drawn over them in `GHOST_RGBA`; returns the path."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     import imageio.v2 as imageio
 
-    body = body or load_body(clip.body_version)
-    if body.version != clip.body_version:
-        raise ValueError(f"clip is for body {clip.body_version}, not {body.version}")
+    qpos = np.asarray(qpos)
+    if qpos.ndim != 2 or qpos.shape[1] != body.model.nq or len(qpos) == 0:
+        raise ValueError(f"qpos must be [T >= 1, {body.model.nq}], got {qpos.shape}")
+    if ghost_qpos is not None and np.shape(ghost_qpos) != qpos.shape:
+        raise ValueError(f"ghost_qpos must be {qpos.shape} like qpos, got {np.shape(ghost_qpos)}")
     model, data = body.model, body.make_data()
     if model.vis.global_.offwidth < width or model.vis.global_.offheight < height:
         model = _with_framebuffer(body, width, height)
         data = mujoco.MjData(model)
+    ghost = mujoco.MjData(model)
+    option, perturb = mujoco.MjvOption(), mujoco.MjvPerturb()
     cam = mujoco.MjvCamera()
     cam.type = mujoco.mjtCamera.mjCAMERA_FREE
     cam.distance, cam.azimuth, cam.elevation = distance, azimuth, elevation
-    lookat = follow_lookat(clip.qpos[:, :2])
+    lookat = follow_lookat(qpos[:, :2])
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    writer = imageio.get_writer(path, fps=1.0 / clip.dt, codec="libx264", macro_block_size=1)
+    writer = imageio.get_writer(path, fps=fps, codec="libx264", macro_block_size=1)
     try:
         with mujoco.Renderer(model, height, width) as renderer:
-            for t in range(clip.num_frames):
-                data.qpos[:] = clip.qpos[t]
+            for t in range(len(qpos)):
+                data.qpos[:] = qpos[t]
                 mujoco.mj_kinematics(model, data)
                 cam.lookat[:] = (lookat[t, 0], lookat[t, 1], 0.9)
                 renderer.update_scene(data, cam)
+                if ghost_qpos is not None:
+                    _add_ghost(model, ghost, ghost_qpos[t], option, perturb, renderer.scene)
                 writer.append_data(renderer.render())
     finally:
         writer.close()
     return path
+
+
+def _add_ghost(
+    model: mujoco.MjModel,
+    ghost: mujoco.MjData,
+    qpos: np.ndarray,
+    option: mujoco.MjvOption,
+    perturb: mujoco.MjvPerturb,
+    scene: mujoco.MjvScene,
+) -> None:
+    """Append the moving geoms of the body at `qpos` to `scene`, coloured `GHOST_RGBA`."""
+    ghost.qpos[:] = qpos
+    mujoco.mj_kinematics(model, ghost)
+    n0 = scene.ngeom
+    mujoco.mjv_addGeoms(model, ghost, option, perturb, int(mujoco.mjtCatBit.mjCAT_DYNAMIC), scene)
+    for i in range(n0, scene.ngeom):
+        scene.geoms[i].rgba[:] = GHOST_RGBA
 
 
 def _with_framebuffer(body: Body, width: int, height: int) -> mujoco.MjModel:
@@ -89,3 +134,46 @@ def playback(
     lib = open_library(data)
     path = render_playback(lib[clip], out, width=width, height=height)
     print(f"wrote {path} ({lib[clip].num_frames} frames, {lib[clip].duration:.1f} s)")
+
+
+def policy_videos(
+    run: str | Path,
+    clips: tuple[str, ...] = (),
+    out_dir: str | Path | None = None,
+    checkpoint: str | Path | None = None,
+    width: int = 640,
+    height: int = 480,
+) -> list[Path]:
+    """Render the mean policy of tracking run `run` on each clip of `clips` (default: all its
+    clips) from the clip's first frame, the reference drawn over it, to OUT_DIR/CLIP.mp4 (default
+    OUT_DIR: RUN/videos); prints each clip's tracked fraction. Returns the paths."""
+    from comic.agents.train import build_task, load_run, rollout_clip
+    from comic.tasks.tracking import TrackingTask
+
+    config, _ = load_run(run, checkpoint)
+    if config.task.name != "tracking":
+        raise ValueError(f"{run} is a {config.task.name!r} run; videos need a tracking run")
+    task = build_task(config.task, 1)
+    assert isinstance(task, TrackingTask)
+    names = [task.library.names[c] for c in task.usable_clips]
+    unknown = [c for c in clips if c not in task.library.names]
+    if unknown:
+        raise ValueError(
+            f"clips {unknown} are not in the run's data; its clips: {', '.join(names)}"
+        )
+    out = Path(out_dir) if out_dir is not None else Path(run) / "videos"
+    paths = []
+    for name in clips or names:
+        r = rollout_clip(run, name, checkpoint, task=task)
+        path = render_poses(
+            task.body, r.qpos, 1.0 / task.control_timestep, out / f"{name}.mp4", r.ref_qpos,
+            width=width, height=height,
+        )  # fmt: skip
+        end = "lost track" if r.terminated else "reached the end"
+        print(
+            f"{name}: tracked {r.tracked:.2f} of the clip ({len(r.reward)} of {r.max_length} "
+            f"steps, {end}), reward per step {r.reward.mean():.3f}; wrote {path}",
+            flush=True,
+        )
+        paths.append(path)
+    return paths
