@@ -117,7 +117,11 @@ def read_rows(path: Path, columns: tuple[str, ...]) -> list[tuple]:
 
 
 def plot(
-    ours: list[tuple], peer: list[tuple], path: Path, teacher: tuple[float, ...] | None = None
+    ours: list[tuple],
+    peer: list[tuple],
+    path: Path,
+    teacher: tuple[float, ...] | None = None,
+    planner: float | None = None,
 ) -> None:
     import matplotlib
 
@@ -130,14 +134,16 @@ def plot(
             if rows:
                 ax.plot([r[0] / 60 for r in rows], [r[i] for r in rows], marker=".", label=name)
         if teacher is not None:
-            ax.axhline(
-                teacher[i - 1], color="gray", ls="--", label="reference-pose PD teacher alone"
-            )
+            ax.axhline(teacher[i - 1], color="gray", ls="--", label="the PD teacher alone")
+        if planner is not None and FIGURES[i - 1][0] == "clip_norm_episode_length":
+            ax.axhline(planner, color="black", ls=":", label="planner with simulator resets")
         ax.set_ylabel(label, fontsize=9)
         ax.grid(alpha=0.3)
     for ax in axes[1]:
         ax.set_xlabel("wall-clock minutes (one core each)")
     axes[0, 1].legend()
+    if planner is not None:
+        axes[1, 1].legend()
     fig.suptitle("Tracking the bundled deepmimic clips: equal wall-clock")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -186,9 +192,18 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument(
         "--peer-eval-every", type=float, default=120.0, help="peer seconds between evals"
     )
+    p.add_argument(
+        "--planner", action="store_true", help="also run comic bench planner (~7 min) for the plot"
+    )
+    p.add_argument(
+        "--replot", action="store_true", help="only plot and print the run already in --out"
+    )
     p.add_argument("--ours-only", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
     out: Path = args.out
+    if args.replot:
+        report(out, args.seed, args.planner)
+        return
     if args.ours_only:
         run_ours(args.seconds, out / "ours", args.seed, args.eval_every, args.num_envs)
         return
@@ -227,11 +242,20 @@ def main(argv: list[str] | None = None) -> None:
     for proc in procs:
         proc.wait()
     print(f"both learners done in {time.time() - t0:.0f} s")
+    report(out, args.seed, args.planner)
 
+
+def report(out: Path, seed: int, planner: bool = False) -> None:
+    """Plot and print the figures of the learners' files in `out`, with the teacher alone (and,
+    with `planner`, `comic bench planner`'s mean over the clips, about 7 minutes)."""
+    for path in (out / "ours" / "metrics.csv", out / "peer.csv"):
+        if not path.exists():
+            raise SystemExit(f"error: {path} is missing: {out} holds no finished benchmark run")
     ours = read_rows(out / "ours" / "metrics.csv", OUR_COLUMNS)
     peer = read_rows(out / "peer.csv", PEER_COLUMNS)
-    teacher = teacher_figures(args.seed)
-    plot(ours, peer, out / "learning.png", teacher)
+    teacher = teacher_figures(seed)
+    ceiling = planner_figure(seed) if planner else None
+    plot(ours, peer, out / "learning.png", teacher, ceiling)
     print(f"{'minutes':>8} {'ours r/step':>11} {'len':>6} {'clip len':>8} | "
           f"{'peer r/step':>11} {'len':>6} {'clip len':>8}")  # fmt: skip
     for k in range(max(len(ours), len(peer))):
@@ -243,7 +267,23 @@ def main(argv: list[str] | None = None) -> None:
     print(f"plot: {out / 'learning.png'}")
     print("the teacher alone (no learning): " + ", ".join(
         f"{name} {v:.3f}" for (name, _), v in zip(FIGURES, teacher, strict=True)))  # fmt: skip
-    print(json.dumps(summary(ours, peer, teacher=teacher)))
+    figures = summary(ours, peer, teacher=teacher)
+    if ceiling is not None:
+        print(f"the planner with simulator resets, whole clips tracked: {ceiling:.3f}")
+        figures["planner_clip_norm_episode_length"] = ceiling
+    print(json.dumps(figures))
+
+
+def planner_figure(seed: int) -> float:
+    """`comic bench planner`'s mean fraction of the clips tracked (benchmarks/planner.py)."""
+    from benchmarks.planner import PlannerConfig, plan_clip
+    from comic.mocap.data import open_library
+    from comic.tasks.tracking import TrackingConfig, TrackingTask
+
+    lib = open_library("deepmimic")
+    task = TrackingTask(lib, TrackingConfig(num_envs=64, reference_action=True))
+    tracked = [plan_clip(task, c, PlannerConfig(), seed) for c in range(len(lib))]
+    return sum(tracked) / len(tracked)
 
 
 if __name__ == "__main__":

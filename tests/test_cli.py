@@ -76,6 +76,8 @@ def test_unknown_group_prints_usage(capsys):
 def test_bench_usage_and_unknown_benchmark(capsys):
     with pytest.raises(SystemExit) as e:
         main(["bench"])
-    assert e.value.code == 2 and "data,env,train,learning,teacher" in capsys.readouterr().out
+    assert (
+        e.value.code == 2 and "data,env,train,learning,teacher,planner" in capsys.readouterr().out
+    )
     with pytest.raises(SystemExit, match="unknown benchmark 'nope'"):
         main(["bench", "nope"])

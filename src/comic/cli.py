@@ -12,7 +12,7 @@ import sys
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
-BENCHMARKS = ("data", "env", "train", "learning", "teacher")
+BENCHMARKS = ("data", "env", "train", "learning", "teacher", "planner")
 """Modules `benchmarks/<name>.py` of the repository, each with a `main()` whose last line is JSON."""
 
 

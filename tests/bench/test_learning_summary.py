@@ -58,3 +58,21 @@ def test_teacher_sweep_parses_its_option():
     for bad in ("2,1", "2,1,1,1", "x,1,1", "1.5,0,0"):
         with pytest.raises(SystemExit, match=f"--teachers '{bad}'"):
             parse_teacher(bad)
+
+
+def test_replot_needs_a_finished_run(tmp_path):
+    from benchmarks.learning import main
+
+    (tmp_path / "ours").mkdir()
+    with pytest.raises(SystemExit, match="metrics.csv is missing"):
+        main(["--replot", "--out", str(tmp_path)])
+
+
+def test_plot_draws_the_planner_on_the_whole_clip_panel(tmp_path):
+    from benchmarks.learning import plot
+
+    ours = [(0.0, 0.1, 0.5, 0.1, 0.2), (60.0, 0.3, 0.7, 0.2, 0.4)]
+    peer = [(0.0, 0.1, 0.5, 0.1, 0.1), (60.0, 0.2, 0.8, 0.1, 0.3)]
+    plot(ours, peer, tmp_path / "a.png", teacher=(0.3, 0.7, 0.4, 0.66), planner=0.71)
+    plot(ours, peer, tmp_path / "b.png", teacher=(0.3, 0.7, 0.4, 0.66))
+    assert (tmp_path / "a.png").read_bytes() != (tmp_path / "b.png").read_bytes()
