@@ -79,6 +79,7 @@ def test_comic_render_run_writes_one_video_per_clip(lib2020, tmp_path, capsys):
         frames = iio.imread(run / "videos" / f"{clip}.mp4")
         rollout = rollout_clip(run, clip)
         assert frames.shape == (len(rollout.reward), 64, 96, 3)
+        assert iio.imread(run / "videos" / f"{clip}.png").shape == (64, 6 * 96, 3)
         assert f"{clip}: tracked {rollout.tracked:.2f} of the clip" in printed
     with pytest.raises(SystemExit, match="not in the run's data"):
         render(run=str(run), clip=("nope",))

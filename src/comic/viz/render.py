@@ -55,9 +55,12 @@ def render_poses(
     distance: float = 3.5,
     azimuth: float = 90.0,
     elevation: float = -12.0,
+    strip: str | Path | None = None,
+    strip_frames: int = 6,
 ) -> Path:
     """Write an MP4 of the poses `qpos` [T, nq] of `body`, one frame each, with `ghost_qpos`
-    [T, nq] (e.g. the reference being tracked) drawn over them in `GHOST_RGBA`; returns the path."""
+    [T, nq] (e.g. the reference being tracked) drawn over them in `GHOST_RGBA`; returns the path.
+    `strip`: also a PNG of `strip_frames` evenly spaced frames side by side."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     import imageio.v2 as imageio
 
@@ -79,6 +82,8 @@ def render_poses(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     writer = imageio.get_writer(path, fps=fps, codec="libx264", macro_block_size=1)
+    keep = set(np.linspace(0, len(qpos) - 1, strip_frames).round().astype(int).tolist())
+    kept = []
     try:
         with mujoco.Renderer(model, height, width) as renderer:
             for t in range(len(qpos)):
@@ -88,9 +93,14 @@ def render_poses(
                 renderer.update_scene(data, cam)
                 if ghost_qpos is not None:
                     _add_ghost(model, ghost, ghost_qpos[t], option, perturb, renderer.scene)
-                writer.append_data(renderer.render())
+                image = renderer.render()
+                writer.append_data(image)
+                if strip is not None and t in keep:
+                    kept.append(image)
     finally:
         writer.close()
+    if strip is not None:
+        imageio.imwrite(strip, np.concatenate(kept, axis=1))
     return path
 
 
@@ -145,8 +155,9 @@ def policy_videos(
     height: int = 480,
 ) -> list[Path]:
     """Render the mean policy of tracking run `run` on each clip of `clips` (default: all its
-    clips) from the clip's first frame, the reference drawn over it, to OUT_DIR/CLIP.mp4 (default
-    OUT_DIR: RUN/videos); prints each clip's tracked fraction. Returns the paths."""
+    clips) from the clip's first frame, the reference drawn over it, to OUT_DIR/CLIP.mp4, and six
+    of its frames to OUT_DIR/CLIP.png (default OUT_DIR: RUN/videos); prints each clip's tracked
+    fraction. Returns the MP4 paths."""
     from comic.agents.train import build_task, load_run, rollout_clip
     from comic.tasks.tracking import TrackingTask
 
@@ -167,7 +178,7 @@ def policy_videos(
         r = rollout_clip(run, name, checkpoint, task=task)
         path = render_poses(
             task.body, r.qpos, 1.0 / task.control_timestep, out / f"{name}.mp4", r.ref_qpos,
-            width=width, height=height,
+            width=width, height=height, strip=out / f"{name}.png",
         )  # fmt: skip
         end = "lost track" if r.terminated else "reached the end"
         print(
