@@ -159,5 +159,9 @@ def test_rollout_clip_is_the_whole_clip_evaluation_of_that_clip(tracking_tasks, 
         assert r.max_length == clip.num_frames - 5 - 1  # the last 5 frames are only references
         assert 0.0 < r.tracked <= 1.0
         assert r.terminated == (n < r.max_length)
+    per_clip = tr.clip_figures(run, task=eval_task)
+    for r in rollouts:
+        assert per_clip[f"clip/{r.clip}/tracked"] == r.tracked
+        assert per_clip[f"clip/{r.clip}/reward_per_step"] == pytest.approx(r.reward.mean())
     with pytest.raises(ValueError, match="'nope' is not in the run's data"):
         tr.rollout_clip(run, "nope", task=eval_task)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -56,7 +58,7 @@ def test_comic_render_run_writes_one_video_per_clip(lib2020, tmp_path, capsys):
 
     from comic.agents.config import TaskConfig, TrainConfig
     from comic.agents.networks import NetworkConfig
-    from comic.agents.train import rollout_clip, train
+    from comic.agents.train import eval_cli, rollout_clip, train
     from comic.cli import render
 
     lib2020.save(tmp_path / "clips")
@@ -81,6 +83,11 @@ def test_comic_render_run_writes_one_video_per_clip(lib2020, tmp_path, capsys):
         assert frames.shape == (len(rollout.reward), 64, 96, 3)
         assert iio.imread(run / "videos" / f"{clip}.png").shape == (64, 6 * 96, 3)
         assert f"{clip}: tracked {rollout.tracked:.2f} of the clip" in printed
+    # `comic eval` lists the same fractions per clip
+    eval_cli(str(run))
+    figures = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for clip in lib2020.names:
+        assert figures[f"clip/{clip}/tracked"] == rollout_clip(run, clip).tracked
     with pytest.raises(SystemExit, match="not in the run's data"):
         render(run=str(run), clip=("nope",))
     with pytest.raises(SystemExit, match="one of --playback CLIP or --run RUN"):

@@ -880,6 +880,29 @@ def rollout_clip(
     )
 
 
+def clip_figures(
+    run_dir: str | Path,
+    checkpoint: str | Path | None = None,
+    task: TrackingTask | None = None,
+) -> dict[str, float]:
+    """Per clip of a tracking run: the fraction tracked from its first frame and the reward per
+    step ('clip/<name>/tracked', 'clip/<name>/reward_per_step'), the whole-clip evaluation's
+    episodes one by one (`rollout_clip`); `task` as there."""
+    if task is None:
+        config, _ = load_run(run_dir, checkpoint)
+        if config.task.name != "tracking":
+            return {}
+        task = build_task(config.task, 1)  # type: ignore[assignment]
+    assert task is not None
+    out = {}
+    for c in task.usable_clips:
+        name = task.library.names[c]
+        r = rollout_clip(run_dir, name, checkpoint, task=task)
+        out[f"clip/{name}/tracked"] = r.tracked
+        out[f"clip/{name}/reward_per_step"] = float(r.reward.mean())
+    return out
+
+
 def json_safe(d: dict[str, Any]) -> dict[str, Any]:
     """NaN and infinities as null, so the output is strict JSON."""
     return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
@@ -972,6 +995,7 @@ def eval_cli(
     checkpoint: str | None = None,
     num_envs: int | None = None,
     seed: int = 12345,
+    per_clip: bool = True,
 ) -> None:
     """Evaluate a run's mean policy; the last line printed is a JSON object of the figures.
 
@@ -980,8 +1004,12 @@ def eval_cli(
       checkpoint: a checkpoint file of the run (default: the newest).
       num_envs: evaluation environments, one episode each (default: the run's eval_envs).
       seed: seed of the evaluation episodes' starts.
+      per_clip: also each clip's tracked fraction and reward per step from its first frame
+        (tracking runs; clip/<name>/...).
     """
     out = evaluate(run, checkpoint=checkpoint, num_envs=num_envs, seed=seed)
+    if per_clip:
+        out |= clip_figures(run, checkpoint)
     for k, v in out.items():
         print(f"{k:32s} {v:.4f}")
     print(json.dumps(json_safe(out)))
