@@ -40,6 +40,7 @@ def render(
     data: str = "deepmimic",
     width: int = 640,
     height: int = 480,
+    ghost_offset: tuple[float, float] = (0.0, 0.0),
 ) -> None:
     """Render MP4 videos offscreen (MUJOCO_GL=egl): a reference clip (--playback CLIP), or a trained
     policy tracking clips from their first frames, the reference in translucent blue over it (--run RUN).
@@ -54,6 +55,9 @@ def render(
         data: Clip data the --playback clip is in (bundled set name, clip directory or file).
         width: Frame width in pixels.
         height: Frame height in pixels.
+        ghost_offset: With --run, where the reference is drawn relative to the body, x y in metres
+            (default 0 0: over it, so the gap shows the tracking error; 0 1 draws it a metre behind,
+            seen from the default camera).
     """
     from pathlib import Path
 
@@ -62,6 +66,8 @@ def render(
     if playback is not None:
         if clip or checkpoint:
             raise SystemExit("error: --clip and --checkpoint go with --run, not --playback")
+        if ghost_offset != (0.0, 0.0):
+            raise SystemExit("error: --ghost-offset goes with --run, not --playback")
         from comic.viz.render import playback as play
 
         play(playback, Path(out or "playback.mp4"), data=data, width=width, height=height)
@@ -69,7 +75,7 @@ def render(
     from comic.viz.render import policy_videos
 
     try:
-        policy_videos(run, clip, out, checkpoint, width=width, height=height)  # type: ignore[arg-type]
+        policy_videos(run, clip, out, checkpoint, width, height, ghost_offset)  # type: ignore[arg-type]
     except (FileNotFoundError, ValueError) as e:
         raise SystemExit(f"error: {e}") from None
 

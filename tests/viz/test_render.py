@@ -47,6 +47,11 @@ def test_ghost_is_drawn_over_the_pose(lib2020, body2020, tmp_path):
     assert plain.shape == same.shape == aside.shape == (3, 64, 96, 3)
     diff = lambda a, b: np.abs(a.astype(int) - b.astype(int)).mean()  # noqa: E731
     assert diff(plain, aside) > diff(plain, same) > 0.0
+    # an offset ghost is the ghost of the moved poses
+    moved = render_poses(
+        body2020, qpos, 30, tmp_path / "e.mp4", qpos, 96, 64, ghost_offset=(0.8, 0.0)
+    )
+    np.testing.assert_array_equal(iio.imread(moved), aside)
     with pytest.raises(ValueError, match="ghost_qpos must be"):
         render_poses(body2020, qpos, 30, tmp_path / "d.mp4", qpos[:2])
 

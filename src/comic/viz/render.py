@@ -57,10 +57,12 @@ def render_poses(
     elevation: float = -12.0,
     strip: str | Path | None = None,
     strip_frames: int = 6,
+    ghost_offset: tuple[float, float] = (0.0, 0.0),
 ) -> Path:
     """Write an MP4 of the poses `qpos` [T, nq] of `body`, one frame each, with `ghost_qpos`
-    [T, nq] (e.g. the reference being tracked) drawn over them in `GHOST_RGBA`; returns the path.
-    `strip`: also a PNG of `strip_frames` evenly spaced frames side by side."""
+    [T, nq] (e.g. the reference being tracked) drawn over them in `GHOST_RGBA`, moved by
+    `ghost_offset` (x, y metres; (0, 0): overlaid, where the gap is the tracking error); returns
+    the path. `strip`: also a PNG of `strip_frames` evenly spaced frames side by side."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     import imageio.v2 as imageio
 
@@ -92,7 +94,9 @@ def render_poses(
                 cam.lookat[:] = (lookat[t, 0], lookat[t, 1], 0.9)
                 renderer.update_scene(data, cam)
                 if ghost_qpos is not None:
-                    _add_ghost(model, ghost, ghost_qpos[t], option, perturb, renderer.scene)
+                    pose = ghost_qpos[t].copy()
+                    pose[:2] += ghost_offset
+                    _add_ghost(model, ghost, pose, option, perturb, renderer.scene)
                 image = renderer.render()
                 writer.append_data(image)
                 if strip is not None and t in keep:
@@ -153,6 +157,7 @@ def policy_videos(
     checkpoint: str | Path | None = None,
     width: int = 640,
     height: int = 480,
+    ghost_offset: tuple[float, float] = (0.0, 0.0),
 ) -> list[Path]:
     """Render the mean policy of tracking run `run` on each clip of `clips` (default: all its
     clips) from the clip's first frame, the reference drawn over it, to OUT_DIR/CLIP.mp4, and six
@@ -178,7 +183,7 @@ def policy_videos(
         r = rollout_clip(run, name, checkpoint, task=task)
         path = render_poses(
             task.body, r.qpos, 1.0 / task.control_timestep, out / f"{name}.mp4", r.ref_qpos,
-            width=width, height=height, strip=out / f"{name}.png",
+            width=width, height=height, strip=out / f"{name}.png", ghost_offset=ghost_offset,
         )  # fmt: skip
         end = "lost track" if r.terminated else "reached the end"
         print(
