@@ -72,6 +72,14 @@ def _score(task: TrackingTask, start: dict, offsets: np.ndarray) -> np.ndarray:
 def plan_clip(task: TrackingTask, clip: int, config: PlannerConfig, seed: int = 0) -> float:
     """The fraction of clip `clip` the planner tracks from its first frame (steps of its episode,
     the last one included, over the steps it could have lasted)."""
+    return plan_offsets(task, clip, config, seed)[0]
+
+
+def plan_offsets(
+    task: TrackingTask, clip: int, config: PlannerConfig, seed: int = 0
+) -> tuple[float, np.ndarray]:
+    """`plan_clip`'s fraction, and the offsets [steps, nu] it added to the teacher's actions at
+    each step of its episode (frame t of the clip: row t)."""
     if not task.config.reference_action:
         raise ValueError("the planner adds to the teacher: build the task with reference_action")
     b, nu = task.num_envs, task.action_size
@@ -80,7 +88,7 @@ def plan_clip(task: TrackingTask, clip: int, config: PlannerConfig, seed: int = 
     bound = int(task.ref.num_frames[clip]) - task.max_ref_step - 1  # the episode's steps
     rng = np.random.default_rng(seed)
     mean = np.zeros((config.horizon, nu))
-    steps = 0
+    steps, kept = 0, []
     while steps < bound:
         start = broadcast_state(task.get_state(), 0, b)
         h = min(config.horizon, bound - steps)
@@ -95,11 +103,12 @@ def plan_clip(task: TrackingTask, clip: int, config: PlannerConfig, seed: int = 
         for t in range(min(config.commit, h)):
             step = task.step(np.clip(task.obs["reference_action"] + best[t], -1.0, 1.0))
             steps += 1
+            kept.append(best[t])
             if step.terminated[0] or step.truncated[0]:
-                return steps / bound
+                return steps / bound, np.array(kept)
         mean = np.concatenate([best[config.commit :], np.zeros((config.commit, nu))])
         mean = np.pad(mean, ((0, max(0, config.horizon - len(mean))), (0, 0)))
-    return steps / bound
+    return steps / bound, np.array(kept)
 
 
 def main() -> None:

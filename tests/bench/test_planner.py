@@ -47,3 +47,15 @@ def test_broadcast_state_copies_one_environment_into_all(strict_task):
     assert task.get_state()["rng"] == snap["rng"]
     step = task.step(np.zeros((8, task.action_size)))
     np.testing.assert_array_equal(step.reward, step.reward[0])
+
+
+def test_plan_offsets_are_the_steps_the_planner_took(strict_task):
+    from benchmarks.planner import plan_offsets
+
+    bound = strict_task.ref.num_frames[0] - strict_task.max_ref_step - 1
+    tracked, offsets = plan_offsets(strict_task, 0, PlannerConfig(sigma=0.0, iterations=1))
+    assert offsets.shape == (round(tracked * bound), strict_task.action_size)
+    np.testing.assert_array_equal(offsets, 0.0)  # no spread: the teacher's own actions
+    bound = strict_task.ref.num_frames[1] - strict_task.max_ref_step - 1
+    tracked, offsets = plan_offsets(strict_task, 1, PlannerConfig(iterations=2))
+    assert len(offsets) == round(tracked * bound) and np.abs(offsets).max() > 0.0
