@@ -41,7 +41,7 @@ def render_playback(
 
 
 GHOST_RGBA = (0.3, 0.6, 1.0, 0.35)
-"""Colour of the reference pose drawn beside a simulated one: translucent blue."""
+"""Colour of the reference pose drawn with a simulated one: translucent blue."""
 
 
 def render_poses(
