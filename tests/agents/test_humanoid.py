@@ -136,7 +136,9 @@ def test_actor_keeps_the_teacher_out_of_next_obs(tracking_tasks):
     assert set(traj.next_obs) == set(traj.obs) - {"reference_action"}
 
 
-def test_rollout_clip_is_the_whole_clip_evaluation_of_that_clip(tracking_tasks, lib2020, tmp_path):
+def test_rollout_clips_are_the_whole_clip_evaluation_clip_by_clip(
+    tracking_tasks, lib2020, tmp_path
+):
     """The video's rollout runs the mean policy from the clip's first frame: its lengths are those
     of the whole-clip evaluation, and its reference is the clip's own frames."""
     task, eval_task = tracking_tasks
@@ -146,7 +148,10 @@ def test_rollout_clip_is_the_whole_clip_evaluation_of_that_clip(tracking_tasks, 
     nets = make_networks(NetworkConfig(width=16, latent_size=8), spec_from_task(eval_task))
     ts = ck["train_state"]
     whole = tr.evaluate_policy(nets, ts.params, ts.obs_stats, tr.whole_clip_task(eval_task), 0)
-    rollouts = [tr.rollout_clip(run, name, task=eval_task) for name in lib2020.names]
+    rollouts = tr.rollout_clips(run, task=eval_task)
+    assert [r.clip for r in rollouts] == list(lib2020.names)
+    again = tr.rollout_clips(run, (lib2020.names[1],), task=eval_task)[0]
+    np.testing.assert_array_equal(again.qpos, rollouts[1].qpos)  # alone as in the batch
     assert np.mean([len(r.reward) for r in rollouts]) == whole["episode_length"]
     assert np.mean([r.tracked for r in rollouts]) == pytest.approx(
         whole["normalised_episode_length"]
@@ -163,5 +168,5 @@ def test_rollout_clip_is_the_whole_clip_evaluation_of_that_clip(tracking_tasks, 
     for r in rollouts:
         assert per_clip[f"clip/{r.clip}/tracked"] == r.tracked
         assert per_clip[f"clip/{r.clip}/reward_per_step"] == pytest.approx(r.reward.mean())
-    with pytest.raises(ValueError, match="'nope' is not in the run's data"):
-        tr.rollout_clip(run, "nope", task=eval_task)
+    with pytest.raises(ValueError, match=r"\['nope'\] are not in the run's data"):
+        tr.rollout_clips(run, ("nope",), task=eval_task)

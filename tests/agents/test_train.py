@@ -140,6 +140,9 @@ def test_checkpoint_round_trip_and_evaluate(tmp_path, capsys):
     parsed = json.loads(last, parse_constant=lambda c: pytest.fail(f"non-JSON constant {c}"))
     assert parsed["reward_per_step"] == pytest.approx(direct["reward_per_step"])
     assert tr.json_safe({"a": float("nan"), "b": 1.0}) == {"a": None, "b": 1.0}
+    assert "clip/" not in last  # no per-clip figures: the toy task has no clips to track
+    with pytest.raises(ValueError, match="'toy' run, not a tracking run"):
+        tr.rollout_clips(run)
 
 
 def test_config_json_round_trip_and_validation(tmp_path):

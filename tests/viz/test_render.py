@@ -63,7 +63,7 @@ def test_comic_render_run_writes_one_video_per_clip(lib2020, tmp_path, capsys):
 
     from comic.agents.config import TaskConfig, TrainConfig
     from comic.agents.networks import NetworkConfig
-    from comic.agents.train import eval_cli, rollout_clip, train
+    from comic.agents.train import eval_cli, rollout_clips, train
     from comic.cli import render
 
     lib2020.save(tmp_path / "clips")
@@ -82,9 +82,10 @@ def test_comic_render_run_writes_one_video_per_clip(lib2020, tmp_path, capsys):
     train(config)
     render(run=str(run), width=96, height=64)
     printed = capsys.readouterr().out
+    rollouts = {r.clip: r for r in rollout_clips(run)}
     for clip in lib2020.names:
         frames = iio.imread(run / "videos" / f"{clip}.mp4")
-        rollout = rollout_clip(run, clip)
+        rollout = rollouts[clip]
         assert frames.shape == (len(rollout.reward), 64, 96, 3)
         assert iio.imread(run / "videos" / f"{clip}.png").shape == (64, 6 * 96, 3)
         assert f"{clip}: tracked {rollout.tracked:.2f} of the clip" in printed
@@ -92,7 +93,7 @@ def test_comic_render_run_writes_one_video_per_clip(lib2020, tmp_path, capsys):
     eval_cli(str(run))
     figures = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     for clip in lib2020.names:
-        assert figures[f"clip/{clip}/tracked"] == rollout_clip(run, clip).tracked
+        assert figures[f"clip/{clip}/tracked"] == rollouts[clip].tracked
     with pytest.raises(SystemExit, match="not in the run's data"):
         render(run=str(run), clip=("nope",))
     with pytest.raises(SystemExit, match="one of --playback CLIP or --run RUN"):

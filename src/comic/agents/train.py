@@ -830,30 +830,49 @@ class ClipRollout:
         return min(len(self.reward) / max(self.max_length, 1), 1.0)
 
 
-def rollout_clip(
+def run_tracking_task(config: TrainConfig) -> TrackingTask:
+    """A one-environment tracking task of a run's clips; a clear error for other runs."""
+    if config.task.name != "tracking":
+        raise ValueError(f"{config.run_dir} is a {config.task.name!r} run, not a tracking run")
+    return build_task(config.task, 1)  # type: ignore[return-value]
+
+
+def rollout_clips(
     run_dir: str | Path,
-    clip: str,
+    clips: tuple[str, ...] = (),
     checkpoint: str | Path | None = None,
     task: TrackingTask | None = None,
-) -> ClipRollout:
-    """Run the mean policy of a tracking run's checkpoint on clip `clip` from its first frame, as
-    the whole-clip evaluation does. `task`: a tracking task of the run's clips to use (any number
-    of environments; the first one runs)."""
+) -> list[ClipRollout]:
+    """Run the mean policy of a tracking run's checkpoint on each clip of `clips` (default: every
+    clip long enough) from its first frame, as the whole-clip evaluation does. `task`: a tracking
+    task of the run's clips to use (any number of environments; the first one counts)."""
     config, ck = load_run(run_dir, checkpoint)
-    if task is None:
-        if config.task.name != "tracking":
-            raise ValueError(f"{run_dir} is a {config.task.name!r} run, not a tracking run")
-        task = build_task(config.task, 1)  # type: ignore[assignment]
-    assert isinstance(task, TrackingTask)
+    task = task if task is not None else run_tracking_task(config)
     names = task.library.names
-    if clip not in names:
-        raise ValueError(f"clip {clip!r} is not in the run's data; its clips: {', '.join(names)}")
-    c = names.index(clip)
-    if c not in task.usable_clips:
-        raise ValueError(f"clip {clip!r} is too short to start an episode in")
+    unknown = [c for c in clips if c not in names]
+    if unknown:
+        raise ValueError(
+            f"clips {unknown} are not in the run's data; its clips: {', '.join(names)}"
+        )
+    short = [c for c in clips if names.index(c) not in task.usable_clips]
+    if short:
+        raise ValueError(f"clips {short} are too short to start an episode in")
     networks, _, _, eval_step = agent_functions(config.network, spec_from_task(task), None)
     ts = jax.tree_util.tree_map(jnp.asarray, ck["train_state"])
-    act = mean_policy(networks, ts.params, ts.obs_stats, task.num_envs, 0, eval_step)
+    return [
+        _rollout(
+            task,
+            names.index(name),
+            mean_policy(networks, ts.params, ts.obs_stats, task.num_envs, 0, eval_step),
+        )
+        for name in (clips or tuple(names[c] for c in task.usable_clips))
+    ]
+
+
+def _rollout(
+    task: TrackingTask, c: int, act: Callable[[dict[str, np.ndarray], np.ndarray], np.ndarray]
+) -> ClipRollout:
+    """`act` (a fresh `mean_policy`) on clip `c` of `task` from its first frame."""
     task.reset(0)
     n = task.num_envs
     task.reset_to(np.arange(n), np.full(n, c), np.zeros(n, np.int64))
@@ -871,7 +890,7 @@ def rollout_clip(
         ref_qpos.append(task.ref.qpos[ref_row + task.time_step[0]])
         obs = step.obs
     return ClipRollout(
-        clip=clip,
+        clip=task.library.names[c],
         qpos=np.array(qpos),
         ref_qpos=np.array(ref_qpos),
         reward=np.array(reward),
@@ -887,19 +906,11 @@ def clip_figures(
 ) -> dict[str, float]:
     """Per clip of a tracking run: the fraction tracked from its first frame and the reward per
     step ('clip/<name>/tracked', 'clip/<name>/reward_per_step'), the whole-clip evaluation's
-    episodes one by one (`rollout_clip`); `task` as there."""
-    if task is None:
-        config, _ = load_run(run_dir, checkpoint)
-        if config.task.name != "tracking":
-            return {}
-        task = build_task(config.task, 1)  # type: ignore[assignment]
-    assert task is not None
+    episodes one by one (`rollout_clips`; `task` as there)."""
     out = {}
-    for c in task.usable_clips:
-        name = task.library.names[c]
-        r = rollout_clip(run_dir, name, checkpoint, task=task)
-        out[f"clip/{name}/tracked"] = r.tracked
-        out[f"clip/{name}/reward_per_step"] = float(r.reward.mean())
+    for r in rollout_clips(run_dir, (), checkpoint, task):
+        out[f"clip/{r.clip}/tracked"] = r.tracked
+        out[f"clip/{r.clip}/reward_per_step"] = float(r.reward.mean())
     return out
 
 
@@ -1008,7 +1019,7 @@ def eval_cli(
         (tracking runs; clip/<name>/...).
     """
     out = evaluate(run, checkpoint=checkpoint, num_envs=num_envs, seed=seed)
-    if per_clip:
+    if per_clip and "clip/normalised_episode_length" in out:  # the run tracks clips
         out |= clip_figures(run, checkpoint)
     for k, v in out.items():
         print(f"{k:32s} {v:.4f}")

@@ -163,24 +163,13 @@ def policy_videos(
     clips) from the clip's first frame, the reference drawn over it, to OUT_DIR/CLIP.mp4, and six
     of its frames to OUT_DIR/CLIP.png (default OUT_DIR: RUN/videos); prints each clip's tracked
     fraction. Returns the MP4 paths."""
-    from comic.agents.train import build_task, load_run, rollout_clip
-    from comic.tasks.tracking import TrackingTask
+    from comic.agents.train import load_run, rollout_clips, run_tracking_task
 
-    config, _ = load_run(run, checkpoint)
-    if config.task.name != "tracking":
-        raise ValueError(f"{run} is a {config.task.name!r} run; videos need a tracking run")
-    task = build_task(config.task, 1)
-    assert isinstance(task, TrackingTask)
-    names = [task.library.names[c] for c in task.usable_clips]
-    unknown = [c for c in clips if c not in task.library.names]
-    if unknown:
-        raise ValueError(
-            f"clips {unknown} are not in the run's data; its clips: {', '.join(names)}"
-        )
+    task = run_tracking_task(load_run(run, checkpoint)[0])
     out = Path(out_dir) if out_dir is not None else Path(run) / "videos"
     paths = []
-    for name in clips or names:
-        r = rollout_clip(run, name, checkpoint, task=task)
+    for r in rollout_clips(run, clips, checkpoint, task):
+        name = r.clip
         path = render_poses(
             task.body, r.qpos, 1.0 / task.control_timestep, out / f"{name}.mp4", r.ref_qpos,
             width=width, height=height, strip=out / f"{name}.png", ghost_offset=ghost_offset,
