@@ -276,14 +276,9 @@ def report(out: Path, seed: int, planner: bool = False) -> None:
 
 def planner_figure(seed: int) -> float:
     """`comic bench planner`'s mean fraction of the clips tracked (benchmarks/planner.py)."""
-    from benchmarks.planner import PlannerConfig, plan_clip
-    from comic.mocap.data import open_library
-    from comic.tasks.tracking import TrackingConfig, TrackingTask
+    from benchmarks.planner import plan_bundled_clips
 
-    lib = open_library("deepmimic")
-    task = TrackingTask(lib, TrackingConfig(num_envs=64, reference_action=True))
-    tracked = [plan_clip(task, c, PlannerConfig(), seed) for c in range(len(lib))]
-    return sum(tracked) / len(tracked)
+    return plan_bundled_clips(seed=seed)["mean"]
 
 
 if __name__ == "__main__":

@@ -111,10 +111,34 @@ def plan_offsets(
     return steps / bound, np.array(kept)
 
 
-def main() -> None:
+def plan_bundled_clips(
+    names: list[str] | None = None,
+    samples: int = 64,
+    config: PlannerConfig = PlannerConfig(),
+    seed: int = 0,
+    verbose: bool = False,
+) -> dict[str, float]:
+    """`plan_clip` on the bundled deepmimic clips `names` (default: all), with 'mean' over them."""
     from comic.mocap.data import open_library
     from comic.tasks.tracking import TrackingConfig
 
+    lib = open_library("deepmimic")
+    names = names or list(lib.names)
+    task = TrackingTask(lib, TrackingConfig(num_envs=samples, reference_action=True))
+    out: dict[str, float] = {}
+    for name in names:
+        t0 = time.perf_counter()
+        out[name] = plan_clip(task, lib.index(name), config, seed)
+        if verbose:
+            print(
+                f"{name:28s} tracked {out[name]:.2f}  ({time.perf_counter() - t0:.0f} s)",
+                flush=True,
+            )
+    out["mean"] = float(np.mean([out[n] for n in names]))
+    return out
+
+
+def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--clips", nargs="+", default=None, help="clip names (default: all)")
     p.add_argument("--samples", type=int, default=64, help="CEM samples (environments)")
@@ -122,16 +146,8 @@ def main() -> None:
     p.add_argument("--sigma", type=float, default=PlannerConfig.sigma)
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()
-    lib = open_library("deepmimic")
-    names = args.clips or list(lib.names)
     config = PlannerConfig(horizon=args.horizon, sigma=args.sigma)
-    task = TrackingTask(lib, TrackingConfig(num_envs=args.samples, reference_action=True))
-    out: dict[str, float] = {}
-    for name in names:
-        t0 = time.perf_counter()
-        out[name] = plan_clip(task, lib.index(name), config, args.seed)
-        print(f"{name:28s} tracked {out[name]:.2f}  ({time.perf_counter() - t0:.0f} s)", flush=True)
-    out["mean"] = float(np.mean([out[n] for n in names]))
+    out = plan_bundled_clips(args.clips, args.samples, config, args.seed, verbose=True)
     print(f"{'mean over clips':28s} tracked {out['mean']:.3f}")
     print_figures(out)
 
