@@ -164,7 +164,7 @@ def test_rollout_clips_are_the_whole_clip_evaluation_clip_by_clip(
         assert r.max_length == clip.num_frames - 5 - 1  # the last 5 frames are only references
         assert 0.0 < r.tracked <= 1.0
         assert r.terminated == (n < r.max_length)
-    per_clip = tr.clip_figures(run, task=eval_task)
+    per_clip = tr.evaluate(run, task=eval_task, per_clip=True)
     for r in rollouts:
         assert per_clip[f"clip/{r.clip}/tracked"] == r.tracked
         assert per_clip[f"clip/{r.clip}/reward_per_step"] == pytest.approx(r.reward.mean())

@@ -268,3 +268,49 @@ def test_train_cli_interrupted_says_how_to_resume(tmp_path, monkeypatch):
         SystemExit, match="none yet; continue with: comic train --run-dir .* --resume"
     ):
         tr.train_cli(task="toy", run_dir=str(tmp_path / "run"))
+
+
+def test_episode_figures_by_hand():
+    """Per-step figures average over all episodes' steps, lengths over episodes."""
+    eps = tr.Episodes(
+        length=np.array([2.0, 4.0]),
+        normalised_length=np.array([0.5, 1.0]),
+        reward_sum=np.array([1.0, 2.0]),
+        term_sums={"a": np.array([0.6, 0.0])},
+        body_pos_error_sum=np.array([0.02, 0.04]),
+        finished=np.array([True, False]),
+    )
+    assert eps.figures() == pytest.approx(
+        {
+            "reward_per_step": 0.5,
+            "episode_length": 3.0,
+            "normalised_episode_length": 0.75,
+            "body_pos_error_cm": 1.0,
+            "episodes": 1.0,
+            "reward/a": 0.1,
+        }
+    )
+
+
+def test_run_episodes_counts_each_env_until_its_episode_ends():
+    """Toy episodes end at the step limit of the task; per env, the return is the sum of the
+    rewards of its own steps and nothing after its end."""
+    task = ToyTrackingTask(3)
+    rewards = []
+
+    def act(obs, first):
+        return np.zeros((3, task.action_size))
+
+    eps = tr.run_episodes(task, act, seed=1)
+    ts = task.reset(1)
+    active = np.ones(3, bool)
+    length = np.zeros(3)
+    while active.any():
+        ts = task.step(np.zeros((3, task.action_size)))
+        rewards.append(np.where(active, ts.reward, 0.0))
+        length += active
+        active &= ~(ts.terminated | ts.truncated)
+    np.testing.assert_array_equal(eps.length, length)
+    np.testing.assert_allclose(eps.reward_sum, np.sum(rewards, axis=0))
+    assert eps.finished.all()
+    assert tr.evaluate_actions(task, act, seed=1) == pytest.approx(eps.figures(), nan_ok=True)

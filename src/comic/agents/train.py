@@ -358,29 +358,61 @@ def mean_policy(
     return act
 
 
-def evaluate_actions(
+@dataclasses.dataclass(frozen=True)
+class Episodes:
+    """One evaluation episode per environment, figure by figure [B]."""
+
+    length: np.ndarray
+    """[B] steps the episode lasted (up to the evaluation's step limit)."""
+    normalised_length: np.ndarray
+    """[B] length over the longest the episode could have been (the task's
+    info['max_episode_length'] at its end), at most 1; NaN if the task gives none or it did
+    not end."""
+    reward_sum: np.ndarray
+    """[B] the episode's return (undiscounted tracking reward)."""
+    term_sums: dict[str, np.ndarray]
+    """Reward term -> [B] its sum over the episode."""
+    body_pos_error_sum: np.ndarray
+    """[B] info['body_pos_error'] (metres) summed over the episode's steps; NaN if absent."""
+    finished: np.ndarray
+    """[B] bool: the episode ended within the step limit."""
+
+    def figures(self) -> dict[str, float]:
+        """The averages over all episodes' steps (reward and terms per step, body position error
+        in cm) and over episodes (length, normalised length); see `evaluate_actions`."""
+        n = max(float(self.length.sum()), 1.0)
+        norm = self.normalised_length
+        out = {
+            "reward_per_step": float(self.reward_sum.sum()) / n,
+            "episode_length": float(self.length.mean()),
+            "normalised_episode_length": float(np.mean(norm))
+            if not np.isnan(norm).all()
+            else math.nan,
+            "body_pos_error_cm": 100.0 * float(self.body_pos_error_sum.sum()) / n,
+            "episodes": float(self.finished.sum()),
+        }
+        out.update({f"reward/{k}": float(v.sum()) / n for k, v in self.term_sums.items()})
+        return out
+
+
+def run_episodes(
     task: BatchedTask,
     act: Callable[[dict[str, np.ndarray], np.ndarray], np.ndarray],
     seed: int,
     max_steps: int = 100_000,
-) -> dict[str, float]:
+) -> Episodes:
     """Run `act(obs, first) -> action [B, A]` (flattened observation groups; first [B]: the
-    observation starts an episode) for one episode per environment.
-
-    Returns the average tracking reward per step, each reward term per step, the mean episode
-    length, the episode length normalised by the longest the episode could have been (the task's
-    info['max_episode_length'] at its end; NaN if the task gives none), the mean body
-    position error in cm (info['body_pos_error'], metres; NaN if absent), over those episodes.
-    """
+    observation starts an episode) for one episode per environment, from `task.reset(seed)`."""
     shapes = dict(task.obs_shapes)
     b = task.num_envs
     ts = task.reset(seed)
     first = np.ones(b, bool)
     active = np.ones(b, bool)
     length = np.zeros(b)
-    reward_sum = 0.0
-    term_sums = {k: 0.0 for k in task.reward_terms}
-    err_sum, err_n = 0.0, 0
+    reward_sum = np.zeros(b)
+    term_sums = {k: np.zeros(b) for k in task.reward_terms}
+    err_sum = np.zeros(b)
+    has_err = True
     norm_len = np.full(b, np.nan)
     steps = 0
     while active.any() and steps < max_steps:
@@ -388,30 +420,42 @@ def evaluate_actions(
         ts = task.step(np.clip(action, -1.0, 1.0))
         steps += 1
         length += active
-        reward_sum += float(np.sum(ts.reward[active]))
-        for k in term_sums:
-            term_sums[k] += float(np.sum(np.asarray(ts.reward_terms[k])[active]))
-        if "body_pos_error" in ts.info:
-            err_sum += float(np.sum(np.asarray(ts.info["body_pos_error"])[active]))
-            err_n += int(active.sum())
+        reward_sum += np.where(active, ts.reward, 0.0)
+        for k, v in term_sums.items():
+            v += np.where(active, ts.reward_terms[k], 0.0)
+        has_err &= "body_pos_error" in ts.info
+        if has_err:
+            err_sum += np.where(active, ts.info["body_pos_error"], 0.0)
         done = (np.asarray(ts.terminated) | np.asarray(ts.truncated)) & active
         if done.any() and "max_episode_length" in ts.info:
             bound = np.asarray(ts.info["max_episode_length"], np.float64)
             norm_len[done] = np.minimum(length[done] / np.maximum(bound[done], 1.0), 1.0)
         active &= ~done
         first = np.asarray(ts.terminated) | np.asarray(ts.truncated)
-    n = float(length.sum())
-    out = {
-        "reward_per_step": reward_sum / max(n, 1.0),
-        "episode_length": float(length.mean()),
-        "normalised_episode_length": float(np.mean(norm_len))
-        if not np.isnan(norm_len).all()
-        else math.nan,
-        "body_pos_error_cm": 100.0 * err_sum / err_n if err_n else math.nan,
-        "episodes": float(b - active.sum()),
-    }
-    out.update({f"reward/{k}": v / max(n, 1.0) for k, v in term_sums.items()})
-    return out
+    return Episodes(
+        length=length,
+        normalised_length=norm_len,
+        reward_sum=reward_sum,
+        term_sums=term_sums,
+        body_pos_error_sum=err_sum if has_err else np.full(b, np.nan),
+        finished=~active,
+    )
+
+
+def evaluate_actions(
+    task: BatchedTask,
+    act: Callable[[dict[str, np.ndarray], np.ndarray], np.ndarray],
+    seed: int,
+    max_steps: int = 100_000,
+) -> dict[str, float]:
+    """Run `act` as `run_episodes` does, one episode per environment.
+
+    Returns the average tracking reward per step, each reward term per step, the mean episode
+    length, the episode length normalised by the longest the episode could have been (the task's
+    info['max_episode_length'] at its end; NaN if the task gives none), the mean body
+    position error in cm (info['body_pos_error'], metres; NaN if absent), over those episodes.
+    """
+    return run_episodes(task, act, seed, max_steps).figures()
 
 
 def evaluate_with_whole_clips(
@@ -422,13 +466,25 @@ def evaluate_with_whole_clips(
     clip_task: BatchedTask | None,
     seed: int,
     step_fn: Callable[..., Any] | None = None,
+    per_clip: bool = False,
 ) -> dict[str, float]:
     """`evaluate_policy` on `task`, and on `clip_task` (a `whole_clip_task`; its episodes are fixed,
-    so it takes no seed) with its headline figures added as 'clip/<figure>'."""
+    so it takes no seed) with its headline figures added as 'clip/<figure>'; `per_clip` adds each
+    clip's episode: the fraction tracked and the reward per step ('clip/<name>/tracked',
+    'clip/<name>/reward_per_step')."""
     out = evaluate_policy(networks, params, obs_stats, task, seed, step_fn=step_fn)
     if clip_task is not None:
-        whole = evaluate_policy(networks, params, obs_stats, clip_task, 0, step_fn=step_fn)
+        act = mean_policy(networks, params, obs_stats, clip_task.num_envs, 0, step_fn)
+        episodes = run_episodes(clip_task, act, 0)
+        whole = episodes.figures()
         out |= {f"clip/{k}": whole[k] for k in EVAL_FIGURES}
+        if per_clip and isinstance(clip_task, TrackingTask):
+            # environment i tracks the i-th usable clip (`TrackingConfig.start_at_clip_start`)
+            for i, c in enumerate(clip_task.usable_clips):
+                name = clip_task.library.names[c]
+                out[f"clip/{name}/tracked"] = float(episodes.normalised_length[i])
+                per_step = episodes.reward_sum[i] / max(episodes.length[i], 1.0)
+                out[f"clip/{name}/reward_per_step"] = float(per_step)
     return out
 
 
@@ -780,14 +836,16 @@ def evaluate(
     num_envs: int | None = None,
     seed: int = 12345,
     task: BatchedTask | None = None,
+    per_clip: bool = False,
 ) -> dict[str, float]:
-    """Evaluate the mean policy of a run's newest (or the given) checkpoint; see `evaluate_policy`."""
+    """Evaluate the mean policy of a run's newest (or the given) checkpoint; see
+    `evaluate_with_whole_clips` (`per_clip` as there)."""
     config, ck = load_run(run_dir, checkpoint)
     task = task if task is not None else build_task(config.task, num_envs or config.eval_envs)
     networks, _, _, eval_step = agent_functions(config.network, spec_from_task(task), None)
     ts = jax.tree_util.tree_map(jnp.asarray, ck["train_state"])
     out = evaluate_with_whole_clips(
-        networks, ts.params, ts.obs_stats, task, whole_clip_task(task), seed, eval_step
+        networks, ts.params, ts.obs_stats, task, whole_clip_task(task), seed, eval_step, per_clip
     )
     return {"env_steps": float(ck["env_steps"]), **out}
 
@@ -899,21 +957,6 @@ def _rollout(
     )
 
 
-def clip_figures(
-    run_dir: str | Path,
-    checkpoint: str | Path | None = None,
-    task: TrackingTask | None = None,
-) -> dict[str, float]:
-    """Per clip of a tracking run: the fraction tracked from its first frame and the reward per
-    step ('clip/<name>/tracked', 'clip/<name>/reward_per_step'), the whole-clip evaluation's
-    episodes one by one (`rollout_clips`; `task` as there)."""
-    out = {}
-    for r in rollout_clips(run_dir, (), checkpoint, task):
-        out[f"clip/{r.clip}/tracked"] = r.tracked
-        out[f"clip/{r.clip}/reward_per_step"] = float(r.reward.mean())
-    return out
-
-
 def json_safe(d: dict[str, Any]) -> dict[str, Any]:
     """NaN and infinities as null, so the output is strict JSON."""
     return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
@@ -1018,9 +1061,7 @@ def eval_cli(
       per_clip: also each clip's tracked fraction and reward per step from its first frame
         (tracking runs; clip/<name>/...).
     """
-    out = evaluate(run, checkpoint=checkpoint, num_envs=num_envs, seed=seed)
-    if per_clip and "clip/normalised_episode_length" in out:  # the run tracks clips
-        out |= clip_figures(run, checkpoint)
+    out = evaluate(run, checkpoint=checkpoint, num_envs=num_envs, seed=seed, per_clip=per_clip)
     for k, v in out.items():
         print(f"{k:32s} {v:.4f}")
     print(json.dumps(json_safe(out)))
