@@ -8,20 +8,21 @@ step), policy inference and learning. Side by side in the same run: physics alon
 stepped with random actions, no networks), so the ratio says what the agent costs on top; and the
 run without the imitation teacher (`--imitation 0`), for what the teacher costs.
 
-    comic bench train            # or: python -m benchmarks.train --steps 61440
+    comic bench train            # or: python -m benchmarks.train --steps 61440 --repeats 3
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
-import json
 import statistics
 import sys
 import tempfile
 import time
 
 import numpy as np
+
+from benchmarks.common import print_figures
 
 
 def physics_only(num_envs: int, steps: int) -> float:
@@ -74,26 +75,55 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--steps", type=int, default=61440, help="measured env steps (after warm-up)")
     p.add_argument("--num-envs", type=int, default=64)
+    p.add_argument(
+        "--repeats",
+        type=int,
+        default=3,
+        help="rounds of (task alone, each training variant), interleaved; figures are medians",
+    )
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
+    if args.repeats < 1:
+        p.error(f"--repeats must be >= 1, got {args.repeats}")
     from comic.agents.vmpo import VMPOConfig
 
     default = VMPOConfig()
-    phys = physics_only(args.num_envs, 200)
-    print(f"task alone, random actions, {args.num_envs} envs: {phys:8.0f} steps/s")
-    out = {"task_only_steps_per_s": phys}
     variants: dict[str, dict] = {"default": {}}
     if default.epochs * default.minibatches > 1:
         variants["one_step_per_batch"] = {"epochs": 1, "minibatches": 1}
     if default.imitation_weight > 0:
         variants["no_teacher"] = {"imitation_weight": 0.0}  # the paper's pure V-MPO
-    for name, kw in variants.items():
-        r = bench_train(args.steps, args.num_envs, **kw)
-        print(f"train [{name}]: {r['steps_per_s']:8.0f} env steps/s; time: physics "
-              f"{r['physics_frac']:.2f}, inference {r['inference_frac']:.2f}, learning "
-              f"{r['learn_frac']:.2f}; ratio to task alone {r['steps_per_s'] / phys:.2f}")  # fmt: skip
-        out.update({f"{name}/{k}": v for k, v in r.items()})
-        out[f"{name}/ratio_to_task_only"] = r["steps_per_s"] / phys
-    print(json.dumps(out))
+    phys: list[float] = []
+    runs: dict[str, list[dict]] = {name: [] for name in variants}
+    for k in range(args.repeats):
+        phys.append(physics_only(args.num_envs, 200))
+        print(f"[{k + 1}/{args.repeats}] task alone, random actions, {args.num_envs} envs: "
+              f"{phys[-1]:8.0f} steps/s", flush=True)  # fmt: skip
+        for name, kw in variants.items():
+            r = bench_train(args.steps, args.num_envs, **kw)
+            runs[name].append(r)
+            print(f"[{k + 1}/{args.repeats}] train [{name}]: {r['steps_per_s']:8.0f} env steps/s; "
+                  f"time: physics {r['physics_frac']:.2f}, inference {r['inference_frac']:.2f}, "
+                  f"learning {r['learn_frac']:.2f}", flush=True)  # fmt: skip
+    out: dict = {"repeats": args.repeats, "task_only_steps_per_s": statistics.median(phys)}
+    print(f"task alone: median {out['task_only_steps_per_s']:.0f} steps/s")
+    for name, rs in runs.items():
+        med = {key: statistics.median(r[key] for r in rs) for key in rs[0]}
+        # each training run against the task alone of its own round, then the median
+        ratio = statistics.median(r["steps_per_s"] / ph for r, ph in zip(rs, phys, strict=True))
+        each = ", ".join(f"{r['steps_per_s']:.0f}" for r in rs)
+        print(f"train [{name}]: median {med['steps_per_s']:.0f} env steps/s ({each}); "
+              f"time: physics "
+              f"{med['physics_frac']:.2f}, inference {med['inference_frac']:.2f}, learning "
+              f"{med['learn_frac']:.2f}; ratio to task alone {ratio:.2f}")  # fmt: skip
+        out.update({f"{name}/{k}": v for k, v in med.items()})
+        out[f"{name}/ratio_to_task_only"] = ratio
+    if "no_teacher" in runs:
+        out["default_over_no_teacher"] = statistics.median(
+            a["steps_per_s"] / b["steps_per_s"]
+            for a, b in zip(runs["default"], runs["no_teacher"], strict=True)
+        )
+        print(f"default / no teacher, median per round: {out['default_over_no_teacher']:.2f}")
+    print_figures(out)
 
 
 if __name__ == "__main__":
