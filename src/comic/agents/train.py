@@ -595,7 +595,7 @@ def train(
     cfg_path = run_dir / "config.json"
     ckpt_path = latest_checkpoint(run_dir)
     if cfg_path.exists():
-        saved = config_from_dict(json.loads(cfg_path.read_text()))
+        saved = run_config(run_dir)
         if not resume:
             raise FileExistsError(
                 f"{run_dir} already holds a run: pass resume=True (--resume) or another run_dir"
@@ -850,15 +850,20 @@ def evaluate(
     return {"env_steps": float(ck["env_steps"]), **out}
 
 
+def run_config(run_dir: str | Path) -> TrainConfig:
+    """The config saved in the run directory `run_dir` (its config.json)."""
+    cfg_path = Path(run_dir) / "config.json"
+    if not cfg_path.exists():
+        raise FileNotFoundError(f"{run_dir}: no config.json, not a comic run directory")
+    return config_from_dict(json.loads(cfg_path.read_text()))
+
+
 def load_run(
     run_dir: str | Path, checkpoint: str | Path | None = None
 ) -> tuple[TrainConfig, dict[str, Any]]:
     """The config of the run in `run_dir` and its newest (or the given) checkpoint."""
     run_dir = Path(run_dir)
-    cfg_path = run_dir / "config.json"
-    if not cfg_path.exists():
-        raise FileNotFoundError(f"{run_dir}: no config.json, not a comic run directory")
-    config = config_from_dict(json.loads(cfg_path.read_text()))
+    config = run_config(run_dir)
     path = Path(checkpoint) if checkpoint is not None else latest_checkpoint(run_dir)
     if path is None or not path.exists():
         raise FileNotFoundError(f"{path or run_dir}: no checkpoint to load")
@@ -1031,8 +1036,7 @@ def train_cli(
     )
     if resume and (Path(run_dir) / "config.json").exists():
         # Continue with the saved config; only the step budget comes from the command line.
-        saved = config_from_dict(json.loads((Path(run_dir) / "config.json").read_text()))
-        config = dataclasses.replace(saved, total_steps=steps)
+        config = dataclasses.replace(run_config(run_dir), total_steps=steps)
     try:
         summary = train(config, resume=resume)
     except KeyboardInterrupt:

@@ -163,9 +163,9 @@ def policy_videos(
     clips) from the clip's first frame, the reference drawn over it, to OUT_DIR/CLIP.mp4, and six
     of its frames to OUT_DIR/CLIP.png (default OUT_DIR: RUN/videos); prints each clip's tracked
     fraction. Returns the MP4 paths."""
-    from comic.agents.train import load_run, rollout_clips, run_tracking_task
+    from comic.agents.train import rollout_clips, run_config, run_tracking_task
 
-    task = run_tracking_task(load_run(run, checkpoint)[0])
+    task = run_tracking_task(run_config(run))
     out = Path(out_dir) if out_dir is not None else Path(run) / "videos"
     paths = []
     for r in rollout_clips(run, clips, checkpoint, task):
