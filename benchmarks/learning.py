@@ -33,14 +33,16 @@ HERE = Path(__file__).resolve().parent
 
 def run_ours(seconds: float, run_dir: Path, seed: int, eval_every: int, num_envs: int) -> None:
     """comic train on one core for `seconds` of wall clock (then interrupted like a Ctrl-C)."""
-    from comic.agents.config import TaskConfig, TrainConfig
-    from comic.agents.train import tracking_config, train
+    import dataclasses
+
+    from comic.agents.config import TrainConfig
+    from comic.agents.train import train
     from comic.mocap.data import open_library
-    from comic.tasks.tracking import TrackingConfig, TrackingTask
+    from comic.tasks.tracking import TrackingConfig, TrackingTask, TrackingTaskConfig
 
     lib = open_library("deepmimic")
     config = TrainConfig(
-        task=TaskConfig(dataset="deepmimic"),
+        task=TrackingTaskConfig(data="deepmimic"),
         num_envs=num_envs,
         total_steps=10**12,
         seed=seed,
@@ -49,8 +51,8 @@ def run_ours(seconds: float, run_dir: Path, seed: int, eval_every: int, num_envs
         progress=False,
     )
     imitate = config.vmpo.imitation_weight > 0
-    task_config = tracking_config(
-        config.task, num_envs=num_envs, nthread=1, reference_action=imitate
+    task_config = dataclasses.replace(
+        config.task.tracking, num_envs=num_envs, nthread=1, reference_action=imitate
     )
     task = TrackingTask(lib, task_config)
     eval_task = TrackingTask(lib, TrackingConfig(num_envs=config.eval_envs, nthread=1))
@@ -86,14 +88,13 @@ def teacher_figures(seed: int, num_envs: int = 32, **teacher: float) -> tuple[fl
     """The FIGURES of the imitation teacher alone, no learning: PD position targets toward the
     reference joint angles (`TrackingConfig.reference_action`; `teacher` overrides its
     teacher_lookahead, teacher_kp, teacher_kd), the line a learner has to pass."""
-    from comic.agents.train import evaluate_actions, whole_clip_task
+    from comic.agents.evaluation import evaluate_actions
     from comic.mocap.data import open_library
-    from comic.tasks.tracking import TrackingConfig, TrackingTask
+    from comic.tasks.tracking import TrackingConfig, TrackingTask, whole_clip_task
 
     config = TrackingConfig(num_envs=num_envs, nthread=1, reference_action=True, **teacher)  # type: ignore[arg-type]
     task = TrackingTask(open_library("deepmimic"), config)
     clip_task = whole_clip_task(task)
-    assert clip_task is not None
 
     def act(obs, first):
         return obs["reference_action"]

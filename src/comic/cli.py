@@ -11,6 +11,7 @@ import sys
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from comic.mocap.data import DEFAULT_DATA  # noqa: E402
 
 BENCHMARKS = ("data", "env", "train", "learning", "teacher", "planner")
 """Modules `benchmarks/<name>.py` of the repository, each with a `main()` whose last line is JSON."""
@@ -37,7 +38,7 @@ def render(
     clip: tuple[str, ...] = (),
     out: str | None = None,
     checkpoint: str | None = None,
-    data: str = "deepmimic",
+    data: str = DEFAULT_DATA,
     width: int = 640,
     height: int = 480,
     ghost_offset: tuple[float, float] = (0.0, 0.0),
@@ -93,10 +94,10 @@ COMMANDS = {
 def _command(name: str) -> object:
     """The function of command `name`, or {subcommand: function} of a group; imported on demand
     (JAX only for the commands that use it)."""
-    if name in ("train", "eval"):
-        from comic.agents.train import eval_cli, train_cli
+    if name == "eval":
+        from comic.agents.commands import eval_cli
 
-        return {"train": train_cli, "eval": eval_cli}[name]
+        return eval_cli
     if name == "render":
         return render
     if name == "data":
@@ -127,6 +128,15 @@ def main(argv: list[str] | None = None) -> None:
             print(f"usage: comic bench {{{','.join(BENCHMARKS)}}} [ARGS]")
             sys.exit(0 if len(argv) > 1 else 2)
         run_benchmark(argv[1], argv[2:])
+        return
+    if argv[0] == "train":
+        from comic.agents.commands import train_cli
+
+        try:
+            train_cli(argv[1:])
+        except ClipError as e:
+            print(f"error: {e}", file=sys.stderr)
+            sys.exit(1)
         return
     command = _command(argv[0])
     prog = f"comic {argv[0]}"

@@ -9,8 +9,11 @@ import jax
 import numpy as np
 import pytest
 
+from comic.agents import actor as ac
+from comic.agents import checkpoints as ckpt
+from comic.agents import evaluation as ev
 from comic.agents import train as tr
-from comic.agents.config import TaskConfig, TrainConfig
+from comic.agents.config import TrainConfig
 from comic.agents.networks import (
     ARCHITECTURES,
     NetworkConfig,
@@ -19,6 +22,9 @@ from comic.agents.networks import (
     spec_from_task,
 )
 from comic.agents.vmpo import VMPOConfig
+from comic.tasks import registry
+from comic.tasks.tracking import TrackingTaskConfig, whole_clip_task
+from comic.viz.rollouts import rollout_clips
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +41,7 @@ def _config(run_dir, arch="mlp", width=16, **kw) -> TrainConfig:
     """A tiny humanoid run: 4 environments, unrolls of 8, no evaluation, no progress bar."""
     base = dict(num_envs=4, unroll_length=8, eval_every_steps=0, eval_envs=2, progress=False)
     return TrainConfig(
-        task=TaskConfig(name="tracking"),
+        task=TrackingTaskConfig(),
         network=NetworkConfig(architecture=arch, width=width, latent_size=8),
         run_dir=str(run_dir),
         **(base | kw),
@@ -45,19 +51,26 @@ def _config(run_dir, arch="mlp", width=16, **kw) -> TrainConfig:
 def test_spec_of_tracking_task(tracking_tasks):
     spec = spec_from_task(tracking_tasks[0])
     assert spec.action_size == 56
-    assert spec.num_clips == 2 and spec.clip_id_is_index and spec.has_time_in_clip
-    assert spec.reward_terms == tracking_tasks[0].reward_terms
+    (task,) = spec.tasks
+    groups = dict(task.groups)
+    assert groups["clip_id"].onehot == 2 and groups["clip_id"].shape == (1,)  # an index
+    assert task.of_role("value") == ("proprio", "reference", "clip_id", "time_in_clip")
+    assert task.of_role("high") == ("proprio", "reference") and task.of_role("low") == ("proprio",)
+    assert task.of_role("learner") == ("reference_action",)
+    assert task.reward_terms == tracking_tasks[0].reward_terms
 
 
 def test_whole_clip_task_has_one_env_per_clip_from_frame_zero(tracking_tasks):
     from comic.tasks.toy import ToyTrackingTask
 
-    clip_task = tr.whole_clip_task(tracking_tasks[1])
+    clip_task = whole_clip_task(tracking_tasks[1])
     assert clip_task is not None and clip_task.num_envs == 2
     clip_task.reset(seed=0)
-    np.testing.assert_array_equal(clip_task.clip_index, [0, 1])  # type: ignore[attr-defined]
-    np.testing.assert_array_equal(clip_task.start_step, 0)  # type: ignore[attr-defined]
-    assert tr.whole_clip_task(ToyTrackingTask(4)) is None
+    np.testing.assert_array_equal(clip_task.clip_index, [0, 1])
+    np.testing.assert_array_equal(clip_task.start_step, 0)
+    (fixed,) = registry.get("tracking").evaluations(tracking_tasks[1])
+    assert fixed.prefix == "clip/" and fixed.task.num_envs == 2
+    assert registry.get("toy").evaluations(ToyTrackingTask(4)) == []
 
 
 @pytest.mark.slow
@@ -78,7 +91,7 @@ def test_updates_on_humanoid_without_nan(arch, tracking_tasks, tmp_path):
     # the whole-clip evaluation: each of the 2 clips once from its first frame
     assert 0.0 < out["eval/clip/normalised_episode_length"] <= 1.0
     assert 1.0 <= out["eval/clip/episode_length"] <= 37 - 6
-    ck = tr.load_checkpoint(tr.latest_checkpoint(tmp_path / arch))
+    ck = ckpt.load_checkpoint(ckpt.latest_checkpoint(tmp_path / arch))
     for leaf in jax.tree_util.tree_leaves(ck["train_state"]):
         assert np.all(np.isfinite(leaf))
     rows = (tmp_path / arch / "metrics.csv").read_text().splitlines()
@@ -93,13 +106,13 @@ def test_resume_on_humanoid_is_exact(tracking_tasks, tmp_path):
     tr.train(cfg, task=task, eval_task=eval_task)
     part = dataclasses.replace(cfg, run_dir=str(tmp_path / "part"), total_steps=2 * 32)
     tr.train(part, task=task, eval_task=eval_task)
-    ck = tr.load_checkpoint(tr.latest_checkpoint(tmp_path / "part"))
-    assert ck["task"][0] == "state"
+    ck = ckpt.load_checkpoint(ckpt.latest_checkpoint(tmp_path / "part"))
+    assert ck["tasks"]["tracking"][0] == "state"
     tr.train(
         dataclasses.replace(part, total_steps=4 * 32), resume=True, task=task, eval_task=eval_task
     )
-    full = tr.load_checkpoint(tr.latest_checkpoint(tmp_path / "full"))["train_state"]
-    resumed = tr.load_checkpoint(tr.latest_checkpoint(tmp_path / "part"))["train_state"]
+    full = ckpt.load_checkpoint(ckpt.latest_checkpoint(tmp_path / "full"))["train_state"]
+    resumed = ckpt.load_checkpoint(ckpt.latest_checkpoint(tmp_path / "part"))["train_state"]
     jax.tree_util.tree_map(np.testing.assert_array_equal, full, resumed)
 
 
@@ -128,12 +141,13 @@ def test_actor_keeps_the_teacher_out_of_next_obs(tracking_tasks):
     (next_obs) has every other group."""
     task = tracking_tasks[0]
     nets = make_networks(NetworkConfig(width=16, latent_size=8), spec_from_task(task))
-    actor = tr.Actor(nets, task)
+    actor = ac.Actor(nets, task)
     traj, _, _ = actor.unroll(
         nets.init(jax.random.key(0)), init_obs_stats(nets.spec), actor.initial_state(0), 3
     )
-    assert traj.obs["reference_action"].shape == (3, 4, 56)
-    assert set(traj.next_obs) == set(traj.obs) - {"reference_action"}
+    obs, next_obs = traj.obs["tracking"], traj.next_obs["tracking"]
+    assert obs["reference_action"].shape == (3, 4, 56)
+    assert set(next_obs) == set(obs) - {"reference_action"}
 
 
 def test_rollout_clips_are_the_whole_clip_evaluation_clip_by_clip(
@@ -144,13 +158,13 @@ def test_rollout_clips_are_the_whole_clip_evaluation_clip_by_clip(
     task, eval_task = tracking_tasks
     run = tmp_path / "run"
     tr.train(_config(run, total_steps=32), task=task, eval_task=eval_task)
-    ck = tr.load_checkpoint(tr.latest_checkpoint(run))
+    ck = ckpt.load_checkpoint(ckpt.latest_checkpoint(run))
     nets = make_networks(NetworkConfig(width=16, latent_size=8), spec_from_task(eval_task))
     ts = ck["train_state"]
-    whole = tr.evaluate_policy(nets, ts.params, ts.obs_stats, tr.whole_clip_task(eval_task), 0)
-    rollouts = tr.rollout_clips(run, task=eval_task)
+    whole = ev.evaluate_policy(nets, ts.params, ts.obs_stats, whole_clip_task(eval_task), 0)
+    rollouts = rollout_clips(run, task=eval_task)
     assert [r.clip for r in rollouts] == list(lib2020.names)
-    again = tr.rollout_clips(run, (lib2020.names[1],), task=eval_task)[0]
+    again = rollout_clips(run, (lib2020.names[1],), task=eval_task)[0]
     np.testing.assert_array_equal(again.qpos, rollouts[1].qpos)  # alone as in the batch
     assert np.mean([len(r.reward) for r in rollouts]) == whole["episode_length"]
     assert np.mean([r.tracked for r in rollouts]) == pytest.approx(
@@ -164,9 +178,9 @@ def test_rollout_clips_are_the_whole_clip_evaluation_clip_by_clip(
         assert r.max_length == clip.num_frames - 5 - 1  # the last 5 frames are only references
         assert 0.0 < r.tracked <= 1.0
         assert r.terminated == (n < r.max_length)
-    per_clip = tr.evaluate(run, task=eval_task, per_clip=True)
+    per_clip = ev.evaluate(run, task=eval_task, per_clip=True)
     for r in rollouts:
         assert per_clip[f"clip/{r.clip}/tracked"] == r.tracked
         assert per_clip[f"clip/{r.clip}/reward_per_step"] == pytest.approx(r.reward.mean())
     with pytest.raises(ValueError, match=r"\['nope'\] are not in the run's data"):
-        tr.rollout_clips(run, ("nope",), task=eval_task)
+        rollout_clips(run, ("nope",), task=eval_task)

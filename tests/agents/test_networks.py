@@ -9,10 +9,23 @@ import pytest
 
 from comic.agents import networks as nw
 from comic.agents.distributions import Gaussian, Mixture
+from comic.tasks.types import HIGH, LOW, VALUE, ObsGroup
 
-TINY = nw.AgentSpec(
-    proprio_size=3, reference_size=4, action_size=2, reward_terms=("a", "b"), num_clips=3
-)
+
+def _spec(proprio=3, reference=4, actions=2, terms=("a", "b"), clips=3, index=False):
+    """One task of the tracking task's layout: proprio and reference seen by the high level,
+    proprio by the low level, both and a clip id (one-hot, or an index) by the value."""
+    groups = {
+        "proprio": ObsGroup((proprio,), (HIGH, LOW, VALUE), normalize=True),
+        "reference": ObsGroup((reference,), (HIGH, VALUE), normalize=True),
+        "clip_id": ObsGroup((1,), (VALUE,), onehot=clips)
+        if index
+        else ObsGroup((clips,), (VALUE,)),
+    }
+    return nw.single_task_spec(actions, terms, groups)
+
+
+TINY = _spec()
 
 
 def _tiny(arch: str) -> nw.Networks:
@@ -21,9 +34,7 @@ def _tiny(arch: str) -> nw.Networks:
 
 @pytest.mark.parametrize("preset", ["cpu", "paper"])
 def test_low_level_parameter_counts_are_similar(preset):
-    spec = nw.AgentSpec(
-        proprio_size=180, reference_size=900, action_size=56, reward_terms=("r",) * 5, num_clips=40
-    )
+    spec = _spec(proprio=180, reference=900, actions=56, terms=("r",) * 5, clips=40)
     counts = {}
     for arch in nw.ARCHITECTURES:
         n = nw.make_networks(nw.NetworkConfig(architecture=arch, preset=preset), spec)
@@ -106,16 +117,13 @@ def test_value_heads_and_clip_one_hot():
         "reference": jnp.zeros((4, 4)),
         "clip_id": jax.nn.one_hot(jnp.arange(4) % 3, 3),
     }
-    v = n.value(params, obs)
+    v = n.value(params, "task", obs)
     assert v.shape == (4, 2)
     assert not np.allclose(v[0], v[1])  # the clip id changes the value
     np.testing.assert_allclose(v[0], v[3])  # same clip, same state
-    idx = nw.make_networks(
-        nw.NetworkConfig(width=16, latent_size=4),
-        nw.AgentSpec(3, 4, 2, ("a", "b"), num_clips=3, clip_id_is_index=True),
-    )
+    idx = nw.make_networks(nw.NetworkConfig(width=16, latent_size=4), _spec(index=True))
     obs_idx = dict(obs, clip_id=jnp.arange(4)[:, None] % 3)
-    np.testing.assert_allclose(idx.value(params, obs_idx), v, atol=1e-6)
+    np.testing.assert_allclose(idx.value(params, "task", obs_idx), v, atol=1e-6)
 
 
 def test_config_validation():
@@ -132,15 +140,14 @@ def test_observation_statistics_merge_and_normalise():
     stats = nw.init_obs_stats(TINY)
     x = jnp.asarray(a["proprio"], jnp.float32)
     np.testing.assert_allclose(
-        nw.normalize_obs({**a, "proprio": x}, stats)["proprio"], x
+        nw.normalize_obs({"task": {**a, "proprio": x}}, stats, TINY)["task"]["proprio"], x
     )  # no data: identity
-    stats = nw.update_obs_stats(nw.update_obs_stats(stats, a), b)
+    stats = nw.update_obs_stats(nw.update_obs_stats(stats, {"task": a}, TINY), {"task": b}, TINY)
     both = np.concatenate([a["proprio"], b["proprio"]]).reshape(-1, 3)
-    assert float(stats.count) == 30
+    assert float(stats.counts["proprio"]) == 30
     np.testing.assert_allclose(stats.mean["proprio"], both.mean(0), rtol=1e-5)
     np.testing.assert_allclose(stats.m2["proprio"] / 30, both.var(0), rtol=1e-4)
-    z = nw.normalize_obs({"proprio": jnp.asarray(both), "reference": jnp.zeros((30, 4))}, stats)[
-        "proprio"
-    ]
+    obs = {"task": {"proprio": jnp.asarray(both), "reference": jnp.zeros((30, 4))}}
+    z = nw.normalize_obs(obs, stats, TINY)["task"]["proprio"]
     np.testing.assert_allclose(np.mean(z, 0), 0.0, atol=1e-5)
     np.testing.assert_allclose(np.std(z, 0), 1.0, rtol=1e-4)

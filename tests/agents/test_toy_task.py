@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from comic.tasks.toy import ToyTaskConfig, ToyTrackingTask, position_reward
+from comic.tasks.toy import REWARD_WEIGHTS, ToyTaskConfig, ToyTrackingTask, position_reward
 
 
 def _perfect_action(task: ToyTrackingTask) -> np.ndarray:
@@ -33,13 +33,12 @@ def test_tracking_perfectly_truncates_at_clip_end_with_full_reward():
     ended_total = 0
     for _ in range(2 * task.config.clip_length):
         ts = task.step(_perfect_action(task))
-        np.testing.assert_allclose(ts.reward_terms["position"], 1.0, atol=1e-9)
-        w = task.reward_weights
+        # terms are weighted contributions: the position kernel is 1 on the reference
         np.testing.assert_allclose(
-            ts.reward,
-            w["position"] * ts.reward_terms["position"]
-            + w["velocity"] * ts.reward_terms["velocity"],
-            rtol=1e-6,
+            ts.reward_terms["position"], REWARD_WEIGHTS["position"], atol=1e-6
+        )
+        np.testing.assert_allclose(
+            ts.reward, ts.reward_terms["position"] + ts.reward_terms["velocity"], rtol=1e-6
         )
         assert not ts.terminated.any()
         left = left - 1

@@ -10,11 +10,16 @@ import jax
 import numpy as np
 import pytest
 
+from comic.agents import actor as ac
+from comic.agents import checkpoints as ckpt
+from comic.agents import commands
+from comic.agents import evaluation as ev
 from comic.agents import train as tr
-from comic.agents.config import TaskConfig, TrainConfig, config_from_dict, config_to_dict
+from comic.agents.config import TrainConfig, config_from_dict, config_to_dict
 from comic.agents.networks import NetworkConfig, init_obs_stats, make_networks, spec_from_task
 from comic.agents.vmpo import VMPOConfig
-from comic.tasks.toy import ToyTrackingTask
+from comic.tasks.toy import ToyTaskConfig, ToyTrackingTask
+from comic.tasks.tracking import TrackingConfig, TrackingTaskConfig
 
 FAST_VMPO = VMPOConfig(
     discount=0.9, learning_rate=1e-3, epsilon_mean=0.05, epsilon_cov=1e-3, target_period=5
@@ -23,7 +28,7 @@ FAST_VMPO = VMPOConfig(
 
 def _config(tmp_path, name="run", arch="mlp", **kw) -> TrainConfig:
     base = dict(
-        task=TaskConfig(name="toy"),
+        task=ToyTaskConfig(),
         network=NetworkConfig(architecture=arch, width=32, latent_size=4),
         vmpo=FAST_VMPO,
         num_envs=8,
@@ -41,7 +46,7 @@ def _config(tmp_path, name="run", arch="mlp", **kw) -> TrainConfig:
 
 
 def _params(run_dir):
-    ck = tr.load_checkpoint(tr.latest_checkpoint(run_dir))
+    ck = ckpt.load_checkpoint(ckpt.latest_checkpoint(run_dir))
     return ck["train_state"].params
 
 
@@ -119,30 +124,32 @@ def test_checkpoint_round_trip_and_evaluate(tmp_path, capsys):
     files = sorted((run / "checkpoints").glob("*.pkl"))
     assert [f.name for f in files] == ["step_000000000128.pkl"]
     assert not list((run / "checkpoints").glob("*.tmp"))
-    ck = tr.load_checkpoint(files[0])
+    ck = ckpt.load_checkpoint(files[0])
     again = tmp_path / "again"
-    tr.save_checkpoint(again, ck, keep=1)
-    ck2 = tr.load_checkpoint(tr.latest_checkpoint(again))
+    ckpt.save_checkpoint(again, ck, keep=1)
+    ck2 = ckpt.load_checkpoint(ckpt.latest_checkpoint(again))
     jax.tree_util.tree_map(np.testing.assert_array_equal, ck["train_state"], ck2["train_state"])
-    assert ck2["env_steps"] == 128 and ck2["task"] == ck["task"]
+    assert ck2["env_steps"] == 128 and ck2["tasks"] == ck["tasks"]
 
     task = ToyTrackingTask(4)
     nets = make_networks(cfg.network, spec_from_task(task))
-    direct = tr.evaluate_policy(
+    direct = ev.evaluate_policy(
         nets, ck["train_state"].params, ck["train_state"].obs_stats, task, seed=5
     )
-    via_run = tr.evaluate(run, seed=5)
+    via_run = ev.evaluate(run, seed=5)
     assert via_run["env_steps"] == 128
     for k, v in direct.items():
         assert via_run[k] == pytest.approx(v), k
-    tr.eval_cli(str(run), seed=5)
+    commands.eval_cli(str(run), seed=5)
     last = capsys.readouterr().out.strip().splitlines()[-1]
     parsed = json.loads(last, parse_constant=lambda c: pytest.fail(f"non-JSON constant {c}"))
     assert parsed["reward_per_step"] == pytest.approx(direct["reward_per_step"])
-    assert tr.json_safe({"a": float("nan"), "b": 1.0}) == {"a": None, "b": 1.0}
+    assert ckpt.json_safe({"a": float("nan"), "b": 1.0}) == {"a": None, "b": 1.0}
     assert "clip/" not in last  # no per-clip figures: the toy task has no clips to track
+    from comic.viz.rollouts import rollout_clips
+
     with pytest.raises(ValueError, match="'toy' run, not a tracking run"):
-        tr.rollout_clips(run)
+        rollout_clips(run)
 
 
 def test_config_json_round_trip_and_validation(tmp_path):
@@ -150,16 +157,31 @@ def test_config_json_round_trip_and_validation(tmp_path):
     assert config_from_dict(json.loads(json.dumps(config_to_dict(cfg)))) == cfg
     with pytest.raises(ValueError, match="unknown"):
         config_from_dict({**config_to_dict(cfg), "learning_rat": 1.0})
-    # a run saved before the imitation teacher existed resumes without it
-    old = config_to_dict(cfg)
+    tracking = dataclasses.replace(cfg, task=TrackingTaskConfig(subset="x"))
+    assert config_from_dict(json.loads(json.dumps(config_to_dict(tracking)))) == tracking
+    # a run saved before the imitation teacher existed (config format 1) resumes without it
+    old = {k: v for k, v in config_to_dict(cfg).items() if k != "version"}
+    old["task"] = {"name": "tracking", "dataset": "deepmimic", "subset": None, "toy_num_clips": 4}
     del old["vmpo"]["imitation_weight"], old["vmpo"]["imitation_updates"]
     assert config_from_dict(old).vmpo.imitation_weight == 0.0
     assert cfg.vmpo.imitation_weight == 1.0
     # one saved before the teacher had feedback resumes with the open-loop teacher
-    del old["task"]["teacher_kp"], old["task"]["teacher_kd"], old["task"]["teacher_lookahead"]
-    task = config_from_dict(old).task
+    task = config_from_dict(old).task.tracking
     assert (task.teacher_lookahead, task.teacher_kp, task.teacher_kd) == (1, 0.0, 0.0)
-    assert (cfg.task.teacher_lookahead, cfg.task.teacher_kp, cfg.task.teacher_kd) == (2, 1.0, 1.0)
+    new = TrackingConfig()
+    assert (new.teacher_lookahead, new.teacher_kp, new.teacher_kd) == (2, 1.0, 1.0)
+    # format 1 toy runs, and fields renamed since
+    old_toy = dict(old, task={"name": "toy", "dataset": "deepmimic", "toy_num_clips": 3})
+    old_toy["eval_whole_clips"] = False
+    back = config_from_dict(old_toy)
+    assert back.task == ToyTaskConfig(num_clips=3) and back.task_evaluations is False
+    # a config of this format missing a field names it and the version
+    current = config_to_dict(cfg)
+    del current["vmpo"]["beta"]
+    with pytest.raises(ValueError, match=r"format version 2\) lacks VMPOConfig fields \['beta'\]"):
+        config_from_dict(current)
+    with pytest.raises(ValueError, match="format version 9"):
+        config_from_dict({**config_to_dict(cfg), "version": 9})
     with pytest.raises(ValueError, match="num_envs"):
         _config(tmp_path, num_envs=0)
 
@@ -168,20 +190,19 @@ def test_truncation_bootstrap_data_reaches_learner(tmp_path):
     """The actor stores the episode's final observation (not the reset one) for bootstrapping."""
     task = ToyTrackingTask(4)
     nets = make_networks(NetworkConfig(width=16, latent_size=4), spec_from_task(task))
-    actor = tr.Actor(nets, task)
+    actor = ac.Actor(nets, task)
     state = actor.initial_state(0)
     stats0 = init_obs_stats(nets.spec)
     traj, state, stats = actor.unroll(nets.init(jax.random.key(0)), stats0, state, 40)
-    done = (traj.terminated + traj.truncated) > 0
+    done = (traj.terminated["toy"] + traj.truncated["toy"]) > 0
     assert done.any() and stats.episode_lengths
     t, b = np.argwhere(done)[0]
     # After a reset the next observation starts a new episode: next_obs (final) differs from obs[t+1].
     assert traj.first[t + 1, b] == 1
-    assert not np.allclose(traj.next_obs["proprio"][t, b], traj.obs["proprio"][t + 1, b])
+    obs, next_obs = traj.obs["toy"]["proprio"], traj.next_obs["toy"]["proprio"]
+    assert not np.allclose(next_obs[t, b], obs[t + 1, b])
     not_done = np.argwhere(~done[:-1])[0]
-    np.testing.assert_array_equal(
-        traj.next_obs["proprio"][tuple(not_done)], traj.obs["proprio"][not_done[0] + 1, not_done[1]]
-    )
+    np.testing.assert_array_equal(next_obs[tuple(not_done)], obs[not_done[0] + 1, not_done[1]])
 
 
 class _UnsavableToy(ToyTrackingTask):
@@ -192,7 +213,9 @@ class _UnsavableToy(ToyTrackingTask):
 def test_resume_with_a_task_that_cannot_be_saved_warns(tmp_path):
     cfg = _config(tmp_path, total_steps=64)
     tr.train(cfg, task=_UnsavableToy(8), eval_task=ToyTrackingTask(4))
-    assert tr.load_checkpoint(tr.latest_checkpoint(tmp_path / "run"))["task"] == ("none", None)
+    assert ckpt.load_checkpoint(ckpt.latest_checkpoint(tmp_path / "run"))["tasks"] == {
+        "toy": ("none", None)
+    }
     with pytest.warns(UserWarning, match="not identical"):
         out = tr.train(
             dataclasses.replace(cfg, total_steps=128),
@@ -226,37 +249,60 @@ def test_take_envs_slices_unrolls_and_carry():
     t, b = 3, 4
     x = np.arange(t * b).reshape(t, b).astype(np.float32)
     traj = Trajectory(
-        obs={"proprio": x[..., None]},
-        next_obs={"proprio": x[..., None] + 100},
+        obs={"a": {"proprio": x[..., None]}},
+        next_obs={"a": {"proprio": x[..., None] + 100}},
+        reward_terms={"a": x[..., None]},
+        terminated={"a": x},
+        truncated={"a": x},
         action=x[..., None],
         latent_noise=x[..., None],
-        reward_terms=x[..., None],
-        terminated=x,
-        truncated=x,
+        latent=x[..., None],
         first=x,
         carry=(np.arange(b * 2).reshape(b, 2),),
     )
-    mb = take_envs(traj, np.array([2, 0]))
-    np.testing.assert_array_equal(mb.terminated, x[:, [2, 0]])
-    np.testing.assert_array_equal(mb.obs["proprio"][..., 0], x[:, [2, 0]])
-    np.testing.assert_array_equal(mb.next_obs["proprio"][1, 0, 0], 100 + x[1, 2])
+    mb = take_envs(traj, {"a": np.array([2, 0])})
+    np.testing.assert_array_equal(mb.terminated["a"], x[:, [2, 0]])
+    np.testing.assert_array_equal(mb.obs["a"]["proprio"][..., 0], x[:, [2, 0]])
+    np.testing.assert_array_equal(mb.next_obs["a"]["proprio"][1, 0, 0], 100 + x[1, 2])
     np.testing.assert_array_equal(mb.carry[0], [[4, 5], [0, 1]])
+    # two tasks: each task's fields by its own rows, the shared ones by the rows in the batch
+    two = traj._replace(
+        obs={"a": {"p": x[:, :3, None]}, "b": {"p": x[:, 3:, None]}},
+        next_obs={"a": {}, "b": {}},
+        reward_terms={"a": x[:, :3, None], "b": x[:, 3:, None]},
+        terminated={"a": x[:, :3], "b": x[:, 3:]},
+        truncated={"a": x[:, :3], "b": x[:, 3:]},
+    )
+    mb = take_envs(two, {"a": np.array([1]), "b": np.array([0])})
+    np.testing.assert_array_equal(mb.obs["a"]["p"][..., 0], x[:, [1]])
+    np.testing.assert_array_equal(mb.obs["b"]["p"][..., 0], x[:, [3]])
+    np.testing.assert_array_equal(mb.first, x[:, [1, 3]])
+    np.testing.assert_array_equal(mb.carry[0], [[2, 3], [6, 7]])
 
 
 def test_train_cli_saves_the_teacher_options(tmp_path, capsys):
+    """The options come from the dataclasses (prefixes left out); the tracking task's teacher
+    options land in its TrackingConfig, and a task without a teacher saves no imitation weight."""
+    config, resume = commands.parse_train_args(
+        ["--teacher-lookahead", "1", "--teacher-kp", "0", "--teacher-kd", "0.5", "--beta", "2e-4"]
+    )
+    teacher = config.task.tracking
+    assert (teacher.teacher_lookahead, teacher.teacher_kp, teacher.teacher_kd) == (1, 0, 0.5)
+    assert config.vmpo.beta == 2e-4 and config.vmpo.imitation_weight == 1.0 and not resume
     run = tmp_path / "cli"
-    tr.train_cli(
-        task="toy", steps=64, num_envs=8, unroll_length=8, eval_every_steps=0, run_dir=str(run),
-        teacher_lookahead=1, teacher_kp=0.0, teacher_kd=0.5,
+    commands.train_cli(
+        ["--task", "toy", "--steps", "64", "--num-envs", "8", "--unroll-length", "8",
+         "--eval-every-steps", "0", "--run-dir", str(run), "--num-clips", "3"]
     )  # fmt: skip
     saved = config_from_dict(json.loads((run / "config.json").read_text()))
-    assert (saved.task.teacher_lookahead, saved.task.teacher_kp, saved.task.teacher_kd) == (
-        1,
-        0,
-        0.5,
-    )
+    assert saved.task == ToyTaskConfig(num_clips=3)
     assert saved.vmpo.imitation_weight == 0.0  # the toy task has no teacher
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["env_steps"] >= 64
+    # resume takes the saved config as its defaults: the printed command finishes the budget
+    again, resume = commands.parse_train_args(["--run-dir", str(run), "--resume"])
+    assert resume and again == saved
+    more, _ = commands.parse_train_args(["--run-dir", str(run), "--resume", "--steps", "128"])
+    assert more == dataclasses.replace(saved, total_steps=128)
 
 
 def test_train_cli_interrupted_says_how_to_resume(tmp_path, monkeypatch):
@@ -267,12 +313,12 @@ def test_train_cli_interrupted_says_how_to_resume(tmp_path, monkeypatch):
     with pytest.raises(
         SystemExit, match="none yet; continue with: comic train --run-dir .* --resume"
     ):
-        tr.train_cli(task="toy", run_dir=str(tmp_path / "run"))
+        commands.train_cli(["--task", "toy", "--run-dir", str(tmp_path / "run")])
 
 
 def test_episode_figures_by_hand():
     """Per-step figures average over all episodes' steps, lengths over episodes."""
-    eps = tr.Episodes(
+    eps = ev.Episodes(
         length=np.array([2.0, 4.0]),
         normalised_length=np.array([0.5, 1.0]),
         reward_sum=np.array([1.0, 2.0]),
@@ -301,7 +347,7 @@ def test_run_episodes_counts_each_env_until_its_episode_ends():
     def act(obs, first):
         return np.zeros((3, task.action_size))
 
-    eps = tr.run_episodes(task, act, seed=1)
+    eps = ev.run_episodes(task, act, seed=1)
     ts = task.reset(1)
     active = np.ones(3, bool)
     length = np.zeros(3)
@@ -313,4 +359,4 @@ def test_run_episodes_counts_each_env_until_its_episode_ends():
     np.testing.assert_array_equal(eps.length, length)
     np.testing.assert_allclose(eps.reward_sum, np.sum(rewards, axis=0))
     assert eps.finished.all()
-    assert tr.evaluate_actions(task, act, seed=1) == pytest.approx(eps.figures(), nan_ok=True)
+    assert ev.evaluate_actions(task, act, seed=1) == pytest.approx(eps.figures(), nan_ok=True)

@@ -177,8 +177,14 @@ def test_imitation_weight_decays_linearly_to_zero():
 
 def test_imitation_loss_is_the_squared_distance_of_the_mode_to_the_teacher():
     from comic.agents import networks as nw
+    from comic.tasks.types import HIGH, LEARNER, LOW, VALUE, ObsGroup
 
-    spec = nw.AgentSpec(proprio_size=3, reference_size=4, action_size=2, reward_terms=("a", "b"))
+    groups = {
+        "proprio": ObsGroup((3,), (HIGH, LOW, VALUE), normalize=True),
+        "reference": ObsGroup((4,), (HIGH, VALUE), normalize=True),
+        "reference_action": ObsGroup((2,), (LEARNER,)),
+    }
+    spec = nw.single_task_spec(2, ("a", "b"), groups)
     n = nw.make_networks(nw.NetworkConfig(width=16, latent_size=4), spec)
     params = n.init(jax.random.PRNGKey(0))
     t, b = 3, 2
@@ -190,24 +196,26 @@ def test_imitation_loss_is_the_squared_distance_of_the_mode_to_the_teacher():
     teacher = jnp.asarray(rng.uniform(-1, 1, size=(t, b, 2)), jnp.float32)
     zeros = jnp.zeros((t, b))
     traj = vmpo.Trajectory(
-        obs=obs | {"reference_action": teacher},
-        next_obs=obs,
+        obs={"task": obs | {"reference_action": teacher}},
+        next_obs={"task": obs},
+        reward_terms={"task": jnp.ones((t, b, 2))},
+        terminated={"task": zeros},
+        truncated={"task": zeros},
         action=jnp.zeros((t, b, 2)),
         latent_noise=jnp.zeros((t, b, 4)),  # z is the encoder mean
-        reward_terms=jnp.ones((t, b, 2)),
-        terminated=zeros,
-        truncated=zeros,
+        latent=jnp.zeros((t, b, 4)),
         first=zeros.at[0].set(1.0),
         carry=(),
     )
     cfg = vmpo.VMPOConfig()
-    z = n.encode(params, obs).mean
+    duals = {"task": _duals()}
+    z = n.encode(params, "task", obs).mean
     mean = n.low_level_unroll(params, obs["proprio"], z, traj.first, ()).mean
     expected = np.mean(np.sum((np.asarray(mean) - np.asarray(teacher)) ** 2, axis=-1))
-    loss0, diag = vmpo.agent_loss(params, _duals(), params, traj, n, cfg, 0.0)
-    loss3, _ = vmpo.agent_loss(params, _duals(), params, traj, n, cfg, 3.0)
+    loss0, diag = vmpo.agent_loss(params, duals, params, traj, n, cfg, 0.0)
+    loss3, _ = vmpo.agent_loss(params, duals, params, traj, n, cfg, 3.0)
     assert float(diag.imitation_loss) == pytest.approx(expected, rel=1e-5)
     assert float(loss3 - loss0) == pytest.approx(3.0 * expected, rel=1e-4)
-    no_teacher = traj._replace(obs=obs)
-    _, diag = vmpo.agent_loss(params, _duals(), params, no_teacher, n, cfg, 3.0)
+    no_teacher = traj._replace(obs={"task": obs})
+    _, diag = vmpo.agent_loss(params, duals, params, no_teacher, n, cfg, 3.0)
     assert np.isnan(diag.imitation_loss)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from benchmarks.planner import PlannerConfig, broadcast_state, plan_clip
-from comic.agents.train import evaluate_actions, whole_clip_task
-from comic.tasks.tracking import TrackingConfig, TrackingTask
+from comic.agents.evaluation import evaluate_actions
+from comic.tasks.tracking import TrackingConfig, TrackingTask, whole_clip_task
 
 
 @pytest.fixture(scope="module")

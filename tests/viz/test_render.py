@@ -61,15 +61,18 @@ def test_comic_render_run_writes_one_video_per_clip(lib2020, tmp_path, capsys):
     it tracked, and its tracked fraction printed."""
     import imageio.v3 as iio
 
-    from comic.agents.config import TaskConfig, TrainConfig
+    from comic.agents.commands import eval_cli
+    from comic.agents.config import TrainConfig
     from comic.agents.networks import NetworkConfig
-    from comic.agents.train import eval_cli, rollout_clips, train
+    from comic.agents.train import train
     from comic.cli import render
+    from comic.tasks.tracking import TrackingTaskConfig
+    from comic.viz.rollouts import rollout_clips
 
     lib2020.save(tmp_path / "clips")
     run = tmp_path / "run"
     config = TrainConfig(
-        task=TaskConfig(dataset=str(tmp_path / "clips")),
+        task=TrackingTaskConfig(data=str(tmp_path / "clips")),
         network=NetworkConfig(width=16, latent_size=8),
         num_envs=2,
         unroll_length=8,

@@ -1,56 +1,44 @@
-"""Configuration of skill learning by tracking (paper sections 3 and 5): one frozen tree of dataclasses.
+"""Configuration of a training run (paper sections 3 and 5): one frozen tree of dataclasses.
 
-`TrainConfig` composes the task, the networks (`NetworkConfig`) and the learner (`VMPOConfig`); it
-is saved as `config.json` in the run directory and read back by `config_from_dict`.
+`TrainConfig` composes the task's options (the options dataclass its registry entry names: for
+tracking `TrackingTaskConfig`, its clips and the `TrackingConfig`), the networks (`NetworkConfig`)
+and the learner (`VMPOConfig`). Each option is declared once, in its dataclass, with its default
+and its documentation; `comic train`'s options are generated from the tree (`comic.agents.commands`).
+It is saved as `config.json` in the run directory (`config_to_dict`, with a format version) and read
+back by `config_from_dict`, which also reads the configs of runs saved by earlier versions.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
+import types
+import typing
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Annotated, Any, Generic, TypeVar
+
+from tyro.conf import arg
 
 from comic.agents.networks import NetworkConfig
 from comic.agents.vmpo import VMPOConfig
-from comic.tasks.tracking import TrackingConfig
+from comic.tasks import registry
 
-TaskName = Literal["tracking", "toy"]
+T = TypeVar("T")
+
+CONFIG_VERSION = 2
+"""The format of config.json: 1 (no 'version' key) before tasks had a registry, 2 since."""
 
 
-@dataclass(frozen=True)
-class TaskConfig:
-    """Which task to train on, and its data."""
-
-    name: TaskName = "tracking"
-    """'tracking' (the humanoid mocap tracking task) or 'toy' (the point-mass task of `comic.tasks.toy`)."""
-    dataset: str = "deepmimic"
-    """A bundled data set name ('deepmimic') or a path to a clip file (e.g. dm_control's cmu_2020 HDF5)."""
-    subset: str | None = None
-    """Clip subset of the data set (e.g. 'walk_tiny', 'locomotion_small'); None takes all clips."""
-    toy_num_clips: int = 4
-    """Number of reference circles of the toy task."""
-    teacher_lookahead: int = TrackingConfig.teacher_lookahead
-    """The imitation teacher's target frame, control steps ahead (`TrackingConfig`)."""
-    teacher_kp: float = TrackingConfig.teacher_kp
-    """The teacher's feedback on the joint angle error (`TrackingConfig`; 0 with kd 0: open loop)."""
-    teacher_kd: float = TrackingConfig.teacher_kd
-    """The teacher's feedback on the joint speed error (`TrackingConfig`)."""
-
-    def __post_init__(self) -> None:
-        if self.name not in ("tracking", "toy"):
-            raise ValueError(f"task name must be 'tracking' or 'toy', got {self.name!r}")
-        if not self.dataset:
-            raise ValueError("dataset must name a bundled data set or a file")
-        if self.toy_num_clips < 1:
-            raise ValueError(f"toy_num_clips must be >= 1, got {self.toy_num_clips}")
+def _default_task_options() -> Any:
+    return registry.get(registry.DEFAULT_TASK).config_type()
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(Generic[T]):
     """A training run: task, networks, learner, actor batch, schedule and outputs."""
 
-    task: TaskConfig = field(default_factory=TaskConfig)
-    """The task and its data."""
+    task: T = field(default_factory=_default_task_options)  # type: ignore[assignment]
+    """The task's options (its registry entry's options dataclass)."""
     network: NetworkConfig = field(default_factory=NetworkConfig)
     """Architecture (mlp, lstm, mixture, product), latent size D and size preset."""
     vmpo: VMPOConfig = field(default_factory=VMPOConfig)
@@ -61,7 +49,7 @@ class TrainConfig:
     """T, steps per environment in each learner batch [T, B]. Short unrolls mean more learner steps
     (and target syncs) per environment step at the same cost per step: on the deepmimic data, 10
     minutes on one core reached the training episode length that T = 32 reached in 20."""
-    total_steps: int = 10_000_000
+    total_steps: Annotated[int, arg(name="steps")] = 10_000_000
     """Environment steps to train for (all environments together)."""
     seed: int = 0
     """Seed of parameters, actor noise and environment resets: the same seed gives the same run."""
@@ -71,18 +59,25 @@ class TrainConfig:
     """Environment steps between evaluations of the mean policy (0 disables periodic evaluation)."""
     eval_envs: int = 32
     """Environments (one episode each) per evaluation."""
-    eval_whole_clips: bool = True
-    """Each evaluation also tracks every clip once from its first frame (tracking task), logged as
-    eval/clip/...: there the normalised episode length is the fraction of the whole clips tracked.
-    (From random starts, as in training, even an untrained policy scores about 0.5.)"""
+    task_evaluations: bool = True
+    """Each evaluation also runs the task's fixed evaluations: for tracking, every clip once from its
+    first frame, logged as eval/clip/..., where the normalised episode length is the fraction of the
+    whole clips tracked (from random starts, as in training, even an untrained policy scores about
+    0.5)."""
     log_every_updates: int = 10
     """Learner updates between rows of metrics.csv."""
     checkpoint_minutes: float = 5.0
-    """Wall-clock minutes between checkpoints (one is always written at the end)."""
+    """Wall-clock minutes between checkpoints (one is also written at the end and on Ctrl-C)."""
     keep_checkpoints: int = 3
     """Most recent checkpoints kept on disk."""
     progress: bool = True
     """Show a progress bar on stderr."""
+    low_level_from: str | None = None
+    """A run directory (its newest checkpoint) or a checkpoint file whose low level, and the
+    statistics of the low level's inputs, this run starts from; its network options must match."""
+    freeze_low_level: bool = True
+    """With `low_level_from`: keep the loaded low level fixed (transfer: V-MPO then improves the
+    high level, whose action is z); False fine-tunes it."""
 
     def __post_init__(self) -> None:
         for name in (
@@ -95,9 +90,11 @@ class TrainConfig:
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed}")
         if self.eval_every_steps < 0:
             raise ValueError(f"eval_every_steps must be >= 0, got {self.eval_every_steps}")
-        if self.checkpoint_minutes <= 0:
+        if not (self.checkpoint_minutes > 0 and math.isfinite(self.checkpoint_minutes)):
             raise ValueError(f"checkpoint_minutes must be > 0, got {self.checkpoint_minutes}")
         if self.vmpo.top_k_fraction * self.num_envs * self.unroll_length < 1:
             raise ValueError(
@@ -105,45 +102,107 @@ class TrainConfig:
             )
         if not self.run_dir:
             raise ValueError("run_dir must be set")
+        registry.entry_of(self.task)  # an options type of a registered task
 
     @property
     def steps_per_update(self) -> int:
         """Environment steps per learner update: T * B."""
         return self.num_envs * self.unroll_length
 
+    @property
+    def task_name(self) -> str:
+        """The registry name of the run's task."""
+        return registry.entry_of(self.task).name
+
+    @property
+    def train_low_level(self) -> bool:
+        """Whether the learner updates the low level (not when a loaded one is frozen)."""
+        return self.low_level_from is None or not self.freeze_low_level
+
 
 def config_to_dict(config: TrainConfig) -> dict[str, Any]:
-    """JSON-able dict of the config tree."""
-    return dataclasses.asdict(config)
+    """JSON-able dict of the config tree, with the format version and the task's name."""
+    d = dataclasses.asdict(config)
+    d["task"] = {"name": config.task_name, **d["task"]}
+    return {"version": CONFIG_VERSION, **d}
 
 
-ADDED_FIELDS: dict[str, dict[str, Any]] = {
-    "vmpo": {"imitation_weight": 0.0},
-    "task": {"teacher_lookahead": 1, "teacher_kp": 0.0, "teacher_kd": 0.0},
-}
-"""Fields added after runs were first saved, with the value those runs had where their new default
-differs: a run saved before the imitation teacher existed resumes without it, one saved before the
-teacher had feedback resumes with the open-loop teacher."""
+def _migrate_v1(d: dict[str, Any]) -> dict[str, Any]:
+    """A version-1 config.json (no 'version') in version 2's form: the task's options were one
+    dataclass for every task, and fields added later take the values those runs had."""
+    d = dict(d)
+    old = dict(d.get("task", {}))
+    name = old.pop("name", "tracking")
+    if name == "toy":
+        d["task"] = {"name": "toy", "num_clips": old.get("toy_num_clips", 4)}
+    else:
+        # a run saved before the imitation teacher existed resumes without it, one saved before
+        # the teacher had feedback resumes with the open-loop teacher
+        teacher = {"teacher_lookahead": 1, "teacher_kp": 0.0, "teacher_kd": 0.0}
+        teacher |= {k: old[k] for k in teacher if k in old}
+        d["task"] = {
+            "name": name,
+            "data": old.get("dataset", "deepmimic"),
+            "subset": old.get("subset"),
+            "tracking": teacher,
+        }
+    d["vmpo"] = {"imitation_weight": 0.0, **d.get("vmpo", {})}
+    if "eval_whole_clips" in d:
+        d["task_evaluations"] = d.pop("eval_whole_clips")
+    return d
 
 
 def config_from_dict(d: dict[str, Any]) -> TrainConfig:
-    """Inverse of `config_to_dict`; unknown keys are an error (naming the key); fields missing
-    from an older run's dict take their `ADDED_FIELDS` value, else their default."""
-    d = {k: ({**ADDED_FIELDS[k], **v} if k in ADDED_FIELDS else v) for k, v in d.items()}
+    """Inverse of `config_to_dict`, for configs of this and earlier versions. An unknown key is an
+    error naming it; so is a field missing from a config of this version. Version 1 configs miss
+    fields added since: those take the values `_migrate_v1` gives, else their defaults."""
+    d = dict(d)
+    version = d.pop("version", 1)
+    if not isinstance(version, int) or not 1 <= version <= CONFIG_VERSION:
+        raise ValueError(
+            f"config.json has format version {version!r}; this comic reads versions 1 to "
+            f"{CONFIG_VERSION} (a newer comic wrote it?)"
+        )
+    if version == 1:
+        d = _migrate_v1(d)
+    task = dict(d.pop("task", {}))
+    entry = registry.get(task.pop("name", registry.DEFAULT_TASK))
+    strict = version == CONFIG_VERSION
+    options = _build(entry.config_type, task, strict, version)
+    return _build(TrainConfig, {**d, "task": options}, strict, version, built=("task",))
 
-    def build(cls: type, values: dict[str, Any]) -> Any:
-        names = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = set(values) - set(names)
-        if unknown:
-            raise ValueError(f"unknown {cls.__name__} fields in config: {sorted(unknown)}")
-        kwargs = {}
-        for k, v in values.items():
-            sub = (
-                {"task": TaskConfig, "network": NetworkConfig, "vmpo": VMPOConfig}.get(k)
-                if cls is TrainConfig
-                else None
-            )
-            kwargs[k] = build(sub, v) if sub is not None else v
-        return cls(**kwargs)
 
-    return build(TrainConfig, d)
+def _build(
+    cls: type, values: dict[str, Any], strict: bool, version: int, built: tuple[str, ...] = ()
+) -> Any:
+    """`cls(**values)`, nested dataclasses built from dicts and lists made tuples where the field
+    is a tuple."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(values) - set(fields)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} fields in config: {sorted(unknown)}")
+    missing = [n for n in fields if n not in values]
+    if strict and missing:
+        raise ValueError(
+            f"config.json (format version {version}) lacks {cls.__name__} fields {missing}"
+        )
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for k, v in values.items():
+        hint = hints[k]
+        if k in built:
+            kwargs[k] = v
+        elif dataclasses.is_dataclass(hint) and isinstance(v, dict):
+            kwargs[k] = _build(hint, v, strict, version)  # type: ignore[arg-type]
+        elif _is_tuple(hint) and isinstance(v, list):
+            kwargs[k] = tuple(v)
+        else:
+            kwargs[k] = v
+    return cls(**kwargs)
+
+
+def _is_tuple(hint: Any) -> bool:
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        return any(_is_tuple(a) for a in typing.get_args(hint))
+    return origin is tuple or hint is tuple

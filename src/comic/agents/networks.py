@@ -1,18 +1,25 @@
 """Networks of the CoMic agent (paper sections 3, 5.2 and 5.4; flax).
 
-- Reference encoder pi_HL(z | s, s_ref): a diagonal Gaussian over the latent z (size D); its KL to
-  N(0, I), weighted by beta, is the regulariser of eq. 1 (see `vmpo.latent_kl_loss`).
+The policy is a high level, one per task, giving a Gaussian over the latent z, then one low level
+over proprioception and z that every task shares. Each task's `obs_spec` says which observation
+groups each network reads (`comic.tasks.types`); nothing here names a task.
+
+- High level pi_HL(z | o): an MLP over the task's high-level groups to a diagonal Gaussian over z
+  (size D); for tracking o = (s, s_ref), the reference encoder. Its KL to N(0, I), weighted by
+  beta, is the regulariser of eq. 1 (see `vmpo.latent_kl_loss`).
 - Low-level policy pi_LL(a | s, z), four kinds of similar parameter count:
   `mlp`, `lstm`, `mixture` (eq. 2) and `product` (eq. 3). The mixture and product have a torso on
   s shared by C components, one hidden layer per component head, components that do not see z, and
   weights computed from (torso(s), z).
-- Value: one output per reward term (their sum is the value of the total reward), fed the
-  proprioception, the reference, the clip id one-hot and (if the task gives it) the time in clip
-  (section 5.2).
+- Value: one per task, one output per reward term (their sum is the value of the total reward),
+  fed the task's value groups (tracking: proprioception, reference, the clip id one-hot and the
+  time in clip, section 5.2).
 
 Observation groups arrive flattened to [..., size] (`flatten_obs`) and, by default, standardised
-by running statistics (`ObsStats`, `normalize_obs`) that the learner updates and checkpoints. Every module works on any leading shape (`[B]` in the actor, `[T, B]` in the learner); the LSTM is
-stepped with `low_level_step` and unrolled over `[T, B]` with `low_level_unroll`.
+by running statistics (`ObsStats`, `normalize_obs`) that the learner updates and checkpoints; the
+low level's groups share one set of statistics across tasks. Every module works on any leading
+shape (`[B]` in the actor, `[T, B]` in the learner); the LSTM is stepped with `low_level_step` and
+unrolled over `[T, B]` with `low_level_unroll`.
 """
 
 from __future__ import annotations
@@ -29,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from comic.agents.distributions import Distribution, Gaussian, Mixture, product_of_gaussians
+from comic.tasks.types import HIGH, LOW, VALUE, ObsGroup
 
 Architecture = Literal["mlp", "lstm", "mixture", "product"]
 Preset = Literal["paper", "cpu"]
@@ -70,7 +78,8 @@ class NetworkConfig:
     min_product_weight: float = 0.01
     """Floor on each product exponent w_i in (min, 1], so the product precision stays positive."""
     normalize_observations: bool = True
-    """Standardise 'proprio' and 'reference' by running mean and variance (`ObsStats`)."""
+    """Standardise the groups the task marks `normalize` (tracking: 'proprio' and 'reference') by
+    running mean and variance (`ObsStats`)."""
 
     def __post_init__(self) -> None:
         if self.architecture not in ARCHITECTURES:
@@ -103,49 +112,87 @@ class NetworkConfig:
 
 
 @dataclass(frozen=True)
-class AgentSpec:
-    """Sizes the networks take from the task."""
+class TaskSpec:
+    """What the networks take from one task of the batch: its rows, observation groups and terms."""
 
-    proprio_size: int
-    reference_size: int
-    action_size: int
+    name: str
+    groups: tuple[tuple[str, ObsGroup], ...]
+    """(group name, its `ObsGroup`), in network order."""
     reward_terms: tuple[str, ...]
-    num_clips: int = 1
-    """Length of the clip id one-hot fed to the value (1 when the task has no 'clip_id')."""
-    clip_id_is_index: bool = False
-    """True when obs['clip_id'] is an index [B] (or [B, 1]) rather than a one-hot [B, num_clips]."""
-    has_time_in_clip: bool = False
-    """Whether obs carries 'time_in_clip', which the value then also sees."""
+
+    def of_role(self, role: str) -> tuple[str, ...]:
+        """The groups that `role` reads, in order."""
+        return tuple(g for g, spec in self.groups if role in spec.roles)
+
+    def size(self, role: str) -> int:
+        """The input size of `role`: its groups flattened (one-hots as one-hots) and concatenated."""
+        spec = dict(self.groups)
+        return sum(spec[g].size for g in self.of_role(role))
 
 
-def spec_from_task(task: Any) -> AgentSpec:
-    """Read an `AgentSpec` from a `BatchedTask` (its obs_shapes, action_size and reward_terms)."""
-    shapes = task.obs_shapes
-    for group in ("proprio", "reference"):
-        if group not in shapes:
-            raise ValueError(f"task observations lack the '{group}' group (have {sorted(shapes)})")
-    size = lambda s: int(np.prod(s)) if len(s) else 1  # noqa: E731
-    num_clips, is_index = 1, False
-    if "clip_id" in shapes:
-        cs = tuple(shapes["clip_id"])
-        if len(cs) == 0 or cs == (1,):
-            is_index = True
-            num_clips = int(getattr(task, "num_clips", 0) or len(getattr(task, "library", ())))
-            if num_clips < 1:
-                raise ValueError(
-                    "task gives 'clip_id' as an index but has no `num_clips` (nor a `library`)"
-                )
-        else:
-            num_clips = size(cs)
-    return AgentSpec(
-        proprio_size=size(shapes["proprio"]),
-        reference_size=size(shapes["reference"]),
-        action_size=int(task.action_size),
-        reward_terms=tuple(task.reward_terms),
-        num_clips=num_clips,
-        clip_id_is_index=is_index,
-        has_time_in_clip="time_in_clip" in shapes,
-    )
+@dataclass(frozen=True)
+class AgentSpec:
+    """Sizes the networks take from the tasks: one high level and one value per task, one low level.
+    In a batch, the rows are the tasks' environments, task after task in this order."""
+
+    action_size: int
+    tasks: tuple[TaskSpec, ...]
+
+    def __post_init__(self) -> None:
+        if not self.tasks:
+            raise ValueError("an agent needs at least one task")
+        names = [t.name for t in self.tasks]
+        if len(set(names)) != len(names):
+            raise ValueError(f"task names repeat: {names}")
+        low = {(t.of_role(LOW), t.size(LOW)) for t in self.tasks}
+        if len(low) != 1:
+            raise ValueError(f"the tasks give the shared low level different inputs: {sorted(low)}")
+        for t in self.tasks:
+            if not t.of_role(HIGH):
+                raise ValueError(f"task {t.name!r} has no observation group for the high level")
+
+    @property
+    def low_size(self) -> int:
+        """Size of the low level's observation input (without z)."""
+        return self.tasks[0].size(LOW)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(t.name for t in self.tasks)
+
+    def task(self, name: str) -> TaskSpec:
+        return self.tasks[self.names.index(name)]
+
+
+def task_spec(task: Any, name: str | None = None) -> TaskSpec:
+    """The `TaskSpec` of a `BatchedTask` (its `obs_spec` and `reward_terms`), named `name` (default:
+    the task's `name` attribute)."""
+    name = name or getattr(task, "name", None) or type(task).__name__
+    return TaskSpec(name, tuple(task.obs_spec.items()), tuple(task.reward_terms))
+
+
+def spec_from_tasks(tasks: Sequence[Any] | dict[str, Any]) -> AgentSpec:
+    """The `AgentSpec` of tasks that share one batch (a dict names them; else their `name`)."""
+    items = list(tasks.items()) if isinstance(tasks, dict) else [(None, t) for t in tasks]
+    actions = {int(t.action_size) for _, t in items}
+    if len(actions) != 1:
+        raise ValueError(f"the tasks have different action sizes {sorted(actions)}")
+    return AgentSpec(actions.pop(), tuple(task_spec(t, n) for n, t in items))
+
+
+def single_task_spec(
+    action_size: int,
+    reward_terms: tuple[str, ...],
+    groups: dict[str, ObsGroup],
+    name: str = "task",
+) -> AgentSpec:
+    """The `AgentSpec` of one task given by its observation groups (no task object needed)."""
+    return AgentSpec(action_size, (TaskSpec(name, tuple(groups.items()), tuple(reward_terms)),))
+
+
+def spec_from_task(task: Any, name: str | None = None) -> AgentSpec:
+    """The `AgentSpec` of one `BatchedTask` (named as `task_spec` does)."""
+    return spec_from_tasks({name: task} if name else [task])
 
 
 class MLP(nn.Module):
@@ -206,8 +253,9 @@ class GaussianHead(nn.Module):
         return Gaussian(jnp.tanh(mean_raw), jax.nn.softplus(std_raw + offset) + self.min_std)
 
 
-class ReferenceEncoder(nn.Module):
-    """pi_HL(z | s, s_ref): (proprio [..., S], reference [..., R]) -> Gaussian over z [..., D]."""
+class HighLevel(nn.Module):
+    """pi_HL(z | o): an MLP over the task's high-level groups, concatenated, -> Gaussian over z
+    [..., D]. For tracking, o = (proprio, reference): the reference encoder of section 3."""
 
     widths: Sequence[int]
     latent_size: int
@@ -215,8 +263,8 @@ class ReferenceEncoder(nn.Module):
     min_std: float
 
     @nn.compact
-    def __call__(self, proprio: chex.Array, reference: chex.Array) -> Gaussian:
-        h = MLP(self.widths)(jnp.concatenate([proprio, reference], axis=-1))
+    def __call__(self, x: chex.Array) -> Gaussian:
+        h = MLP(self.widths)(x)
         out = nn.Dense(
             2 * self.latent_size,
             kernel_init=nn.initializers.variance_scaling(0.1, "fan_in", "truncated_normal"),
@@ -363,15 +411,22 @@ def _dense_params(sizes: Sequence[int]) -> int:
     return sum(a * b + b for a, b in zip(sizes[:-1], sizes[1:], strict=True))
 
 
+Obs = dict[str, chex.Array]
+"""One task's observation groups, flattened: group -> [..., size]."""
+
+
 @dataclass(frozen=True)
 class Networks:
-    """The agent's modules, built by `make_networks`, with pure apply functions."""
+    """The agent's modules, built by `make_networks`, with pure apply functions.
+
+    Parameters: {'high_level': {task: ...}, 'low_level': ..., 'value': {task: ...}}: a high level
+    and a value per task of the batch, one low level that all tasks share."""
 
     config: NetworkConfig
     spec: AgentSpec
-    encoder: ReferenceEncoder
+    high_level: HighLevel
     low_level: nn.Module
-    value_net: ValueNet
+    value_nets: dict[str, ValueNet]
     lstm_size: int = 0
     """Hidden size of the LSTM (0 for feed-forward low levels)."""
     widths: dict[str, int] = field(default_factory=dict)
@@ -379,16 +434,25 @@ class Networks:
 
     # -- parameters ------------------------------------------------------------------------------
     def init(self, key: chex.PRNGKey) -> Params:
-        """Fresh parameters {'encoder', 'low_level', 'value'}."""
-        s, d = self.spec, self.config.latent_size
+        """Fresh parameters {'high_level': {task}, 'low_level', 'value': {task}}."""
+        spec, d = self.spec, self.config.latent_size
         k1, k2, k3 = jax.random.split(key, 3)
-        proprio = jnp.zeros((1, s.proprio_size))
+        n = len(spec.tasks)
+        k_high = [k1] if n == 1 else list(jax.random.split(k1, n))
+        k_value = [k3] if n == 1 else list(jax.random.split(k3, n))
+        low = jnp.zeros((1, spec.low_size))
         return {
-            "encoder": self.encoder.init(k1, proprio, jnp.zeros((1, s.reference_size)))["params"],
-            "low_level": self.low_level.init(k2, proprio, jnp.zeros((1, d)), self.initial_carry(1))[
+            "high_level": {
+                t.name: self.high_level.init(k, jnp.zeros((1, t.size(HIGH))))["params"]
+                for t, k in zip(spec.tasks, k_high, strict=True)
+            },
+            "low_level": self.low_level.init(k2, low, jnp.zeros((1, d)), self.initial_carry(1))[
                 "params"
             ],
-            "value": self.value_net.init(k3, jnp.zeros((1, self.value_input_size)))["params"],
+            "value": {
+                t.name: self.value_nets[t.name].init(k, jnp.zeros((1, t.size(VALUE))))["params"]
+                for t, k in zip(spec.tasks, k_value, strict=True)
+            },
         }
 
     def initial_carry(self, batch: int) -> Carry:
@@ -399,10 +463,27 @@ class Networks:
         return (z, z)
 
     # -- apply -----------------------------------------------------------------------------------
-    def encode(self, params: Params, obs: dict[str, chex.Array]) -> Gaussian:
-        """pi_HL(z | s, s_ref) for obs [..., *] -> Gaussian [..., D]."""
-        return self.encoder.apply(  # type: ignore[return-value]
-            {"params": params["encoder"]}, obs["proprio"], obs["reference"]
+    def inputs(self, task: str, role: str, obs: Obs) -> chex.Array:
+        """The groups of `task` that `role` reads, concatenated: obs [..., *] -> [..., size]."""
+        spec = self.spec.task(task)
+        groups = dict(spec.groups)
+        names = spec.of_role(role)
+        lead = obs[names[0]].shape[: obs[names[0]].ndim - 1]
+        parts = []
+        for g in names:
+            x = obs[g]
+            if groups[g].onehot:
+                parts.append(
+                    jax.nn.one_hot(jnp.reshape(x, lead).astype(jnp.int32), groups[g].onehot)
+                )
+            else:
+                parts.append(jnp.reshape(x, (*lead, groups[g].size)).astype(jnp.float32))
+        return parts[0] if len(parts) == 1 else jnp.concatenate(parts, axis=-1)
+
+    def encode(self, params: Params, task: str, obs: Obs) -> Gaussian:
+        """pi_HL(z | o) of `task` for obs [..., *] -> Gaussian [..., D]."""
+        return self.high_level.apply(  # type: ignore[return-value]
+            {"params": params["high_level"][task]}, self.inputs(task, HIGH, obs)
         )
 
     def low_level_step(
@@ -432,84 +513,106 @@ class Networks:
         _, dists = jax.lax.scan(body, carry, (proprio, z, first))
         return dists
 
-    @property
-    def value_input_size(self) -> int:
-        s = self.spec
-        return s.proprio_size + s.reference_size + s.num_clips + (1 if s.has_time_in_clip else 0)
-
-    def value_inputs(self, obs: dict[str, chex.Array]) -> chex.Array:
-        """Concatenate proprio, reference, clip one-hot and time in clip: -> [..., value_input_size]."""
-        s = self.spec
-        proprio = obs["proprio"]
-        parts = [proprio, obs["reference"]]
-        lead = proprio.shape[:-1]
-        if "clip_id" in obs and s.num_clips > 0:
-            cid = obs["clip_id"]
-            if s.clip_id_is_index:
-                onehot = jax.nn.one_hot(jnp.reshape(cid, lead).astype(jnp.int32), s.num_clips)
-            else:
-                onehot = jnp.reshape(cid, (*lead, s.num_clips)).astype(jnp.float32)
-            parts.append(onehot)
-        else:
-            parts.append(jnp.ones((*lead, s.num_clips), jnp.float32))
-        if s.has_time_in_clip:
-            parts.append(jnp.reshape(obs["time_in_clip"], (*lead, 1)).astype(jnp.float32))
-        return jnp.concatenate(parts, axis=-1)
-
-    def value(self, params: Params, obs: dict[str, chex.Array]) -> chex.Array:
-        """Per-term values [..., K]; their sum over K is the value of the total reward."""
-        return self.value_net.apply({"params": params["value"]}, self.value_inputs(obs))
+    def value(self, params: Params, task: str, obs: Obs) -> chex.Array:
+        """Per-term values of `task` [..., K]; their sum over K is the value of the total reward."""
+        return self.value_nets[task].apply(
+            {"params": params["value"][task]}, self.inputs(task, VALUE, obs)
+        )
 
 
-NORMALIZED_GROUPS = ("proprio", "reference")
-"""Observation groups standardised by `ObsStats` (the clip id one-hot and time stay as they are)."""
+def concat_rows(parts: Sequence[chex.Array], axis: int) -> chex.Array:
+    """The tasks' rows side by side (one task: its array as it is)."""
+    return parts[0] if len(parts) == 1 else jnp.concatenate(parts, axis=axis)
+
+
+def split_rows(x: chex.Array, sizes: Sequence[int], axis: int) -> list[chex.Array]:
+    """Inverse of `concat_rows`: `x` cut into blocks of `sizes` rows along `axis`."""
+    if len(sizes) == 1:
+        return [x]
+    cuts = np.cumsum(sizes)[:-1].tolist()
+    return list(jnp.split(x, cuts, axis=axis))
+
+
 _NORM_CLIP = 10.0
 
 
 class ObsStats(NamedTuple):
-    """Running statistics of the normalised groups: group -> [size] (count is a scalar)."""
+    """Running statistics of the normalised groups, by `stats_key`: key -> [size]; counts: key ->
+    the number of samples seen."""
 
     mean: dict[str, chex.Array]
     m2: dict[str, chex.Array]
     """Sum of squared deviations from the mean."""
-    count: chex.Array
+    counts: dict[str, chex.Array]
+
+
+def stats_key(task: str, group: str, spec: ObsGroup) -> str:
+    """The statistics a group is normalised by: the low level's groups share one across tasks (so a
+    low level keeps the input scale it learnt with), the others are the task's own."""
+    return group if LOW in spec.roles else f"{task}/{group}"
+
+
+def _normalized(spec: AgentSpec) -> dict[str, list[tuple[str, str]]]:
+    """stats key -> [(task, group)] of the normalised groups."""
+    out: dict[str, list[tuple[str, str]]] = {}
+    for t in spec.tasks:
+        for g, gs in t.groups:
+            if gs.normalize:
+                out.setdefault(stats_key(t.name, g, gs), []).append((t.name, g))
+    return out
 
 
 def init_obs_stats(spec: AgentSpec) -> ObsStats:
     """Zero counts: `normalize_obs` is then the identity."""
-    sizes = {"proprio": spec.proprio_size, "reference": spec.reference_size}
+    sizes = {
+        key: dict(spec.task(tg[0][0]).groups)[tg[0][1]].size
+        for key, tg in _normalized(spec).items()
+    }
+    zeros = lambda n: jnp.zeros(n, jnp.float32)  # noqa: E731
     return ObsStats(
-        {g: jnp.zeros(n, jnp.float32) for g, n in sizes.items()},
-        {g: jnp.zeros(n, jnp.float32) for g, n in sizes.items()},
-        jnp.zeros((), jnp.float32),
+        {k: zeros(n) for k, n in sizes.items()},
+        {k: zeros(n) for k, n in sizes.items()},
+        {k: jnp.zeros((), jnp.float32) for k in sizes},
     )
 
 
-def update_obs_stats(stats: ObsStats, obs: dict[str, chex.Array]) -> ObsStats:
-    """Merge a batch obs[g] [..., size] into the running statistics (Chan et al.'s parallel update)."""
-    n = jnp.float32(np.prod(obs["proprio"].shape[:-1]))
-    total = stats.count + n
-    mean, m2 = {}, {}
-    for g in NORMALIZED_GROUPS:
-        x = jnp.reshape(obs[g], (-1, obs[g].shape[-1]))
+def update_obs_stats(
+    stats: ObsStats, obs: dict[str, Obs], spec: AgentSpec, frozen: tuple[str, ...] = ()
+) -> ObsStats:
+    """Merge a batch obs[task][g] [..., size] into the running statistics (Chan et al.'s parallel
+    update); the keys in `frozen` stay as they are."""
+    mean, m2, count = dict(stats.mean), dict(stats.m2), dict(stats.counts)
+    for key, members in _normalized(spec).items():
+        if key in frozen:
+            continue
+        x = concat_rows([jnp.reshape(obs[t][g], (-1, obs[t][g].shape[-1])) for t, g in members], 0)
+        n = jnp.float32(x.shape[0])
+        total = stats.counts[key] + n
         b_mean = jnp.mean(x, axis=0)
         b_m2 = jnp.sum((x - b_mean) ** 2, axis=0)
-        delta = b_mean - stats.mean[g]
-        mean[g] = stats.mean[g] + delta * n / total
-        m2[g] = stats.m2[g] + b_m2 + delta**2 * stats.count * n / total
-    return ObsStats(mean, m2, total)
+        delta = b_mean - stats.mean[key]
+        mean[key] = stats.mean[key] + delta * n / total
+        m2[key] = stats.m2[key] + b_m2 + delta**2 * stats.counts[key] * n / total
+        count[key] = total
+    return ObsStats(mean, m2, count)
 
 
-def normalize_obs(obs: dict[str, chex.Array], stats: ObsStats) -> dict[str, chex.Array]:
-    """(x - mean) / std for the `NORMALIZED_GROUPS`, clipped to +-10; std floored at 0.01 (and 1 with
-    no data yet); other groups pass through. obs[g] [..., size]."""
-    out = dict(obs)
-    has_data = stats.count > 0
-    for g in NORMALIZED_GROUPS:
-        var = stats.m2[g] / jnp.maximum(stats.count, 1.0)
-        std = jnp.where(has_data, jnp.sqrt(jnp.maximum(var, 1e-4)), 1.0)
-        mean = jnp.where(has_data, stats.mean[g], 0.0)
-        out[g] = jnp.clip((obs[g] - mean) / std, -_NORM_CLIP, _NORM_CLIP)
+def normalize_obs(obs: dict[str, Obs], stats: ObsStats, spec: AgentSpec) -> dict[str, Obs]:
+    """(x - mean) / std for the normalised groups of each task in `obs`, clipped to +-10; std floored
+    at 0.01 (and 1 with no data yet); other groups pass through. obs[task][g] [..., size]."""
+    out = {}
+    for task, groups in obs.items():
+        specs = dict(spec.task(task).groups)
+        out[task] = dict(groups)
+        for g, x in groups.items():
+            if g not in specs or not specs[g].normalize:
+                continue
+            key = stats_key(task, g, specs[g])
+            count = stats.counts[key]
+            var = stats.m2[key] / jnp.maximum(count, 1.0)
+            std = jnp.where(count > 0, jnp.sqrt(jnp.maximum(var, 1e-4)), 1.0)
+            mean = jnp.where(count > 0, stats.mean[key], 0.0)
+            out[task][g] = jnp.clip((x - mean) / std, -_NORM_CLIP, _NORM_CLIP)
     return out
 
 
@@ -546,13 +649,13 @@ def make_networks(config: NetworkConfig, spec: AgentSpec) -> Networks:
     has about as many parameters as the MLP low level of the same preset."""
     w, s, d, a, c = (
         config.hidden,
-        spec.proprio_size,
+        spec.low_size,
         config.latent_size,
         spec.action_size,
         config.num_components,
     )
-    encoder = ReferenceEncoder((w, w), d, config.init_latent_std, config.min_latent_std)
-    value_net = ValueNet((w, w), len(spec.reward_terms))
+    high = HighLevel((w, w), d, config.init_latent_std, config.min_latent_std)
+    values = {t.name: ValueNet((w, w), len(t.reward_terms)) for t in spec.tasks}
     mlp_widths = (w, w, w)
     target = _dense_params((s + d, *mlp_widths, 2 * a))
     std, min_std = config.init_action_std, config.min_action_std
@@ -581,11 +684,12 @@ def make_networks(config: NetworkConfig, spec: AgentSpec) -> Networks:
             low = LowLevelMixture(torso, head, ww, c, a, std, min_std)
         else:
             low = LowLevelProduct(torso, head, ww, c, a, std, min_std, config.min_product_weight)
-    return Networks(config, spec, encoder, low, value_net, lstm_size, widths)
+    return Networks(config, spec, high, low, values, lstm_size, widths)
 
 
 def param_counts(params: Params) -> dict[str, int]:
-    """Number of parameters of each network and in total: {'encoder', 'low_level', 'value', 'total'}."""
+    """Number of parameters of each network and in total: {'high_level', 'low_level', 'value',
+    'total'} (high levels and values summed over tasks)."""
     counts = {
         k: int(sum(np.prod(x.shape) for x in jax.tree_util.tree_leaves(v)))
         for k, v in params.items()

@@ -29,6 +29,7 @@ from typing import Any, NamedTuple
 import chex
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 import rlax
 
@@ -38,10 +39,14 @@ from comic.agents.networks import (
     Networks,
     ObsStats,
     Params,
+    concat_rows,
     init_obs_stats,
     normalize_obs,
+    split_rows,
+    stats_key,
     update_obs_stats,
 )
+from comic.tasks.types import LOW
 
 _DUAL_FLOOR = 1e-8
 
@@ -150,23 +155,26 @@ class VMPOConfig:
 
 
 class Trajectory(NamedTuple):
-    """An unroll of T steps in B environments, as the actor records it."""
+    """An unroll of T steps in B environments, as the actor records it. The rows of the batch are
+    the tasks' rows, task after task (`AgentSpec.tasks`); per-task fields are keyed by task name."""
 
-    obs: dict[str, chex.Array]
-    """Group -> [T, B, size] observation before each action (flattened groups)."""
-    next_obs: dict[str, chex.Array]
-    """Group -> [T, B, size] the state each action led to: the episode's last observation where
-    it ended (the task's `final_obs`), otherwise obs[t + 1]."""
+    obs: dict[str, dict[str, chex.Array]]
+    """Task -> group -> [T, B_k, size] observation before each action (flattened groups)."""
+    next_obs: dict[str, dict[str, chex.Array]]
+    """Task -> group -> [T, B_k, size] the state each action led to: the episode's last
+    observation where it ended (the task's `final_obs`), otherwise obs[t + 1]; no learner groups."""
+    reward_terms: dict[str, chex.Array]
+    """Task -> [T, B_k, K_k] each term's contribution to the reward (they sum to the reward)."""
+    terminated: dict[str, chex.Array]
+    """Task -> [T, B_k] float 0/1: the episode failed after this step (no bootstrap)."""
+    truncated: dict[str, chex.Array]
+    """Task -> [T, B_k] float 0/1: the episode was cut after this step (bootstrap from next_obs)."""
     action: chex.Array
     """[T, B, A] the sampled (unclipped) action."""
     latent_noise: chex.Array
     """[T, B, D] eps with z = mu + sigma * eps."""
-    reward_terms: chex.Array
-    """[T, B, K] each term's contribution to the reward (they sum to the reward)."""
-    terminated: chex.Array
-    """[T, B] float 0/1: the episode failed after this step (no bootstrap)."""
-    truncated: chex.Array
-    """[T, B] float 0/1: the episode was cut after this step (bootstrap from next_obs)."""
+    latent: chex.Array
+    """[T, B, D] the z the action was sampled from (the high level's action, when only it learns)."""
     first: chex.Array
     """[T, B] float 0/1: obs[t] starts an episode (the LSTM state resets there)."""
     carry: Carry
@@ -187,7 +195,8 @@ class TrainState(NamedTuple):
 
     params: Params
     target_params: Params
-    duals: Duals
+    duals: dict[str, Duals]
+    """Per task: the V-MPO multipliers of its own E- and M-steps."""
     opt_state: optax.OptState
     dual_opt_state: optax.OptState
     step: chex.Array
@@ -366,122 +375,242 @@ def vmpo_policy_loss(
 # ---------------------------------------------------------------------------------------------
 
 
+class _TaskLoss(NamedTuple):
+    """One task's part of the loss, before the policy loss."""
+
+    value_loss: chex.Array
+    advantages: chex.Array
+    """[T, B_k]"""
+    returns: chex.Array
+    """[T, B_k, K]"""
+    values: chex.Array
+    posterior: dists.Gaussian
+    target_posterior: dists.Gaussian
+    latent_kl_loss: chex.Array
+    latent_kl: chex.Array
+
+
+def _task_loss(
+    params: Params,
+    target_params: Params,
+    traj: Trajectory,
+    name: str,
+    networks: Networks,
+    config: VMPOConfig,
+) -> _TaskLoss:
+    """Values, per-term returns, advantages and the high level's posterior of task `name`."""
+    obs = traj.obs[name]
+    values = networks.value(params, name, obs)  # [T, B, K]
+    next_values = networks.value(params, name, traj.next_obs[name])
+    returns = lambda_returns(
+        traj.reward_terms[name],
+        next_values,
+        traj.terminated[name],
+        traj.truncated[name],
+        config.discount,
+        config.lambda_,
+    )
+    v_loss, _ = value_loss(values, returns)
+    posterior = networks.encode(params, name, obs)  # [T, B, D]
+    kl_loss, kl = latent_kl_loss(posterior, config.beta)
+    return _TaskLoss(
+        value_loss=v_loss,
+        advantages=jnp.sum(returns - values, axis=-1),
+        returns=returns,
+        values=values,
+        posterior=posterior,
+        target_posterior=networks.encode(target_params, name, obs),
+        latent_kl_loss=kl_loss,
+        latent_kl=kl,
+    )
+
+
+def _mean(xs: list[chex.Array]) -> chex.Array:
+    """The mean over tasks (one task: its value as it is)."""
+    return xs[0] if len(xs) == 1 else jnp.mean(jnp.stack(xs))
+
+
 def agent_loss(
     params: Params,
-    duals: Duals,
+    duals: dict[str, Duals],
     target_params: Params,
     traj: Trajectory,
     networks: Networks,
     config: VMPOConfig,
     imitation_weight: chex.Array | float = 0.0,
+    train_low_level: bool = True,
 ) -> tuple[chex.Array, Diagnostics]:
-    """Total loss of one unroll: V-MPO policy + value + beta-KL (+ product KL regulariser)
-    (+ imitation_weight * imitation loss, where traj.obs has 'reference_action').
-    `traj` holds observations already normalised (`normalize_obs`)."""
-    chex.assert_rank(traj.terminated, 2)
+    """Total loss of one unroll, summed over the batch's tasks: each task's V-MPO policy loss (its
+    own E-step and multipliers) + value loss + beta-KL of its high level; the product KL
+    regulariser of the low level; imitation_weight * the imitation loss where a task observes
+    'reference_action'. `traj` holds observations already normalised (`normalize_obs`).
+
+    `train_low_level=False` (a frozen low level): the policy V-MPO improves is the high level,
+    whose action is z (`traj.latent`), and the low level is left out of the loss."""
+    names = networks.spec.names
     arch = networks.config.architecture
-
-    # Values and per-term returns.
-    values = networks.value(params, traj.obs)  # [T, B, K]
-    next_values = networks.value(params, traj.next_obs)
-    returns = lambda_returns(
-        traj.reward_terms,
-        next_values,
-        traj.terminated,
-        traj.truncated,
-        config.discount,
-        config.lambda_,
-    )
-    v_loss, _ = value_loss(values, returns)
-    advantages = jnp.sum(returns - values, axis=-1)  # [T, B]
-
-    # Latent z from the stored noise, under the online and the target encoder.
-    posterior = networks.encode(params, traj.obs)  # [T, B, D]
-    z = posterior.mean + posterior.std * traj.latent_noise
-    target_posterior = networks.encode(target_params, traj.obs)
-    z_target = target_posterior.mean + target_posterior.std * traj.latent_noise
-    kl_loss_latent, latent_kl = latent_kl_loss(posterior, config.beta)
-
-    dist = networks.low_level_unroll(params, traj.obs["proprio"], z, traj.first, traj.carry)
-    target_dist = jax.lax.stop_gradient(
-        networks.low_level_unroll(
-            target_params, traj.obs["proprio"], z_target, traj.first, traj.carry
+    parts = [_task_loss(params, target_params, traj, n, networks, config) for n in names]
+    rows = [traj.terminated[n].shape[1] for n in names]
+    noise = split_rows(traj.latent_noise, rows, axis=1)
+    if train_low_level:
+        z = concat_rows(
+            [p.posterior.mean + p.posterior.std * e for p, e in zip(parts, noise, strict=True)], 1
         )
-    )
-    log_probs = dists.log_prob(dist, traj.action)
-    kl = dists.decoupled_kl(target_dist, dist)
+        z_target = concat_rows(
+            [
+                p.target_posterior.mean + p.target_posterior.std * e
+                for p, e in zip(parts, noise, strict=True)
+            ],
+            1,
+        )
+        low = concat_rows([networks.inputs(n, LOW, traj.obs[n]) for n in names], 1)
+        dist = networks.low_level_unroll(params, low, z, traj.first, traj.carry)
+        target_dist = jax.lax.stop_gradient(
+            networks.low_level_unroll(target_params, low, z_target, traj.first, traj.carry)
+        )
+        log_probs = split_rows(dists.log_prob(dist, traj.action), rows, axis=1)
+        kl_all = dists.decoupled_kl(target_dist, dist)
+        kls = [
+            dists.DecoupledKL(*x)
+            for x in zip(*(split_rows(f, rows, 1) for f in kl_all), strict=True)
+        ]
+        entropy = jnp.mean(dists.entropy_estimate(dist))
+    else:
+        taken = split_rows(traj.latent, rows, axis=1)
+        log_probs = [dists.log_prob(p.posterior, x) for p, x in zip(parts, taken, strict=True)]
+        kls = [
+            dists.decoupled_kl(jax.lax.stop_gradient(p.target_posterior), p.posterior)
+            for p in parts
+        ]
+        entropy = _mean([jnp.mean(dists.entropy_estimate(p.posterior)) for p in parts])
 
-    p_loss, p_out = vmpo_policy_loss(
-        log_probs, advantages, kl, duals, config, constrain_weights=arch == "mixture"
-    )
-    if arch == "product":
+    loss = jnp.zeros(())
+    policy: list[tuple[chex.Array, PolicyLossOutputs]] = []
+    for n, p, lp, kl in zip(names, parts, log_probs, kls, strict=True):
+        p_loss, p_out = vmpo_policy_loss(
+            lp,
+            p.advantages,
+            kl,
+            duals[n],
+            config,
+            constrain_weights=arch == "mixture" and train_low_level,
+        )
+        policy.append((p_loss, p_out))
+        task_loss = p_loss + config.value_loss_weight * p.value_loss + p.latent_kl_loss
+        loss = task_loss if len(names) == 1 else loss + task_loss
+    if arch == "product" and train_low_level:
         assert isinstance(dist, dists.Gaussian) and isinstance(target_dist, dists.Gaussian)
         product_kl = jnp.mean(dists.gaussian_kl(target_dist, dist))
     else:
         product_kl = jnp.zeros(())
-    loss = (
-        p_loss
-        + config.value_loss_weight * v_loss
-        + kl_loss_latent
-        + config.product_kl_weight * product_kl
-    )
+    loss = loss + config.product_kl_weight * product_kl
     imitation = jnp.full((), jnp.nan)
-    if "reference_action" in traj.obs:
-        teacher = traj.obs["reference_action"]
-        imitation = jnp.mean(jnp.sum((dists.mode(dist) - teacher) ** 2, axis=-1))
-        loss = loss + imitation_weight * imitation
+    if train_low_level:
+        modes = split_rows(dists.mode(dist), rows, axis=1)
+        teach = [(m, traj.obs[n]["reference_action"]) for n, m in zip(names, modes, strict=True)
+                 if "reference_action" in traj.obs[n]]  # fmt: skip
+        if teach:
+            imitation = _mean([jnp.mean(jnp.sum((m - t) ** 2, axis=-1)) for m, t in teach])
+            loss = loss + imitation_weight * imitation
+    return loss, _diagnostics(loss, parts, policy, duals, kls, product_kl, imitation, entropy)
 
-    total_returns = jnp.sum(returns, axis=-1)
-    total_values = jnp.sum(values, axis=-1)
-    var_ret = jnp.var(total_returns)
-    pos = dual_values(duals)
-    diag = Diagnostics(
+
+def _diagnostics(
+    loss: chex.Array,
+    parts: list[_TaskLoss],
+    policy: list[tuple[chex.Array, PolicyLossOutputs]],
+    duals: dict[str, Duals],
+    kls: list[dists.DecoupledKL],
+    product_kl: chex.Array,
+    imitation: chex.Array,
+    entropy: chex.Array,
+) -> Diagnostics:
+    """The logged scalars; figures of each task averaged over the tasks."""
+
+    def per_task(fn: Any) -> chex.Array:
+        return _mean([fn(i) for i in range(len(parts))])
+
+    def explained(i: int) -> chex.Array:
+        ret, val = jnp.sum(parts[i].returns, axis=-1), jnp.sum(parts[i].values, axis=-1)
+        return 1.0 - jnp.var(ret - val) / (jnp.var(ret) + 1e-8)
+
+    pos = [dual_values(d) for d in duals.values()]
+    out = [o for _, o in policy]
+    return Diagnostics(
         loss=loss,
-        policy_loss=p_out.policy_loss,
-        temperature_loss=p_out.temperature_loss,
-        kl_penalty_loss=p_out.kl_penalty_loss,
-        dual_kl_loss=p_out.dual_kl_loss,
-        value_loss=v_loss,
-        latent_kl=latent_kl,
+        policy_loss=per_task(lambda i: out[i].policy_loss),
+        temperature_loss=per_task(lambda i: out[i].temperature_loss),
+        kl_penalty_loss=per_task(lambda i: out[i].kl_penalty_loss),
+        dual_kl_loss=per_task(lambda i: out[i].dual_kl_loss),
+        value_loss=per_task(lambda i: parts[i].value_loss),
+        latent_kl=per_task(lambda i: parts[i].latent_kl),
         product_kl=product_kl,
         imitation_loss=imitation,
-        temperature=pos.temperature,
-        alpha_mean=pos.alpha_mean,
-        alpha_cov=pos.alpha_cov,
-        alpha_weights=pos.alpha_weights,
-        kl_mean=jnp.mean(kl.mean),
-        kl_cov=jnp.mean(kl.cov),
-        kl_weights=jnp.mean(kl.weights),
-        advantage_mean=jnp.mean(advantages),
-        advantage_std=jnp.std(advantages),
-        return_mean=jnp.mean(total_returns),
-        value_mean=jnp.mean(total_values),
-        explained_variance=1.0 - jnp.var(total_returns - total_values) / (var_ret + 1e-8),
-        entropy=jnp.mean(dists.entropy_estimate(dist)),
-        num_top_k=p_out.num_top_k,
+        temperature=per_task(lambda i: pos[i].temperature),
+        alpha_mean=per_task(lambda i: pos[i].alpha_mean),
+        alpha_cov=per_task(lambda i: pos[i].alpha_cov),
+        alpha_weights=per_task(lambda i: pos[i].alpha_weights),
+        kl_mean=per_task(lambda i: jnp.mean(kls[i].mean)),
+        kl_cov=per_task(lambda i: jnp.mean(kls[i].cov)),
+        kl_weights=per_task(lambda i: jnp.mean(kls[i].weights)),
+        advantage_mean=per_task(lambda i: jnp.mean(parts[i].advantages)),
+        advantage_std=per_task(lambda i: jnp.std(parts[i].advantages)),
+        return_mean=per_task(lambda i: jnp.mean(jnp.sum(parts[i].returns, axis=-1))),
+        value_mean=per_task(lambda i: jnp.mean(jnp.sum(parts[i].values, axis=-1))),
+        explained_variance=per_task(explained),
+        entropy=entropy,
+        num_top_k=per_task(lambda i: out[i].num_top_k),
         grad_norm=jnp.zeros(()),
     )
-    return loss, diag
+
+
+FROZEN_LEVELS = ("low_level",)
+"""What a frozen low level keeps fixed: its parameters (and the statistics of its inputs)."""
 
 
 def make_optimizers(
-    config: VMPOConfig,
+    config: VMPOConfig, train_low_level: bool = True
 ) -> tuple[optax.GradientTransformation, optax.GradientTransformation]:
-    """(network optimiser: clipped Adam, dual optimiser: Adam)."""
-    return (
-        optax.chain(
-            optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.learning_rate)
-        ),
-        optax.adam(config.dual_learning_rate),
+    """(network optimiser: clipped Adam, dual optimiser: Adam). With `train_low_level=False` the
+    low level's updates are zero (`optax.multi_transform`), so its parameters stay bit-identical."""
+    adam = optax.chain(
+        optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.learning_rate)
     )
+    if not train_low_level:
+
+        def labels(params: Params) -> Params:
+            return {
+                k: jax.tree_util.tree_map(
+                    lambda _, k=k: "frozen" if k in FROZEN_LEVELS else "train", v
+                )
+                for k, v in params.items()
+            }
+
+        adam = optax.multi_transform({"train": adam, "frozen": optax.set_to_zero()}, labels)
+    return adam, optax.adam(config.dual_learning_rate)
 
 
-def init_train_state(networks: Networks, config: VMPOConfig, key: chex.PRNGKey) -> TrainState:
-    """Fresh parameters, target = online, duals at their initial values, step 0."""
-    params = networks.init(key)
+def init_duals(config: VMPOConfig, names: tuple[str, ...]) -> dict[str, Duals]:
+    """Each task's duals at their initial values."""
     t0, a0 = _softplus_inverse(config.init_temperature), _softplus_inverse(config.init_alpha)
-    duals = Duals(jnp.float32(t0), jnp.float32(a0), jnp.float32(a0), jnp.float32(a0))
-    opt, dual_opt = make_optimizers(config)
+    return {
+        n: Duals(jnp.float32(t0), jnp.float32(a0), jnp.float32(a0), jnp.float32(a0)) for n in names
+    }
+
+
+def init_train_state(
+    networks: Networks,
+    config: VMPOConfig,
+    key: chex.PRNGKey,
+    train_low_level: bool = True,
+    params: Params | None = None,
+    obs_stats: ObsStats | None = None,
+) -> TrainState:
+    """Fresh parameters (or `params`, e.g. with a loaded low level), target = online, duals at their
+    initial values, step 0."""
+    params = networks.init(key) if params is None else params
+    duals = init_duals(config, networks.spec.names)
+    opt, dual_opt = make_optimizers(config, train_low_level)
     return TrainState(
         params=params,
         target_params=jax.tree_util.tree_map(jnp.array, params),
@@ -489,31 +618,71 @@ def init_train_state(networks: Networks, config: VMPOConfig, key: chex.PRNGKey) 
         opt_state=opt.init(params),
         dual_opt_state=dual_opt.init(duals),
         step=jnp.zeros((), jnp.int32),
-        obs_stats=init_obs_stats(networks.spec),
+        obs_stats=init_obs_stats(networks.spec) if obs_stats is None else obs_stats,
     )
 
 
-def take_envs(traj: Trajectory, idx: chex.Array) -> Trajectory:
-    """The unrolls of environments `idx` [n]: [T, B, ...] fields sliced on axis 1, the recurrent
-    state ([B, H] leaves) on axis 0."""
-    carry = jax.tree_util.tree_map(lambda x: x[idx], traj.carry)
-    rest = jax.tree_util.tree_map(lambda x: x[:, idx], traj._replace(carry=()))
-    return rest._replace(carry=carry)
+def take_envs(traj: Trajectory, idx: dict[str, chex.Array]) -> Trajectory:
+    """The unrolls of environments idx[task] [n_k] of each task (indices within the task's rows):
+    per-task [T, B_k, ...] fields sliced on axis 1; the shared [T, B, ...] fields and the recurrent
+    state ([B, H] leaves, axis 0) on the rows those environments have in the batch."""
+    names = list(traj.terminated)
+    offsets = np.cumsum([0] + [traj.terminated[n].shape[1] for n in names])[:-1]
+    rows = concat_rows([idx[n] + int(o) for n, o in zip(names, offsets, strict=True)], 0)
+
+    def per_task(d: dict[str, Any]) -> dict[str, Any]:
+        return {n: jax.tree_util.tree_map(lambda x, i=idx[n]: x[:, i], d[n]) for n in d}
+
+    shared = lambda x: x[:, rows]  # noqa: E731
+    return Trajectory(
+        obs=per_task(traj.obs),
+        next_obs=per_task(traj.next_obs),
+        reward_terms=per_task(traj.reward_terms),
+        terminated=per_task(traj.terminated),
+        truncated=per_task(traj.truncated),
+        action=shared(traj.action),
+        latent_noise=shared(traj.latent_noise),
+        latent=shared(traj.latent),
+        first=shared(traj.first),
+        carry=jax.tree_util.tree_map(lambda x: x[rows], traj.carry),
+    )
 
 
-def make_update(networks: Networks, config: VMPOConfig) -> Any:
+def _minibatch_indices(
+    key: chex.PRNGKey, rows: dict[str, int], epochs: int, minibatches: int
+) -> dict[str, chex.Array]:
+    """Per task [epochs * minibatches, B_k / minibatches] environment indices: a fresh permutation
+    of each task's environments per epoch, cut into minibatches."""
+    out = {}
+    for i, (name, n) in enumerate(rows.items()):
+        if n % minibatches:
+            raise ValueError(f"{n} environments of {name!r} do not split into {minibatches}")
+        k = key if len(rows) == 1 else jax.random.fold_in(key, i)
+        perms = jax.vmap(lambda k, n=n: jax.random.permutation(k, n))(jax.random.split(k, epochs))
+        out[name] = perms.reshape(epochs * minibatches, -1)
+    return out
+
+
+def make_update(networks: Networks, config: VMPOConfig, train_low_level: bool = True) -> Any:
     """The jitted learner step `update(state, traj) -> (state, Diagnostics)`: merge the batch into
     the observation statistics, normalise, `epochs * minibatches` gradient steps on the networks
     and the duals (minibatches of whole unrolls, reshuffled each epoch), then the target copy every
-    `target_period` batches. Diagnostics are averaged over the gradient steps."""
-    opt, dual_opt = make_optimizers(config)
+    `target_period` batches. Diagnostics are averaged over the gradient steps. With
+    `train_low_level=False` the low level and the statistics of its inputs stay as they are."""
+    opt, dual_opt = make_optimizers(config, train_low_level)
     grad_fn = jax.grad(agent_loss, argnums=(0, 1), has_aux=True)
+    spec = networks.spec
+    frozen_stats = tuple(
+        stats_key(t.name, g, gs) for t in spec.tasks for g, gs in t.groups
+        if LOW in gs.roles and not train_low_level
+    )  # fmt: skip
 
     def sgd_step(carry, minibatch: Trajectory, target_params: Params, imitation_weight):
         params, duals, opt_state, dual_opt_state = carry
         (g_params, g_duals), diag = grad_fn(
-            params, duals, target_params, minibatch, networks, config, imitation_weight
-        )
+            params, duals, target_params, minibatch, networks, config, imitation_weight,
+            train_low_level,
+        )  # fmt: skip
         updates, opt_state = opt.update(g_params, opt_state, params)
         params = optax.apply_updates(params, updates)
         dual_updates, dual_opt_state = dual_opt.update(g_duals, dual_opt_state, duals)
@@ -524,24 +693,20 @@ def make_update(networks: Networks, config: VMPOConfig) -> Any:
     def update(state: TrainState, traj: Trajectory) -> tuple[TrainState, Diagnostics]:
         obs_stats = state.obs_stats
         if networks.config.normalize_observations:
-            obs_stats = update_obs_stats(obs_stats, traj.obs)
+            obs_stats = update_obs_stats(obs_stats, traj.obs, spec, frozen_stats)
         traj = traj._replace(
-            obs=normalize_obs(traj.obs, obs_stats), next_obs=normalize_obs(traj.next_obs, obs_stats)
+            obs=normalize_obs(traj.obs, obs_stats, spec),
+            next_obs=normalize_obs(traj.next_obs, obs_stats, spec),
         )
         carry = (state.params, state.duals, state.opt_state, state.dual_opt_state)
-        num_envs = traj.terminated.shape[1]
         w = config.imitation_weight_at(state.step)
         if config.epochs * config.minibatches == 1:
             carry, diag = sgd_step(carry, traj, state.target_params, w)
         else:
-            if num_envs % config.minibatches:
-                raise ValueError(f"{num_envs} environments do not split into {config.minibatches}")
             # The shuffle is a function of the step count: same seed, same run.
             key = jax.random.fold_in(jax.random.key(0), state.step)
-            perms = jax.vmap(lambda k: jax.random.permutation(k, num_envs))(
-                jax.random.split(key, config.epochs)
-            )
-            idx = perms.reshape(config.epochs * config.minibatches, -1)
+            rows = {n: traj.terminated[n].shape[1] for n in spec.names}
+            idx = _minibatch_indices(key, rows, config.epochs, config.minibatches)
 
             def body(c, i):
                 return sgd_step(c, take_envs(traj, i), state.target_params, w)

@@ -17,10 +17,12 @@ from comic.mocap.library import ClipLibrary
 
 BUNDLED = ("deepmimic",)
 """Data sets built from files that installed packages ship (no download)."""
+DEFAULT_DATA = BUNDLED[0]
+"""The data set every command takes when given no `--data`."""
 
 
 def open_library(
-    data: str | Path = "deepmimic",
+    data: str | Path = DEFAULT_DATA,
     subset: str | Sequence[str] | None = None,
     body: Body | None = None,
 ) -> ClipLibrary:

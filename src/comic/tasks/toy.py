@@ -5,7 +5,7 @@ direction. Like mocap tracking, an episode starts at a random frame of a random 
 last `min_frames_left` frames) with the body on the reference; the policy sees its own state
 ('proprio') and the next `reference_steps` reference positions relative to itself ('reference');
 the episode terminates when the position error exceeds `termination_error` and is truncated at
-the clip's end. Rewards are two named terms, weighted by `reward_weights`.
+the clip's end. The reward is two named terms, weighted by `REWARD_WEIGHTS`.
 
 It exists to develop and test the agent fast (the learning test), and obeys `BatchedTask`.
 """
@@ -16,7 +16,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from comic.tasks.types import TimeStep
+from comic.tasks import registry
+from comic.tasks.types import HIGH, LOW, VALUE, ObsGroup, TimeStep
+
+REWARD_WEIGHTS = {"position": 0.7, "velocity": 0.3}
+"""Each reward term is its weight times its kernel; the reward is their sum."""
 
 
 @dataclass(frozen=True)
@@ -60,9 +64,8 @@ def velocity_reward(vel_err: np.ndarray) -> np.ndarray:
 class ToyTrackingTask:
     """`BatchedTask` of B point masses tracking circles; deterministic given `reset(seed)`."""
 
-    reward_terms: tuple[str, ...] = ("position", "velocity")
-    reward_weights = {"position": 0.7, "velocity": 0.3}
-    """reward = sum of weight * term."""
+    name = "toy"
+    reward_terms: tuple[str, ...] = tuple(REWARD_WEIGHTS)
 
     def __init__(self, num_envs: int, config: ToyTaskConfig | None = None):
         if num_envs < 1:
@@ -72,12 +75,13 @@ class ToyTrackingTask:
         self.num_clips = self.config.num_clips
         self.action_size = 2
         c = self.config
-        self.obs_shapes = {
-            "proprio": (4,),
-            "reference": (c.reference_steps, 2),
-            "clip_id": (c.num_clips,),
-            "time_in_clip": (),
+        self.obs_spec = {
+            "proprio": ObsGroup((4,), (HIGH, LOW, VALUE), normalize=True),
+            "reference": ObsGroup((c.reference_steps, 2), (HIGH, VALUE), normalize=True),
+            "clip_id": ObsGroup((c.num_clips,), (VALUE,)),
+            "time_in_clip": ObsGroup((), (VALUE,)),
         }
+        self.obs_shapes = {g: spec.shape for g, spec in self.obs_spec.items()}
         # Clip c: a circle of radius r_c traversed at angular speed w_c (sign = direction).
         k = np.arange(c.num_clips)
         radius = 0.4 + 0.2 * (k % 2)
@@ -152,11 +156,12 @@ class ToyTrackingTask:
         target = self._ref_pos[self._clip, self._frame]
         err = np.linalg.norm(self._pos - target, axis=-1)
         vel_err = np.linalg.norm(self._vel - self._ref_vel[self._clip, self._frame], axis=-1)
-        terms = {"position": position_reward(err), "velocity": velocity_reward(vel_err)}
-        reward = (
-            self.reward_weights["position"] * terms["position"]
-            + self.reward_weights["velocity"] * terms["velocity"]
-        )
+        w = REWARD_WEIGHTS
+        terms = {
+            "position": w["position"] * position_reward(err),
+            "velocity": w["velocity"] * velocity_reward(vel_err),
+        }
+        reward = terms["position"] + terms["velocity"]
         terminated = err > c.termination_error
         truncated = ~terminated & (self._frame >= c.clip_length - 1)
         info = self._info(err)
@@ -173,3 +178,11 @@ class ToyTrackingTask:
             final_obs=final_obs,
             info=info,
         )
+
+
+def build(options: ToyTaskConfig, num_envs: int, learner_groups: bool = False) -> ToyTrackingTask:
+    """The toy task of a run (it has no learner-only groups)."""
+    return ToyTrackingTask(num_envs, options)
+
+
+registry.register(registry.TaskEntry("toy", ToyTaskConfig, build))

@@ -18,18 +18,23 @@ untouched and no NaN reaches an observation.
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Annotated
 
 import mujoco
 import numpy as np
+from tyro.conf import Suppress
 
 from comic.body import PHYSICS_TIMESTEP
+from comic.mocap.data import DEFAULT_DATA, open_library
 from comic.mocap.library import ClipLibrary
 from comic.mocap.rotations import quat_to_mat
 from comic.sim.batched import BatchedSim, TrackingModel, build_tracking_model
-from comic.tasks import rewards
+from comic.tasks import registry, rewards
 from comic.tasks.rewards import quat_diff, quat_to_axisangle
-from comic.tasks.types import TimeStep
+from comic.tasks.types import HIGH, LEARNER, LOW, VALUE, ObsGroup, TimeStep
 
 PROPRIO = (
     "joints_pos",
@@ -72,8 +77,8 @@ TORQUE_SCALE = 60.0
 class TrackingConfig:
     """Configuration of the batched tracking task; validated on construction."""
 
-    num_envs: int = 64
-    """Environments stepped together."""
+    num_envs: Annotated[int, Suppress] = 64
+    """Environments stepped together (a training run sets it: not a run option)."""
     ref_steps: tuple[int, ...] = (1, 2, 3, 4, 5)
     """Future frames the reference observation shows, relative to the current one."""
     termination_threshold: float = 0.3
@@ -82,7 +87,7 @@ class TrackingConfig:
     """Episodes start at least `max(ref_steps) + min_steps` frames before a clip's end (dm_control's
     `min_steps`). The default excludes exactly each clip's last 10 frames, as the paper says and as
     `ClipLibrary.sample_starts` does; dm_control's own default, 10, excludes the last 15."""
-    start_at_clip_start: bool = False
+    start_at_clip_start: Annotated[bool, Suppress] = False
     """Every episode starts at a clip's first frame (dm_control's `always_init_at_clip_start`), so
     the normalised episode length is the fraction of the whole clip tracked. `reset` gives
     environment i the i-th usable clip (cycling), so an evaluation with as many environments as
@@ -107,7 +112,7 @@ class TrackingConfig:
     """Start the constraint solver from the last step's accelerations (MuJoCo's default, and
     dm_control's: trajectories stay bit-identical to its); False sets mjDSBL_WARMSTART, which was
     up to ~10-20% faster on falling humanoids, about equal on tracking ones (BENCHMARKS.md)."""
-    reference_action: bool = False
+    reference_action: Annotated[bool, Suppress] = False
     """Add the observation group 'reference_action' [B, nu], the teacher of the learner's
     imitation loss (`VMPOConfig`; the policy does not see it): the action whose position targets
     are `teacher_actions` of the reference frame `teacher_lookahead` ahead, with feedback on the
@@ -302,7 +307,8 @@ class TrackingTask:
     'reference_action' [B, nu], the teacher of the imitation loss (not a policy input).
     """
 
-    reward_terms = rewards.REWARD_TERMS
+    name = "tracking"
+    reward_terms: tuple[str, ...] = rewards.REWARD_TERMS
 
     def __init__(self, library: ClipLibrary, config: TrackingConfig = TrackingConfig()):
         self.config = config
@@ -357,14 +363,21 @@ class TrackingTask:
         self._rng = np.random.default_rng(0)
         self.obs_layout = self._layout()
         """Group → ((observable, slice into the group's last axis), ...)."""
-        self.obs_shapes = {
-            "proprio": (self.obs_layout["proprio"][-1][1].stop,),
-            "reference": (self.obs_layout["reference"][-1][1].stop,),
-            "clip_id": (1,),
-            "time_in_clip": (1,),
+        self.obs_spec = {
+            "proprio": ObsGroup(
+                (self.obs_layout["proprio"][-1][1].stop,), (HIGH, LOW, VALUE), normalize=True
+            ),
+            "reference": ObsGroup(
+                (self.obs_layout["reference"][-1][1].stop,), (HIGH, VALUE), normalize=True
+            ),
+            "clip_id": ObsGroup((1,), (VALUE,), onehot=len(library)),
+            "time_in_clip": ObsGroup((1,), (VALUE,)),
         }
+        """The groups' roles: the reference encoder (high level) sees proprio and reference, the
+        low level proprio, the value all four (section 5.2); the teacher is the learner's."""
         if config.reference_action:
-            self.obs_shapes["reference_action"] = (self.action_size,)
+            self.obs_spec["reference_action"] = ObsGroup((self.action_size,), (LEARNER,))
+        self.obs_shapes = {g: spec.shape for g, spec in self.obs_spec.items()}
 
     # ----------------------------------------------------------------------------------- episodes
 
@@ -724,3 +737,118 @@ def gyro_control(root_quat: np.ndarray, prev_root_quat: np.ndarray, dt: float) -
     d = quat_diff(prev_root_quat, root_quat)
     d = d / np.linalg.norm(d, axis=-1, keepdims=True)
     return quat_to_axisangle(d) / dt
+
+
+# ---------------------------------------------------------------------------------------------
+# The task as a training run names it, and its evaluations.
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TrackingTaskConfig:
+    """Options of a tracking run: its clips and the task (`TrackingConfig`, whose environment count
+    the run sets)."""
+
+    data: str = DEFAULT_DATA
+    """A bundled data set name ('deepmimic') or a path to clips (a directory of .npz, a .npz, or
+    dm_control's cmu_2020 HDF5)."""
+    subset: str | None = None
+    """Clip subset of the data (e.g. 'walk_tiny', 'locomotion_small'); None takes all clips."""
+    tracking: TrackingConfig = TrackingConfig()
+    """The tracking task: termination, reference frames, the imitation teacher, physics."""
+
+    def __post_init__(self) -> None:
+        if not self.data:
+            raise ValueError("data must name a bundled data set or a file")
+
+
+def build(options: TrackingTaskConfig, num_envs: int, learner_groups: bool = False) -> TrackingTask:
+    """The tracking task of a run: `num_envs` environments; `learner_groups` adds the teacher."""
+    library = open_library(options.data, options.subset)
+    config = dataclasses.replace(
+        options.tracking, num_envs=num_envs, reference_action=learner_groups
+    )
+    return TrackingTask(library, config)
+
+
+def whole_clip_task(task: TrackingTask) -> TrackingTask:
+    """A copy of a tracking task whose episodes start at each clip's first frame, one environment
+    per clip (`TrackingConfig.start_at_clip_start`)."""
+    n = task.usable_clips.size
+    config = dataclasses.replace(task.config, num_envs=n, start_at_clip_start=True)
+    return TrackingTask(task.library, config)
+
+
+def whole_clip_evaluation(task: TrackingTask) -> list[registry.Evaluation]:
+    """Every clip once from its first frame ('clip/...'): there the normalised episode length is
+    the fraction of the whole clip tracked (from random starts even an untrained policy scores
+    about 0.5); environment i tracks the i-th usable clip."""
+    names = tuple(task.library.names[c] for c in task.usable_clips)
+    return [registry.Evaluation("clip/", whole_clip_task(task), names)]
+
+
+registry.register(
+    registry.TaskEntry(
+        "tracking",
+        TrackingTaskConfig,
+        build,
+        whole_clip_evaluation,
+        teacher=True,  # type: ignore[arg-type]
+    )
+)
+
+
+@dataclass(frozen=True)
+class ClipRollout:
+    """A policy tracking one clip from its first frame, until the episode ends."""
+
+    clip: str
+    qpos: np.ndarray
+    """[n, nq] the simulated pose at the episode's first n frames (the pose at the step that ended
+    the episode is not kept: the task has reset it)."""
+    ref_qpos: np.ndarray
+    """[n, nq] the reference pose at the same frames."""
+    reward: np.ndarray
+    """[n] the tracking reward of each step."""
+    terminated: bool
+    """The episode ended by a tracking failure (False: it reached the clip's end)."""
+    max_length: int
+    """Steps the episode could have lasted."""
+
+    @property
+    def tracked(self) -> float:
+        """The fraction of the clip tracked: the normalised episode length."""
+        return min(len(self.reward) / max(self.max_length, 1), 1.0)
+
+
+Policy = Callable[[dict[str, np.ndarray], np.ndarray], np.ndarray]
+"""`act(obs, first) -> action [B, A]`: observation groups as the task gives them (flattened to
+[B, size]) and first [B], the observation starts an episode."""
+
+
+def rollout_clip(task: TrackingTask, c: int, act: Policy) -> ClipRollout:
+    """`act` (a fresh policy) on clip `c` of `task` from its first frame; environment 0 counts."""
+    task.reset(0)
+    n = task.num_envs
+    task.reset_to(np.arange(n), np.full(n, c), np.zeros(n, np.int64))
+    ref_row = task.ref.offset[c]
+    qpos, ref_qpos, reward = [task.sim.qpos[0].copy()], [task.ref.qpos[ref_row]], []
+    obs, first = task.obs, np.ones(n, bool)
+    while True:
+        flat = {g: v.reshape(n, -1) for g, v in obs.items()}
+        step = task.step(np.clip(act(flat, first), -1.0, 1.0))
+        reward.append(float(step.reward[0]))
+        first = np.asarray(step.terminated) | np.asarray(step.truncated)
+        if first[0]:
+            break
+        qpos.append(task.sim.qpos[0].copy())
+        ref_qpos.append(task.ref.qpos[ref_row + task.time_step[0]])
+        obs = step.obs
+    return ClipRollout(
+        clip=task.library.names[c],
+        qpos=np.array(qpos),
+        ref_qpos=np.array(ref_qpos),
+        reward=np.array(reward),
+        terminated=bool(step.terminated[0]),
+        max_length=int(step.info["max_episode_length"][0]),
+    )

@@ -15,6 +15,7 @@ import numpy as np
 
 from comic.body import Body, load_body
 from comic.mocap.clip import Clip
+from comic.mocap.data import DEFAULT_DATA
 
 
 def follow_lookat(root_xy: np.ndarray, smoothing: float = 0.9) -> np.ndarray:
@@ -138,7 +139,7 @@ def _with_framebuffer(body: Body, width: int, height: int) -> mujoco.MjModel:
 def playback(
     clip: str,
     out: Path = Path("playback.mp4"),
-    data: str = "deepmimic",
+    data: str = DEFAULT_DATA,
     width: int = 640,
     height: int = 480,
 ) -> None:
@@ -163,7 +164,8 @@ def policy_videos(
     clips) from the clip's first frame, the reference drawn over it, to OUT_DIR/CLIP.mp4, and six
     of its frames to OUT_DIR/CLIP.png (default OUT_DIR: RUN/videos); prints each clip's tracked
     fraction. Returns the MP4 paths."""
-    from comic.agents.train import rollout_clips, run_config, run_tracking_task
+    from comic.agents.checkpoints import run_config
+    from comic.viz.rollouts import rollout_clips, run_tracking_task
 
     task = run_tracking_task(run_config(run))
     out = Path(out_dir) if out_dir is not None else Path(run) / "videos"

@@ -1,0 +1,290 @@
+"""The actor: the stochastic policy run in batched tasks, recording `Trajectory`s [T, B].
+
+The batch's rows are the tasks' environments, task after task (one task, or several sharing the
+low level: `AgentSpec.tasks`). Each step, every task's high level gives z for its rows, the shared
+low level gives the actions of all rows at once, and each task steps its own rows.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from comic.agents import distributions as dists
+from comic.agents.networks import (
+    AgentSpec,
+    NetworkConfig,
+    Networks,
+    ObsStats,
+    Params,
+    concat_rows,
+    flatten_obs,
+    make_networks,
+    normalize_obs,
+    reset_carry,
+)
+from comic.agents.vmpo import Trajectory, VMPOConfig, make_update
+from comic.tasks.types import HIGH, LEARNER, LOW, BatchedTask, TimeStep, obs_shapes
+
+
+def policy_groups(spec: AgentSpec) -> dict[str, tuple[str, ...]]:
+    """Task -> the observation groups its policy (high and low level) reads."""
+    return {t.name: tuple(dict.fromkeys(t.of_role(HIGH) + t.of_role(LOW))) for t in spec.tasks}
+
+
+def make_policy_step(
+    networks: Networks, deterministic: bool, names: tuple[str, ...] | None = None
+) -> Callable[..., Any]:
+    """Jitted `(params, obs_stats, obs {task: {group: [B_k, *]}}, carry, first [B], key) ->
+    (action [B, A], eps [B, D], z [B, D], carry, key)` on raw observations (normalised inside with
+    `obs_stats`), over the rows of the tasks `names` (default: all of the spec's), in order.
+
+    Stochastic: z = mu + sigma * eps from each task's high level and an action sampled from pi_LL;
+    deterministic (evaluation): z = mu and the mode of pi_LL.
+    """
+    names = networks.spec.names if names is None else names
+
+    def step(params: Params, obs_stats: ObsStats, obs: dict, carry: Any, first: Any, key: Any):
+        obs = normalize_obs(obs, obs_stats, networks.spec)
+        carry = reset_carry(carry, first)
+        posts = [networks.encode(params, n, obs[n]) for n in names]
+        mean = concat_rows([p.mean for p in posts], 0)
+        std = concat_rows([p.std for p in posts], 0)
+        key, k_z, k_a = jax.random.split(key, 3)
+        eps = jnp.zeros_like(mean) if deterministic else jax.random.normal(k_z, mean.shape)
+        z = mean + std * eps
+        low = concat_rows([networks.inputs(n, LOW, obs[n]) for n in names], 0)
+        dist, carry = networks.low_level_step(params, low, z, carry)
+        action = dists.mode(dist) if deterministic else dists.sample(dist, k_a)
+        return action, eps, z, carry, key
+
+    return jax.jit(step)
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentFunctions:
+    """The networks and their jitted functions for one configuration."""
+
+    networks: Networks
+    update: Callable[..., Any] | None
+    act: Callable[..., Any]
+    """Stochastic policy step over all tasks (`make_policy_step`)."""
+    act_mean: Callable[..., Any]
+    """Deterministic policy step over all tasks."""
+    act_mean_by_task: dict[str, Callable[..., Any]]
+    """Deterministic policy step over one task's rows (evaluation, one task at a time)."""
+
+
+@functools.lru_cache(maxsize=8)
+def agent_functions(
+    network: NetworkConfig,
+    spec: AgentSpec,
+    vmpo: VMPOConfig | None,
+    train_low_level: bool = True,
+) -> AgentFunctions:
+    """Built once per configuration so that runs in one process (tests, train then evaluate)
+    compile once."""
+    networks = make_networks(network, spec)
+    update = make_update(networks, vmpo, train_low_level) if vmpo is not None else None
+    act_mean = make_policy_step(networks, deterministic=True)
+    names = spec.names
+    by_task = (
+        {names[0]: act_mean}
+        if len(names) == 1
+        else {n: make_policy_step(networks, True, (n,)) for n in names}
+    )
+    return AgentFunctions(
+        networks, update, make_policy_step(networks, deterministic=False), act_mean, by_task
+    )
+
+
+@dataclasses.dataclass
+class ActorState:
+    """What the actor carries between unrolls (all numpy; checkpointed)."""
+
+    key: np.ndarray
+    carry: tuple[np.ndarray, ...]
+    timestep: dict[str, TimeStep]
+    """Task -> its latest `TimeStep`."""
+    first: np.ndarray
+    """[B] bool: timestep.obs starts an episode."""
+    episode_return: np.ndarray
+    episode_length: np.ndarray
+
+
+@dataclasses.dataclass
+class UnrollStats:
+    """Episode and timing figures of one unroll."""
+
+    reward_sum: float = 0.0
+    steps: int = 0
+    term_sums: dict[str, float] = dataclasses.field(default_factory=dict)
+    """`term_key` -> the term's sum over the unroll."""
+    episode_returns: list[float] = dataclasses.field(default_factory=list)
+    episode_lengths: list[float] = dataclasses.field(default_factory=list)
+    physics_s: float = 0.0
+    inference_s: float = 0.0
+
+
+def term_keys(spec: AgentSpec) -> tuple[str, ...]:
+    """The logged reward terms: 'term' for one task, 'task/term' for several."""
+    if len(spec.tasks) == 1:
+        return spec.tasks[0].reward_terms
+    return tuple(f"{t.name}/{k}" for t in spec.tasks for k in t.reward_terms)
+
+
+def reward_contributions(ts: TimeStep, terms: tuple[str, ...], name: str = "task") -> np.ndarray:
+    """Each term's contribution to the reward, [B, K]; they must sum to the reward."""
+    r = np.stack([np.asarray(ts.reward_terms[k], np.float32) for k in terms], axis=-1)
+    if not np.allclose(r.sum(-1), ts.reward, atol=1e-4):
+        raise ValueError(
+            f"the reward of task {name!r} is not the sum of its reward terms {terms}: the terms "
+            "must be weighted contributions (comic.tasks.types.TimeStep)"
+        )
+    return r
+
+
+class Actor:
+    """Runs the stochastic policy in batched tasks and records `Trajectory`s [T, B]."""
+
+    def __init__(self, networks: Networks, tasks: BatchedTask | dict[str, BatchedTask]):
+        spec = networks.spec
+        self.networks = networks
+        self.tasks = dict(tasks) if isinstance(tasks, dict) else {spec.names[0]: tasks}
+        if tuple(self.tasks) != spec.names:
+            raise ValueError(f"tasks {tuple(self.tasks)} are not the agent's {spec.names}")
+        self.rows = {n: task.num_envs for n, task in self.tasks.items()}
+        self.num_envs = sum(self.rows.values())
+        self.shapes = {n: obs_shapes(task) for n, task in self.tasks.items()}
+        self.groups = policy_groups(spec)
+        self.terms = {t.name: t.reward_terms for t in spec.tasks}
+        self.term_keys = term_keys(spec)
+        self._step = agent_functions(networks.config, spec, None).act
+
+    def initial_state(self, seed: int) -> ActorState:
+        ts = {n: task.reset(seed + i) for i, (n, task) in enumerate(self.tasks.items())}
+        b = self.num_envs
+        carry = tuple(np.asarray(c) for c in self.networks.initial_carry(b))
+        key = np.asarray(jax.random.key_data(jax.random.key(seed + 1)))
+        return ActorState(key, carry, ts, np.ones(b, bool), np.zeros(b), np.zeros(b, np.int64))
+
+    def unroll(
+        self, params: Params, obs_stats: ObsStats, state: ActorState, length: int
+    ) -> tuple[Trajectory, ActorState, UnrollStats]:
+        """Step all environments `length` times; returns the trajectory (numpy leaves)."""
+        stats = UnrollStats(term_sums={k: 0.0 for k in self.term_keys})
+        buf = _Buffers(self, length)
+        key = jax.random.wrap_key_data(jnp.asarray(state.key))
+        carry: Any = tuple(jnp.asarray(c) for c in state.carry)
+        ts, first = dict(state.timestep), state.first
+        ep_ret, ep_len = state.episode_return.copy(), state.episode_length.copy()
+        cuts = np.cumsum(list(self.rows.values()))[:-1]
+        for t in range(length):
+            obs = {n: flatten_obs(ts[n].obs, self.shapes[n]) for n in self.tasks}
+            t0 = time.perf_counter()
+            policy_obs = {n: {g: obs[n][g] for g in self.groups[n]} for n in self.tasks}
+            action, eps, z, carry, key = self._step(
+                params, obs_stats, policy_obs, carry, first, key
+            )
+            action = np.asarray(action)
+            t1 = time.perf_counter()
+            clipped = np.split(np.clip(action, -1.0, 1.0), cuts)
+            nts = {
+                n: task.step(a) for (n, task), a in zip(self.tasks.items(), clipped, strict=True)
+            }
+            t2 = time.perf_counter()
+            stats.inference_s += t1 - t0
+            stats.physics_s += t2 - t1
+            buf.record(t, obs, nts, action, np.asarray(eps), np.asarray(z), first)
+            done = np.concatenate([np.asarray(s.terminated) | np.asarray(s.truncated)
+                                   for s in nts.values()])  # fmt: skip
+            reward = np.concatenate([s.reward for s in nts.values()])
+            ep_ret += reward
+            ep_len += 1
+            stats.reward_sum += float(np.sum(reward))
+            stats.steps += self.num_envs
+            for n, s in nts.items():
+                for k in self.terms[n]:
+                    tk = k if len(self.tasks) == 1 else f"{n}/{k}"
+                    stats.term_sums[tk] += float(np.sum(s.reward_terms[k]))
+            if done.any():
+                stats.episode_returns.extend(ep_ret[done].tolist())
+                stats.episode_lengths.extend(ep_len[done].tolist())
+                ep_ret[done], ep_len[done] = 0.0, 0
+            ts, first = nts, done
+        traj = buf.trajectory(state.carry)
+        new_state = ActorState(
+            key=np.asarray(jax.random.key_data(key)),
+            carry=tuple(np.asarray(c) for c in carry),
+            timestep=ts,
+            first=first,
+            episode_return=ep_ret,
+            episode_length=ep_len,
+        )
+        return traj, new_state, stats
+
+
+def _flat(shape: tuple[int, ...]) -> int:
+    return int(np.prod(shape)) if shape else 1
+
+
+class _Buffers:
+    """The numpy arrays an unroll is written into."""
+
+    def __init__(self, actor: Actor, length: int):
+        self.actor = actor
+        b, spec = actor.num_envs, actor.networks.spec
+        self.obs = {
+            n: {g: np.zeros((length, actor.rows[n], _flat(gs.shape)), np.float32)
+                for g, gs in actor.tasks[n].obs_spec.items()}
+            for n in actor.tasks
+        }  # fmt: skip
+        self.next_obs = {
+            n: {g: np.zeros_like(v) for g, v in groups.items()
+                if LEARNER not in actor.tasks[n].obs_spec[g].roles}
+            for n, groups in self.obs.items()
+        }  # fmt: skip
+        self.rewards = {
+            n: np.zeros((length, actor.rows[n], len(actor.terms[n])), np.float32)
+            for n in actor.tasks
+        }
+        self.terminated = {n: np.zeros((length, actor.rows[n]), np.float32) for n in actor.tasks}
+        self.truncated = {n: np.zeros((length, actor.rows[n]), np.float32) for n in actor.tasks}
+        self.action = np.zeros((length, b, spec.action_size), np.float32)
+        d = actor.networks.config.latent_size
+        self.eps = np.zeros((length, b, d), np.float32)
+        self.z = np.zeros((length, b, d), np.float32)
+        self.first = np.zeros((length, b), np.float32)
+
+    def record(self, t, obs, nts, action, eps, z, first) -> None:
+        a = self.actor
+        for n, s in nts.items():
+            for g in self.obs[n]:
+                self.obs[n][g][t] = obs[n][g]
+            for g, v in flatten_obs(s.final_obs, a.shapes[n]).items():
+                if g in self.next_obs[n]:
+                    self.next_obs[n][g][t] = v
+            self.rewards[n][t] = reward_contributions(s, a.terms[n], n)
+            self.terminated[n][t], self.truncated[n][t] = s.terminated, s.truncated
+        self.action[t], self.eps[t], self.z[t], self.first[t] = action, eps, z, first
+
+    def trajectory(self, carry0: Any) -> Trajectory:
+        return Trajectory(
+            obs=self.obs,
+            next_obs=self.next_obs,
+            reward_terms=self.rewards,
+            terminated=self.terminated,
+            truncated=self.truncated,
+            action=self.action,
+            latent_noise=self.eps,
+            latent=self.z,
+            first=self.first,
+            carry=carry0,
+        )

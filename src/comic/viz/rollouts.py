@@ -1,0 +1,60 @@
+"""A tracking run's mean policy on whole clips, frame by frame, for videos (`comic render --run`).
+
+Each clip is tracked from its first frame, as the whole-clip evaluation does
+(`comic.tasks.tracking.whole_clip_evaluation`), so the fractions the videos show are those
+`comic eval` reports."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+from comic.agents.actor import agent_functions
+from comic.agents.checkpoints import load_run
+from comic.agents.config import TrainConfig
+from comic.agents.evaluation import mean_policy
+from comic.agents.networks import spec_from_task
+from comic.tasks import tracking
+from comic.tasks.tracking import ClipRollout, TrackingTask, TrackingTaskConfig
+
+
+def run_tracking_task(config: TrainConfig) -> TrackingTask:
+    """A one-environment tracking task of a run's clips; a clear error for other runs."""
+    if not isinstance(config.task, TrackingTaskConfig):
+        raise ValueError(f"{config.run_dir} is a {config.task_name!r} run, not a tracking run")
+    return tracking.build(config.task, 1)
+
+
+def rollout_clips(
+    run_dir: str | Path,
+    clips: tuple[str, ...] = (),
+    checkpoint: str | Path | None = None,
+    task: TrackingTask | None = None,
+) -> list[ClipRollout]:
+    """Run the mean policy of a tracking run's checkpoint on each clip of `clips` (default: every
+    clip long enough) from its first frame, as the whole-clip evaluation does. `task`: a tracking
+    task of the run's clips to use (any number of environments; the first one counts)."""
+    config, ck = load_run(run_dir, checkpoint)
+    task = task if task is not None else run_tracking_task(config)
+    names = task.library.names
+    unknown = [c for c in clips if c not in names]
+    if unknown:
+        raise ValueError(
+            f"clips {unknown} are not in the run's data; its clips: {', '.join(names)}"
+        )
+    short = [c for c in clips if names.index(c) not in task.usable_clips]
+    if short:
+        raise ValueError(f"clips {short} are too short to start an episode in")
+    fns = agent_functions(config.network, spec_from_task(task, config.task_name), None)
+    ts = jax.tree_util.tree_map(jnp.asarray, ck["train_state"])
+    step = fns.act_mean_by_task[config.task_name]
+    return [
+        tracking.rollout_clip(
+            task,
+            names.index(name),
+            mean_policy(fns.networks, ts.params, ts.obs_stats, task.num_envs, 0, step),
+        )
+        for name in (clips or tuple(names[c] for c in task.usable_clips))
+    ]
