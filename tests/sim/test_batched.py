@@ -9,14 +9,15 @@ import numpy as np
 import pytest
 
 from comic.body import load_body
-from comic.sim.batched import BatchedSim, build_tracking_model
+from comic.sim.batched import BatchedSim
+from comic.sim.model import build_model
 
 STAGES = [int(mujoco.mjtStage.mjSTAGE_VEL), int(mujoco.mjtStage.mjSTAGE_ACC)]
 
 
 @pytest.fixture(scope="module")
 def tm():
-    return build_tracking_model("2020")
+    return build_model("2020")
 
 
 def _start(model, rng, n):

@@ -18,7 +18,8 @@ import pytest
 
 from comic.mocap.dm_control_h5 import export_h5, import_h5
 from comic.mocap.library import ClipLibrary
-from comic.tasks.tracking import PROPRIO, REFERENCE, TrackingConfig, TrackingTask
+from comic.tasks.tracking import REFERENCE, TrackingConfig, TrackingTask
+from comic.tasks.walker import PROPRIO
 
 TOL = 1e-6
 

@@ -13,7 +13,7 @@ The semantics are those of dm_control's `MultiClipMocapTracking(reward_type='com
 - finished environments reset automatically (`comic.tasks.types.TimeStep`).
 
 Environments whose physics goes unstable are reset and counted (`info['faults']`); the others are
-untouched and no NaN reaches an observation.
+untouched and no NaN reaches an observation (`comic.tasks.walker.WalkerTask`).
 """
 
 from __future__ import annotations
@@ -27,33 +27,18 @@ import mujoco
 import numpy as np
 from tyro.conf import Suppress
 
-from comic.body import PHYSICS_TIMESTEP
 from comic.mocap.data import DEFAULT_DATA, open_library
 from comic.mocap.library import ClipLibrary
-from comic.mocap.rotations import quat_to_mat
-from comic.sim.batched import BatchedSim, TrackingModel, build_tracking_model
 from comic.tasks import registry, rewards
-from comic.tasks.rewards import quat_diff, quat_to_axisangle
-from comic.tasks.types import HIGH, LEARNER, LOW, VALUE, ObsGroup, TimeStep
-
-PROPRIO = (
-    "joints_pos",
-    "joints_vel",
-    "actuator_activation",
-    "body_height",
-    "end_effectors_pos",
-    "appendages_pos",
-    "world_zaxis",
-    "sensors_gyro",
-    "sensors_accelerometer",
-    "sensors_velocimeter",
-    "sensors_touch",
-    "sensors_torque",
-    "velocimeter_control",
-    "gyro_control",
-    "joints_vel_control",
+from comic.tasks.rewards import quat_diff
+from comic.tasks.types import HIGH, LEARNER, LOW, VALUE, ObsGroup
+from comic.tasks.walker import (
+    Transition,
+    WalkerConfig,
+    WalkerFeatures,
+    WalkerTask,
+    to_ego,
 )
-"""dm_control's walker observables (names without 'walker/'), in the order of the 'proprio' group."""
 
 REFERENCE = (
     "reference_rel_joints",
@@ -67,18 +52,12 @@ REFERENCE = (
 )
 """dm_control's reference observables, in the order of the 'reference' group."""
 
-TOUCH_THRESHOLD = 1e-3
-"""A touch sensor reads 1 above this force (N), else 0 (dm_control's corruptor)."""
-TORQUE_SCALE = 60.0
-"""Torque sensors are observed as tanh(2 τ / TORQUE_SCALE) (dm_control's corruptor)."""
-
 
 @dataclass(frozen=True)
-class TrackingConfig:
-    """Configuration of the batched tracking task; validated on construction."""
+class TrackingConfig(WalkerConfig):
+    """Configuration of the batched tracking task (and its walker: `WalkerConfig`); validated on
+    construction."""
 
-    num_envs: Annotated[int, Suppress] = 64
-    """Environments stepped together (a training run sets it: not a run option)."""
     ref_steps: tuple[int, ...] = (1, 2, 3, 4, 5)
     """Future frames the reference observation shows, relative to the current one."""
     termination_threshold: float = 0.3
@@ -94,24 +73,8 @@ class TrackingConfig:
     clips tracks each clip once; auto-resets pick a usable clip uniformly."""
     body_error_multiplier: float = 1.0
     """Weight of the body-position part of the tracking error (dm_control's default)."""
-    physics_timestep: float = PHYSICS_TIMESTEP
-    """Seconds per physics step; the control step is the clip frame time, a whole multiple of it."""
-    proprio: tuple[str, ...] = PROPRIO
-    """Observables concatenated into 'proprio', from `PROPRIO`."""
     reference: tuple[str, ...] = REFERENCE
     """Observables concatenated into 'reference', from `REFERENCE`."""
-    obs_dtype: str = "float32"
-    """dtype of the 'proprio', 'reference' and 'time_in_clip' groups ('float32' or 'float64')."""
-    nthread: int = 0
-    """Physics threads; 0 uses every CPU this process may run on."""
-    persistent: bool = False
-    """Keep one MjData per environment (more memory) rather than one per thread."""
-    max_abs_qvel: float = 1e4
-    """A joint speed above this (rad/s or m/s) counts as unstable physics: the env is reset."""
-    solver_warmstart: bool = True
-    """Start the constraint solver from the last step's accelerations (MuJoCo's default, and
-    dm_control's: trajectories stay bit-identical to its); False sets mjDSBL_WARMSTART, which was
-    up to ~10-20% faster on falling humanoids, about equal on tracking ones (BENCHMARKS.md)."""
     reference_action: Annotated[bool, Suppress] = False
     """Add the observation group 'reference_action' [B, nu], the teacher of the learner's
     imitation loss (`VMPOConfig`; the policy does not see it): the action whose position targets
@@ -125,13 +88,9 @@ class TrackingConfig:
     error (0: open loop)."""
     teacher_kd: float = 1.0
     """... and by this times the joint speed error times the control timestep."""
-    acc_sensors_at_new_state: bool = True
-    """Accelerometer, touch and torque read at the new state under the applied control (one
-    `mj_forward` per control step, as dm_control); False: from the last substep (~8% faster)."""
 
-    def __post_init__(self):
-        if self.num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {self.num_envs}")
+    def __post_init__(self) -> None:
+        super().__post_init__()
         if not self.ref_steps or any(int(s) != s or s < 1 for s in self.ref_steps):
             raise ValueError(f"ref_steps must be positive integers, got {self.ref_steps}")
         if list(self.ref_steps) != sorted(set(self.ref_steps)):
@@ -146,23 +105,12 @@ class TrackingConfig:
             raise ValueError(
                 f"teacher_kp and teacher_kd must be >= 0, got {self.teacher_kp}, {self.teacher_kd}"
             )
-        if not self.physics_timestep > 0:
-            raise ValueError(f"physics_timestep must be > 0, got {self.physics_timestep}")
-        for group, names, known in (
-            ("proprio", self.proprio, PROPRIO),
-            ("reference", self.reference, REFERENCE),
-        ):
-            bad = [n for n in names if n not in known]
-            if bad or len(set(names)) != len(names):
-                raise ValueError(
-                    f"{group}: unknown or repeated observables {bad or names}; known: {known}"
-                )
-        if self.obs_dtype not in ("float32", "float64"):
-            raise ValueError(f"obs_dtype must be 'float32' or 'float64', got {self.obs_dtype!r}")
-        if self.nthread < 0:
-            raise ValueError(f"nthread must be >= 0, got {self.nthread}")
-        if not self.max_abs_qvel > 0:
-            raise ValueError(f"max_abs_qvel must be > 0, got {self.max_abs_qvel}")
+        bad = [n for n in self.reference if n not in REFERENCE]
+        if bad or len(set(self.reference)) != len(self.reference):
+            raise ValueError(
+                f"reference: unknown or repeated observables {bad or self.reference}; known: "
+                f"{REFERENCE}"
+            )
 
 
 @dataclass(frozen=True, eq=False)
@@ -254,47 +202,7 @@ def sample_starts(
     return clip, flat - (cum - counts)[clip]
 
 
-class WalkerFeatures:
-    """The walker's state and sensors for a set of environments (rows), float64.
-
-    root_pos [n, 3], root_quat [n, 4] (free joint), joints / joints_vel [n, 56] (mocap order),
-    act [n, na], body_pos_world [n, nb, 3], body_quat_world [n, nb, 4], com_world [n, 3],
-    appendages_ego [n, 5, 3], end_effectors_ego [n, 4, 3], root_xpos [n, 3], root_xmat [n, 3, 3],
-    gyro / velocimeter / accelerometer [n, 3], touch [n, nt], torque [n, ntq].
-    """
-
-    def __init__(self, sim: BatchedSim, tm: TrackingModel, rows: np.ndarray | None = None):
-        sel = slice(None) if rows is None else rows
-        qpos, qvel = sim.qpos[sel], sim.qvel[sel]
-        sd = sim.sensordata[sel]
-        s = tm.sensors
-        self.root_pos = qpos[:, 0:3]
-        self.root_quat = qpos[:, 3:7]
-        self.joints = qpos[:, 7:]
-        self.joints_vel = qvel[:, 6:]
-        self.act = sim.act[sel]
-        self.body_pos_world = s["body_pos_world"].take(sd)
-        self.body_quat_world = s["body_quat_world"].take(sd)
-        self.com_world = s["com_world"].take(sd)
-        self.appendages_ego = s["appendages_ego"].take(sd)
-        self.end_effectors_ego = s["end_effectors_ego"].take(sd)
-        self.root_xpos = s["root_pos_world"].take(sd)
-        self.root_xmat = np.swapaxes(s["root_axes"].take(sd), 1, 2)
-        self.gyro = s["gyro"].take(sd)
-        self.velocimeter = s["velocimeter"].take(sd)
-        self.accelerometer = s["accelerometer"].take(sd)
-        self.touch = s["touch"].take(sd)
-        self.torque = s["torque"].take(sd)
-
-
-def to_ego(vec_world: np.ndarray, xmat: np.ndarray) -> np.ndarray:
-    """[n, ..., 3] world vectors expressed in the frames xmat [n, 3, 3] (v @ R)."""
-    n = vec_world.shape[0]
-    flat = vec_world.reshape(n, -1, 3)
-    return np.einsum("nki,nij->nkj", flat, xmat).reshape(vec_world.shape)
-
-
-class TrackingTask:
+class TrackingTask(WalkerTask):
     """B environments of multi-clip tracking (implements `comic.tasks.types.BatchedTask`).
 
     `step` returns a `TimeStep` whose `info` holds 'termination_error' [B] (inf for an env whose
@@ -309,27 +217,12 @@ class TrackingTask:
 
     name = "tracking"
     reward_terms: tuple[str, ...] = rewards.REWARD_TERMS
+    _state_arrays = ("clip_index", "time_step", "start_step")
 
     def __init__(self, library: ClipLibrary, config: TrackingConfig = TrackingConfig()):
-        self.config = config
+        super().__init__(config, float(library.dt), library.body_version)
+        self.config: TrackingConfig = config
         self.library = library
-        self.tm = build_tracking_model(library.body_version, config.physics_timestep)
-        if not config.solver_warmstart:
-            self.tm.model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_WARMSTART)
-        self.body = self.tm.body
-        n_sub = library.dt / config.physics_timestep
-        if abs(n_sub - round(n_sub)) > 1e-6 or round(n_sub) < 1:
-            raise ValueError(
-                f"clip frame time {library.dt} s is not a whole multiple of the physics step "
-                f"{config.physics_timestep} s"
-            )
-        self.n_substeps = int(round(n_sub))
-        self._stage = int(
-            mujoco.mjtStage.mjSTAGE_ACC
-            if config.acc_sensors_at_new_state
-            else mujoco.mjtStage.mjSTAGE_VEL
-        )
-        self.control_timestep = float(library.dt)
         self.ref = Reference.from_library(library)
         self.ref_steps = np.asarray(config.ref_steps)
         self.max_ref_step = int(self.ref_steps[-1])
@@ -340,13 +233,7 @@ class TrackingTask:
                 f"{self.max_ref_step + config.min_steps} frames: nowhere to start an episode"
             )
         self._last_step = self.ref.num_frames - self.max_ref_step - 1
-        self.num_envs = config.num_envs
-        self.action_size = self.body.nu
-        self.obs_dtype = np.dtype(config.obs_dtype)
         self._obs_order = self.body.actuator_joint_ids
-        self.sim = BatchedSim(
-            self.tm.model, config.num_envs, config.nthread, config.persistent, config.max_abs_qvel
-        )
         B = config.num_envs
         self.clip_index = np.zeros(B, dtype=np.int64)
         """[B] clip each environment tracks."""
@@ -354,13 +241,6 @@ class TrackingTask:
         """[B] current frame of the clip (the reference the reward compares with)."""
         self.start_step = np.zeros(B, dtype=np.int64)
         """[B] frame the episode started at."""
-        self.faults_total = 0
-        """Environments reset because their physics went unstable, since construction."""
-        self._prev_root_pos = np.zeros((B, 3))
-        self._prev_root_quat = np.zeros((B, 4))
-        self._prev_joints = np.zeros((B, self.body.nu))
-        self._obs: dict[str, np.ndarray] | None = None
-        self._rng = np.random.default_rng(0)
         self.obs_layout = self._layout()
         """Group → ((observable, slice into the group's last axis), ...)."""
         self.obs_spec = {
@@ -381,9 +261,7 @@ class TrackingTask:
 
     # ----------------------------------------------------------------------------------- episodes
 
-    def reset(self, seed: int) -> TimeStep:
-        """Start every environment afresh at a random start frame (seeded)."""
-        self._rng = np.random.default_rng(seed)
+    def _start_all(self) -> None:
         B = self.num_envs
         if self.config.start_at_clip_start:
             usable = self.usable_clips
@@ -391,20 +269,26 @@ class TrackingTask:
         else:
             clip, frame = sample_starts(self._rng, self._start_counts, B)
         self.reset_to(np.arange(B), clip, frame)
-        zeros = np.zeros(B)
-        obs = self._obs
-        assert obs is not None
-        return TimeStep(
-            obs=obs,
-            reward=zeros,
-            reward_terms={k: zeros.copy() for k in self.reward_terms},
-            terminated=np.zeros(B, bool),
-            truncated=np.zeros(B, bool),
-            final_obs=obs,
-            info=self._info(
-                zeros, np.zeros(B, bool), zeros, self._last_step[self.clip_index] - self.start_step
-            ),
-        )
+
+    def _start(self, envs: np.ndarray) -> None:
+        clip, frame = self._sample_starts(envs.size)
+        self.reset_to(envs, clip, frame)
+
+    def _reset_info(self) -> dict[str, np.ndarray]:
+        zeros = np.zeros(self.num_envs)
+        return {
+            "termination_error": zeros,
+            "body_pos_error": zeros,
+            "max_episode_length": self._last_step[self.clip_index] - self.start_step,
+        }
+
+    def _step_info(self, info: dict[str, np.ndarray], faults: np.ndarray) -> dict[str, np.ndarray]:
+        return {
+            **info,
+            "clip_index": self.clip_index.copy(),
+            "time_step": self.time_step.copy(),
+            "faults": faults,
+        }
 
     @property
     def usable_clips(self) -> np.ndarray:
@@ -442,34 +326,13 @@ class TrackingTask:
         g = self.ref.offset[clip] + frame
         qpos = self.ref.qpos[g] if qpos is None else np.asarray(qpos)[order]
         qvel = self.ref.qvel[g] if qvel is None else np.asarray(qvel)[order]
-        self.sim.reset_to(envs, qpos, qvel)
         self.clip_index[envs] = clip
         self.time_step[envs] = frame
         self.start_step[envs] = frame
-        f = WalkerFeatures(self.sim, self.tm, envs)
-        self._prev_root_pos[envs] = f.root_pos
-        self._prev_root_quat[envs] = f.root_quat
-        self._prev_joints[envs] = f.joints
-        obs = self._observe(f, envs)
-        if self._obs is None:
-            self._obs = {
-                k: np.zeros((self.num_envs, *v.shape[1:]), v.dtype) for k, v in obs.items()
-            }
-        for k, v in obs.items():
-            self._obs[k][envs] = v
+        self._place(envs, qpos, qvel)
 
-    def step(self, action: np.ndarray) -> TimeStep:
-        """Apply `action` [B, nu] (position targets in [-1, 1]) for one control step."""
-        if self._obs is None:
-            raise RuntimeError("call reset(seed) before step()")
-        action = np.asarray(action, dtype=np.float64)
-        if action.shape != (self.num_envs, self.action_size):
-            raise ValueError(
-                f"action must be [{self.num_envs}, {self.action_size}], got {action.shape}"
-            )
-        faults = self.sim.step(action, self.n_substeps, self._stage)
+    def _transition(self, f: WalkerFeatures, faults: np.ndarray) -> Transition:
         self.time_step += 1
-        f = WalkerFeatures(self.sim, self.tm)
         g = self.ref.offset[self.clip_index] + self.time_step
         r = self.ref
         err = rewards.termination_error(
@@ -491,126 +354,27 @@ class TrackingTask:
             f.body_quat_world,
             r.body_quat_world[g],
         )
-        obs = self._observe(f, None)
-        self._prev_root_pos[:] = f.root_pos
-        self._prev_root_quat[:] = f.root_quat
-        self._prev_joints[:] = f.joints
-
         body_err = rewards.body_position_error(f.body_pos_world, r.body_pos_world[g])
-        # read before the auto-reset below replaces the finished episodes' starts
+        # read before the automatic reset replaces the finished episodes' starts
         max_len = self._last_step[self.clip_index] - self.start_step
         terminated = err > self.config.termination_threshold
         truncated = (self.time_step >= self._last_step[self.clip_index]) & ~terminated
-        if faults.any():
-            # as dm_control on a physics error: no reward, episode over without bootstrap; the
-            # last finite observation stands in for the unusable final one.
-            for v in terms.values():
-                v[faults] = 0.0
-            err = np.where(faults, np.inf, err)
-            body_err = np.where(faults, np.inf, body_err)
-            terminated = terminated | faults
-            truncated = truncated & ~faults
-            for k, v in obs.items():
-                v[faults] = self._obs[k][faults]
-            self.faults_total += int(faults.sum())
-        reward = np.sum(list(terms.values()), axis=0)
-        done = terminated | truncated
-        final_obs = obs
-        if done.any():
-            self._obs = {k: v.copy() for k, v in obs.items()}
-            ids = np.flatnonzero(done)
-            clip, frame = self._sample_starts(ids.size)
-            self.reset_to(ids, clip, frame)
-        else:
-            self._obs = obs
-        return TimeStep(
-            obs=self._obs,
-            reward=reward,
-            reward_terms=terms,
-            terminated=terminated,
-            truncated=truncated,
-            final_obs=final_obs,
-            info=self._info(err, faults, body_err, max_len),
-        )
-
-    # ------------------------------------------------------------------------------ checkpoints
-
-    def get_state(self) -> dict:
-        """Everything the next steps depend on, as plain arrays (picklable): physics state rows,
-        episode counters, previous-step features, current observations and the start sampler.
-
-        `set_state` on a task built from the same library and config continues exactly.
-        """
-        if self._obs is None:
-            raise RuntimeError("call reset(seed) first")
-        return {
-            "physics": self.sim.state.copy(),
-            "clip_index": self.clip_index.copy(),
-            "time_step": self.time_step.copy(),
-            "start_step": self.start_step.copy(),
-            "prev_root_pos": self._prev_root_pos.copy(),
-            "prev_root_quat": self._prev_root_quat.copy(),
-            "prev_joints": self._prev_joints.copy(),
-            "obs": {k: v.copy() for k, v in self._obs.items()},
-            "rng": self._rng.bit_generator.state,
-            "faults_total": self.faults_total,
-        }
-
-    def set_state(self, state: dict) -> None:
-        """Continue from a `get_state` snapshot."""
-        if state["physics"].shape != self.sim.state.shape:
-            raise ValueError(
-                f"snapshot holds {state['physics'].shape[0]} environments of state size "
-                f"{state['physics'].shape[1]}; this task has {self.sim.state.shape}"
-            )
-        self.sim.state[:] = state["physics"]
-        # recompute derived fields (a persistent batch would otherwise continue from stale stages)
-        self.sim.batch.forward()
-        self.clip_index[:] = state["clip_index"]
-        self.time_step[:] = state["time_step"]
-        self.start_step[:] = state["start_step"]
-        self._prev_root_pos[:] = state["prev_root_pos"]
-        self._prev_root_quat[:] = state["prev_root_quat"]
-        self._prev_joints[:] = state["prev_joints"]
-        self._obs = {k: v.copy() for k, v in state["obs"].items()}
-        self._rng = np.random.default_rng()
-        self._rng.bit_generator.state = state["rng"]
-        self.faults_total = int(state["faults_total"])
-
-    def _info(
-        self, err: np.ndarray, faults: np.ndarray, body_err: np.ndarray, max_len: np.ndarray
-    ) -> dict[str, np.ndarray]:
-        return {
-            "termination_error": err,
-            "body_pos_error": body_err,
+        info = {
+            "termination_error": np.where(faults, np.inf, err),
+            "body_pos_error": np.where(faults, np.inf, body_err),
             "max_episode_length": max_len,
-            "clip_index": self.clip_index.copy(),
-            "time_step": self.time_step.copy(),
-            "faults": faults,
         }
+        return Transition(terms, terminated, truncated, info)
 
     # ------------------------------------------------------------------------------ observations
 
     def _layout(self) -> dict[str, tuple[tuple[str, slice], ...]]:
-        nb, nj, na = len(self.body.body_names), self.body.nu, self.tm.model.na
+        from comic.tasks.walker import PROPRIOCEPTION
+
+        nb, nj = len(self.body.body_names), self.body.nu
         k = len(self.ref_steps)
-        s = self.tm.sensors
-        sizes = {
-            "joints_pos": nj,
-            "joints_vel": nj,
-            "actuator_activation": na,
-            "body_height": 1,
-            "end_effectors_pos": 12,
-            "appendages_pos": 15,
-            "world_zaxis": 3,
-            "sensors_gyro": 3,
-            "sensors_accelerometer": 3,
-            "sensors_velocimeter": 3,
-            "sensors_touch": s["touch"].index.size,
-            "sensors_torque": s["torque"].index.size,
-            "velocimeter_control": 3,
-            "gyro_control": 3,
-            "joints_vel_control": nj,
+        sizes = {name: PROPRIOCEPTION[name].size(self.tm) for name in self.config.proprio}
+        sizes |= {
             "reference_rel_joints": k * nj,
             "reference_rel_bodies_pos_global": k * nb * 3,
             "reference_rel_bodies_quats": k * nb * 4,
@@ -631,17 +395,22 @@ class TrackingTask:
 
     def _observe(self, f: WalkerFeatures, rows: np.ndarray | None) -> dict[str, np.ndarray]:
         """Observation groups for `rows` (None: all) from their features `f`."""
-        named = self.named_observations(f, rows)
+        named = self.reference_observations(f, rows)
+        n = len(f.joints)
         out = {
-            group: np.concatenate(
-                [named[name].reshape(len(f.joints), -1) for name, _ in self.obs_layout[group]],
+            "proprio": self.proprioception(f, rows),
+            "reference": np.concatenate(
+                [named[name].reshape(n, -1) for name, _ in self.obs_layout["reference"]],
                 axis=1,
                 dtype=self.obs_dtype,
-            )
-            for group in ("proprio", "reference")
+            ),
         }
-        out["clip_id"] = named["clip_id"].astype(np.int32)
-        out["time_in_clip"] = named["time_in_clip"].astype(self.obs_dtype)
+        sel = slice(None) if rows is None else rows
+        clip = self.clip_index[sel]
+        out["clip_id"] = clip[:, None].astype(np.int32)
+        start_time = self.start_step[sel] * self.control_timestep
+        time_in_clip = (start_time + self.sim.time[sel]) / self.ref.duration[clip]
+        out["time_in_clip"] = time_in_clip[:, None].astype(self.obs_dtype)
         if self.config.reference_action:
             out["reference_action"] = self._teacher(rows)
         return out
@@ -654,49 +423,25 @@ class TrackingTask:
         clip = self.clip_index[sel]
         frame = np.minimum(self.time_step[sel] + c.teacher_lookahead, self.ref.num_frames[clip] - 1)
         g = self.ref.offset[clip] + frame
-        sim = self.sim
+        sim, nq, nv = self.sim, self.body.nq, self.body.nv
         action = teacher_actions(
-            self.tm.model, self.ref.qpos[g], self.ref.qvel[g], sim.qpos[sel], sim.qvel[sel],
-            c.teacher_kp, c.teacher_kd, self.control_timestep,
+            self.tm.model, self.ref.qpos[g], self.ref.qvel[g], sim.qpos[sel, :nq],
+            sim.qvel[sel, :nv], c.teacher_kp, c.teacher_kd, self.control_timestep,
         )  # fmt: skip
         return action.astype(self.obs_dtype)
 
-    def named_observations(
+    def reference_observations(
         self, f: WalkerFeatures, rows: np.ndarray | None
     ) -> dict[str, np.ndarray]:
-        """Every observable enabled in the groups (dm_control's names), float64 [n, dim]."""
+        """Every reference observable enabled (dm_control's names), float64 [n, dim]: the clip's
+        frames t + ref_steps relative to the body."""
         sel = slice(None) if rows is None else rows
         clip, t = self.clip_index[sel], self.time_step[sel]
-        enabled = set(self.config.proprio) | set(self.config.reference)
-        o: dict[str, np.ndarray] = {}
+        enabled = set(self.config.reference)
         obs_j = self._obs_order
-        dt = self.control_timestep
-        # proprioception
-        o["joints_pos"] = f.joints[:, obs_j]
-        o["joints_vel"] = f.joints_vel[:, obs_j]
-        o["actuator_activation"] = f.act
-        o["body_height"] = f.root_xpos[:, 2:3]
-        o["end_effectors_pos"] = f.end_effectors_ego
-        o["appendages_pos"] = f.appendages_ego
-        o["world_zaxis"] = f.root_xmat[:, 2, :]
-        o["sensors_gyro"] = f.gyro
-        o["sensors_accelerometer"] = f.accelerometer
-        o["sensors_velocimeter"] = f.velocimeter
-        o["sensors_touch"] = (f.touch > TOUCH_THRESHOLD).astype(np.float64)
-        o["sensors_torque"] = np.tanh(2 * f.torque / TORQUE_SCALE)
-        prev_pos, prev_quat, prev_joints = (
-            self._prev_root_pos[sel],
-            self._prev_root_quat[sel],
-            self._prev_joints[sel],
-        )
-        if "velocimeter_control" in enabled:
-            o["velocimeter_control"] = velocimeter_control(f.root_pos, prev_pos, prev_quat, dt)
-        if "gyro_control" in enabled:
-            o["gyro_control"] = gyro_control(f.root_quat, prev_quat, dt)
-        o["joints_vel_control"] = (f.joints - prev_joints)[:, obs_j] / dt
-        # reference: frames t + ref_steps of the clip
         g = (self.ref.offset[clip] + t)[:, None] + self.ref_steps[None, :]
         r = self.ref
+        o: dict[str, np.ndarray] = {}
         rel_pos_world = r.body_pos_world[g] - f.body_pos_world[:, None]
         o["reference_rel_joints"] = (r.qpos[g, 7:] - f.joints[:, None])[..., obs_j]
         o["reference_rel_bodies_pos_global"] = rel_pos_world
@@ -711,32 +456,7 @@ class TrackingTask:
             r.qpos[g, 0:3] - f.root_pos[:, None], f.root_xmat
         )
         o["reference_appendages_pos"] = r.appendages_ego[g]
-        o["clip_id"] = clip[:, None]
-        start_time = self.start_step[sel] * dt
-        o["time_in_clip"] = ((start_time + self.sim.time[sel]) / r.duration[clip])[:, None]
         return o
-
-    @property
-    def obs(self) -> dict[str, np.ndarray]:
-        """The current observation groups [B, ...] (after the last reset or step)."""
-        if self._obs is None:
-            raise RuntimeError("call reset(seed) first")
-        return self._obs
-
-
-def velocimeter_control(
-    root_pos: np.ndarray, prev_root_pos: np.ndarray, prev_root_quat: np.ndarray, dt: float
-) -> np.ndarray:
-    """[n, 3] root velocity over the last control step, in the previous root frame."""
-    vel_world = (root_pos - prev_root_pos) / dt
-    return np.einsum("ni,nij->nj", vel_world, quat_to_mat(prev_root_quat))
-
-
-def gyro_control(root_quat: np.ndarray, prev_root_quat: np.ndarray, dt: float) -> np.ndarray:
-    """[n, 3] root angular velocity over the last control step (axis-angle / dt)."""
-    d = quat_diff(prev_root_quat, root_quat)
-    d = d / np.linalg.norm(d, axis=-1, keepdims=True)
-    return quat_to_axisangle(d) / dt
 
 
 # ---------------------------------------------------------------------------------------------
