@@ -1,0 +1,68 @@
+"""Stopping a run: SIGINT (Ctrl-C) or SIGTERM to `comic train` checkpoints at the next update, and
+`--resume` continues from there exactly as if the run had never stopped."""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import numpy as np
+import pytest
+
+from comic.agents import checkpoints as ckpt
+from comic.agents import commands
+
+TIMING = ("wall_s", "steps_per_s", "time/physics_frac", "time/inference_frac", "time/learn_frac")
+
+
+def _args(run_dir, steps: int) -> list[str]:
+    return ["--task", "toy", "--steps", str(steps), "--num-envs", "8", "--unroll-length", "8",
+            "--eval-every-steps", "256", "--log-every-updates", "1", "--seed", "3",
+            "--checkpoint-minutes", "60", "--no-progress", "--run-dir", str(run_dir)]  # fmt: skip
+
+
+def _rows(run_dir) -> list[dict]:
+    with open(run_dir / "metrics.csv") as f:
+        return [{k: v for k, v in r.items() if k not in TIMING} for r in csv.DictReader(f)]
+
+
+@pytest.mark.parametrize(
+    "sig", [signal.SIGINT, pytest.param(signal.SIGTERM, marks=pytest.mark.slow)]
+)
+def test_a_signal_checkpoints_and_resume_continues_exactly(tmp_path, sig):
+    run = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "comic.cli", "train", *_args(run, 10**9)],
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "JAX_PLATFORMS": "cpu"},
+    )
+    deadline = time.monotonic() + 180
+    while not (run / "metrics.csv").exists() or len(_rows(run)) < 3:
+        assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+        assert time.monotonic() < deadline, "the run wrote no metrics in 180 s"
+        time.sleep(0.2)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1, err
+    assert f"continue with: comic train --run-dir {run} --resume" in err
+    stopped = ckpt.latest_checkpoint(run)
+    assert stopped is not None and f"stopped; checkpoint: {stopped}" in err
+    at = ckpt.load_checkpoint(stopped)["env_steps"]
+    assert at >= 3 * 64 and len(_rows(run)) == at // 64  # every update's row is kept
+
+    target = at + 3 * 64
+    commands.train_cli(["--run-dir", str(run), "--resume", "--steps", str(target)])
+    straight = tmp_path / "straight"
+    commands.train_cli(_args(straight, target))
+    resumed, full = (ckpt.load_checkpoint(ckpt.latest_checkpoint(d)) for d in (run, straight))
+    assert resumed["env_steps"] == full["env_steps"] == target
+    jax.tree_util.tree_map(
+        np.testing.assert_array_equal, resumed["train_state"], full["train_state"]
+    )
+    assert _rows(run) == _rows(straight)
