@@ -14,13 +14,8 @@ from comic.agents import checkpoints as ckpt
 from comic.agents import evaluation as ev
 from comic.agents import train as tr
 from comic.agents.config import TrainConfig
-from comic.agents.networks import (
-    ARCHITECTURES,
-    NetworkConfig,
-    init_obs_stats,
-    make_networks,
-    spec_from_task,
-)
+from comic.agents.networks import ARCHITECTURES, NetworkConfig, make_networks
+from comic.agents.spec import init_obs_stats, spec_from_task
 from comic.agents.vmpo import VMPOConfig
 from comic.tasks import registry
 from comic.tasks.tracking import TrackingTaskConfig, whole_clip_task

@@ -16,8 +16,10 @@ from comic.agents import checkpoints as ckpt
 from comic.agents import train as tr
 from comic.agents.actor import Actor
 from comic.agents.config import TrainConfig, config_from_dict
-from comic.agents.networks import NetworkConfig, make_networks, normalize_obs, spec_from_tasks
-from comic.agents.vmpo import VMPOConfig, agent_loss, init_duals
+from comic.agents.learner import init_duals
+from comic.agents.networks import NetworkConfig, make_networks
+from comic.agents.spec import normalize_obs, spec_from_tasks
+from comic.agents.vmpo import VMPOConfig, agent_loss
 from comic.tasks import registry
 from comic.tasks.toy import ToyTaskConfig, ToyTrackingTask
 from comic.tasks.tracking import TrackingConfig, TrackingTask, TrackingTaskConfig
@@ -171,7 +173,7 @@ def test_mixed_batch_each_high_level_learns_from_its_rows_the_low_level_from_all
     nets = make_networks(NETWORK, spec)
     params = nets.init(jax.random.key(0))
     actor = Actor(nets, tasks)
-    from comic.agents.networks import init_obs_stats
+    from comic.agents.spec import init_obs_stats
 
     traj, _, _ = actor.unroll(params, init_obs_stats(spec), actor.initial_state(0), 12)
     assert traj.action.shape == (12, 8, 2) and traj.obs["b"]["reference"].shape == (12, 5, 4)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from comic.agents import networks as nw
+from comic.agents import spec as sp
 from comic.agents.distributions import Gaussian, Mixture
 from comic.tasks.types import HIGH, LOW, VALUE, ObsGroup
 
@@ -22,7 +23,7 @@ def _spec(proprio=3, reference=4, actions=2, terms=("a", "b"), clips=3, index=Fa
         if index
         else ObsGroup((clips,), (VALUE,)),
     }
-    return nw.single_task_spec(actions, terms, groups)
+    return sp.single_task_spec(actions, terms, groups)
 
 
 TINY = _spec()
@@ -137,17 +138,17 @@ def test_observation_statistics_merge_and_normalise():
     rng = np.random.default_rng(0)
     a = {"proprio": rng.normal(2.0, 3.0, size=(4, 5, 3)), "reference": rng.normal(size=(4, 5, 4))}
     b = {"proprio": rng.normal(-1.0, 0.5, size=(2, 5, 3)), "reference": rng.normal(size=(2, 5, 4))}
-    stats = nw.init_obs_stats(TINY)
+    stats = sp.init_obs_stats(TINY)
     x = jnp.asarray(a["proprio"], jnp.float32)
     np.testing.assert_allclose(
-        nw.normalize_obs({"task": {**a, "proprio": x}}, stats, TINY)["task"]["proprio"], x
+        sp.normalize_obs({"task": {**a, "proprio": x}}, stats, TINY)["task"]["proprio"], x
     )  # no data: identity
-    stats = nw.update_obs_stats(nw.update_obs_stats(stats, {"task": a}, TINY), {"task": b}, TINY)
+    stats = sp.update_obs_stats(sp.update_obs_stats(stats, {"task": a}, TINY), {"task": b}, TINY)
     both = np.concatenate([a["proprio"], b["proprio"]]).reshape(-1, 3)
     assert float(stats.counts["proprio"]) == 30
     np.testing.assert_allclose(stats.mean["proprio"], both.mean(0), rtol=1e-5)
     np.testing.assert_allclose(stats.m2["proprio"] / 30, both.var(0), rtol=1e-4)
     obs = {"task": {"proprio": jnp.asarray(both), "reference": jnp.zeros((30, 4))}}
-    z = nw.normalize_obs(obs, stats, TINY)["task"]["proprio"]
+    z = sp.normalize_obs(obs, stats, TINY)["task"]["proprio"]
     np.testing.assert_allclose(np.mean(z, 0), 0.0, atol=1e-5)
     np.testing.assert_allclose(np.std(z, 0), 1.0, rtol=1e-4)

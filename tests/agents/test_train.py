@@ -16,7 +16,8 @@ from comic.agents import commands
 from comic.agents import evaluation as ev
 from comic.agents import train as tr
 from comic.agents.config import TrainConfig, config_from_dict, config_to_dict
-from comic.agents.networks import NetworkConfig, init_obs_stats, make_networks, spec_from_task
+from comic.agents.networks import NetworkConfig, make_networks
+from comic.agents.spec import init_obs_stats, spec_from_task
 from comic.agents.vmpo import VMPOConfig
 from comic.tasks.toy import ToyTaskConfig, ToyTrackingTask
 from comic.tasks.tracking import TrackingConfig, TrackingTaskConfig
@@ -244,7 +245,8 @@ def test_minibatch_epochs_are_deterministic_and_take_more_steps(tmp_path):
 
 
 def test_take_envs_slices_unrolls_and_carry():
-    from comic.agents.vmpo import Trajectory, take_envs
+    from comic.agents.learner import take_envs
+    from comic.agents.vmpo import Trajectory
 
     t, b = 3, 4
     x = np.arange(t * b).reshape(t, b).astype(np.float32)

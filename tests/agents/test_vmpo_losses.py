@@ -11,15 +11,15 @@ import numpy as np
 import pytest
 
 from comic.agents import distributions as d
-from comic.agents import vmpo
+from comic.agents import losses, vmpo
 
 
 def _raw(x: float) -> jnp.ndarray:
     return jnp.float32(math.log(math.expm1(x)))  # softplus^-1
 
 
-def _duals(temperature=1.0, alpha=5.0) -> vmpo.Duals:
-    return vmpo.Duals(_raw(temperature), _raw(alpha), _raw(alpha), _raw(alpha))
+def _duals(temperature=1.0, alpha=5.0) -> losses.Duals:
+    return losses.Duals(_raw(temperature), _raw(alpha), _raw(alpha), _raw(alpha))
 
 
 def _zero_kl(shape):
@@ -35,7 +35,7 @@ CFG = vmpo.VMPOConfig(
 def test_top_k_selection_and_weights():
     adv = jnp.array([[1.0, 5.0], [3.0, 2.0]])  # [T=2, B=2]; top half = {5, 3}
     logp = jnp.array([[-1.0, -2.0], [-3.0, -4.0]])
-    loss, out = vmpo.vmpo_policy_loss(logp, adv, _zero_kl((2, 2)), _duals(1.0), CFG, False)
+    loss, out = losses.vmpo_policy_loss(logp, adv, _zero_kl((2, 2)), _duals(1.0), CFG, False)
     w5 = 1.0 / (1.0 + math.exp(-2.0))  # e^5 / (e^5 + e^3)
     np.testing.assert_allclose(out.normalized_weights, [[0.0, w5], [1.0 - w5, 0.0]], atol=1e-6)
     assert float(out.num_top_k) == pytest.approx(2.0)
@@ -46,14 +46,14 @@ def test_top_k_selection_and_weights():
 def test_temperature_dual_loss_value_and_direction():
     adv = jnp.array([[1.0, 5.0], [3.0, 2.0]])
     logp = jnp.zeros((2, 2))
-    _, out = vmpo.vmpo_policy_loss(logp, adv, _zero_kl((2, 2)), _duals(2.0), CFG, False)
+    _, out = losses.vmpo_policy_loss(logp, adv, _zero_kl((2, 2)), _duals(2.0), CFG, False)
     # eta (eps + log mean_{top-k} exp(A / eta)) with eta = 2 over {5, 3}
     expected = 2.0 * (0.1 + math.log((math.exp(2.5) + math.exp(1.5)) / 2.0))
     assert float(out.temperature_loss) == pytest.approx(expected, abs=1e-5)
 
     def temp_loss(raw_t):
         duals = _duals(2.0)._replace(temperature=raw_t)
-        return vmpo.vmpo_policy_loss(logp, adv, _zero_kl((2, 2)), duals, CFG, False)[
+        return losses.vmpo_policy_loss(logp, adv, _zero_kl((2, 2)), duals, CFG, False)[
             1
         ].temperature_loss
 
@@ -69,7 +69,7 @@ def test_kl_dual_losses_hand():
     kl_mean = jnp.array([[0.02, 0.04, 0.0, 0.02]])  # mean 0.02 > eps_mean 0.01
     kl_cov = jnp.array([[0.0, 0.0, 0.0, 0.0004]])  # mean 1e-4 < eps_cov 1e-3
     kl = d.DecoupledKL(kl_mean, kl_cov, jnp.zeros((1, 4)))
-    _, out = vmpo.vmpo_policy_loss(jnp.zeros((1, 4)), adv, kl, _duals(1.0, 5.0), CFG, False)
+    _, out = losses.vmpo_policy_loss(jnp.zeros((1, 4)), adv, kl, _duals(1.0, 5.0), CFG, False)
     # penalty: alpha * mean KL summed over constraints; dual: alpha * (eps - mean KL)
     assert float(out.kl_penalty_loss) == pytest.approx(5.0 * (0.02 + 1e-4), rel=1e-4)
     assert float(out.dual_kl_loss) == pytest.approx(
@@ -77,13 +77,13 @@ def test_kl_dual_losses_hand():
     )
 
     def dual_loss(duals):
-        return vmpo.vmpo_policy_loss(jnp.zeros((1, 4)), adv, kl, duals, CFG, False)[0]
+        return losses.vmpo_policy_loss(jnp.zeros((1, 4)), adv, kl, duals, CFG, False)[0]
 
     g = jax.grad(dual_loss)(_duals(1.0, 5.0))
     assert float(g.alpha_mean) < 0  # KL above its bound: descent raises alpha_mean
     assert float(g.alpha_cov) > 0  # KL below its bound: descent lowers alpha_cov
     assert float(g.alpha_weights) == 0.0  # no mixture-weight constraint requested
-    g = jax.grad(lambda du: vmpo.vmpo_policy_loss(jnp.zeros((1, 4)), adv, kl, du, CFG, True)[0])(
+    g = jax.grad(lambda du: losses.vmpo_policy_loss(jnp.zeros((1, 4)), adv, kl, du, CFG, True)[0])(
         _duals()
     )
     assert float(g.alpha_weights) > 0  # weights KL 0 < eps_weights
@@ -94,7 +94,7 @@ def test_kl_penalty_pulls_policy_not_alpha():
 
     def loss(kl_m):
         kl = d.DecoupledKL(kl_m, jnp.zeros((1, 2)), jnp.zeros((1, 2)))
-        return vmpo.vmpo_policy_loss(
+        return losses.vmpo_policy_loss(
             jnp.zeros((1, 2)), jnp.zeros((1, 2)), kl, _duals(1.0, 3.0), CFG, False
         )[0]
 
@@ -106,7 +106,7 @@ def test_latent_kl_loss_hand():
     post = d.Gaussian(
         jnp.array([[[1.0, 0.0]], [[0.0, 0.0]]]), jnp.array([[[1.0, 0.5]], [[1.0, 1.0]]])
     )
-    loss, mean_kl = vmpo.latent_kl_loss(post, beta=1e-2)  # [T=2, B=1, D=2]
+    loss, mean_kl = losses.latent_kl_loss(post, beta=1e-2)  # [T=2, B=1, D=2]
     kl0 = 0.5 * (1.0 + 0.25 - 1.0 - math.log(0.25))  # 0.818147, the second step is the prior: 0
     assert float(mean_kl) == pytest.approx(kl0 / 2, abs=1e-6)
     assert float(loss) == pytest.approx(1e-2 * kl0 / 2, abs=1e-8)
@@ -117,7 +117,7 @@ def _returns(term, trunc, lam, gamma=0.5):
     v = jnp.array([10.0, 20.0, 30.0]).reshape(3, 1, 1)
     t = jnp.array(term, jnp.float32).reshape(3, 1)
     u = jnp.array(trunc, jnp.float32).reshape(3, 1)
-    return np.asarray(vmpo.lambda_returns(r, v, t, u, gamma, lam))[:, 0, 0]
+    return np.asarray(losses.lambda_returns(r, v, t, u, gamma, lam))[:, 0, 0]
 
 
 def test_returns_no_boundary():
@@ -145,14 +145,14 @@ def test_returns_per_term_independent():
     r = jnp.stack([jnp.ones((3, 2)), 2 * jnp.ones((3, 2))], axis=-1)  # [T=3, B=2, K=2]
     v = jnp.zeros((3, 2, 2))
     z = jnp.zeros((3, 2))
-    g = vmpo.lambda_returns(r, v, z, z, 1.0, 1.0)
+    g = losses.lambda_returns(r, v, z, z, 1.0, 1.0)
     np.testing.assert_allclose(g[0], [[3.0, 6.0], [3.0, 6.0]])
 
 
 def test_value_loss_per_term():
     values = jnp.zeros((2, 1, 2))
     returns = jnp.array([[[1.0, 2.0]], [[3.0, 0.0]]])
-    total, per_term = vmpo.value_loss(values, returns)
+    total, per_term = losses.value_loss(values, returns)
     np.testing.assert_allclose(per_term, [0.5 * (1 + 9) / 2, 0.5 * 4 / 2])
     assert float(total) == pytest.approx(2.5 + 1.0)
 
@@ -177,6 +177,7 @@ def test_imitation_weight_decays_linearly_to_zero():
 
 def test_imitation_loss_is_the_squared_distance_of_the_mode_to_the_teacher():
     from comic.agents import networks as nw
+    from comic.agents import spec as spec_mod
     from comic.tasks.types import HIGH, LEARNER, LOW, VALUE, ObsGroup
 
     groups = {
@@ -184,7 +185,7 @@ def test_imitation_loss_is_the_squared_distance_of_the_mode_to_the_teacher():
         "reference": ObsGroup((4,), (HIGH, VALUE), normalize=True),
         "reference_action": ObsGroup((2,), (LEARNER,)),
     }
-    spec = nw.single_task_spec(2, ("a", "b"), groups)
+    spec = spec_mod.single_task_spec(2, ("a", "b"), groups)
     n = nw.make_networks(nw.NetworkConfig(width=16, latent_size=4), spec)
     params = n.init(jax.random.PRNGKey(0))
     t, b = 3, 2

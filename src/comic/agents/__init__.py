@@ -1,11 +1,14 @@
-"""The CoMic agent (paper sections 3 and 5): reference encoder, low-level policies, V-MPO learner.
+"""The CoMic agent (paper sections 3 and 5): high levels, low-level policies, V-MPO learner.
 
-- `networks`: encoder pi_HL(z | s, s_ref), low levels `mlp` / `lstm` / `mixture` / `product`, per-term
-  value; `make_networks`, `param_counts`, observation statistics.
+- `spec`: what the agent knows of its tasks (`AgentSpec`: observation groups and roles, reward
+  terms) and the observation statistics.
+- `networks`: a high level per task (the reference encoder for tracking), the shared low level
+  `mlp` / `lstm` / `mixture` / `product`, per-term values; `make_networks`, `param_counts`.
 - `distributions`: Gaussian, mixture (eq. 2) and product-of-Gaussians (eq. 3) as pure functions.
-- `vmpo`: pure losses (lambda-returns, value, V-MPO via `rlax.vmpo_loss`, beta-KL of eq. 1), the
-  `TrainState` pytree and the jitted `make_update`.
-- `config`: `TrainConfig` (task, network, vmpo, schedule), saved as a run's config.json.
-- `train`: batched actor, `train(config)`, `evaluate(run_dir)`, and `train_cli` / `eval_cli` behind
-  `comic train` / `comic eval`.
+- `losses`: pure losses (lambda-returns, value, V-MPO via `rlax.vmpo_loss`, beta-KL of eq. 1).
+- `vmpo`: `VMPOConfig`, `Trajectory`, `TrainState` and `agent_loss`; `learner`: optimisers
+  (freezing a loaded low level) and the jitted `make_update`.
+- `actor`: the policy in batched tasks; `evaluation`: the mean policy's figures.
+- `config`: `TrainConfig`, saved as a run's config.json; `checkpoints`: the run directory.
+- `train`: the loop; `commands`: `comic train` / `comic eval`.
 """

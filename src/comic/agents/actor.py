@@ -18,19 +18,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from comic.agents import distributions as dists
-from comic.agents.networks import (
-    AgentSpec,
-    NetworkConfig,
-    Networks,
-    ObsStats,
-    Params,
-    concat_rows,
-    flatten_obs,
-    make_networks,
-    normalize_obs,
-    reset_carry,
-)
-from comic.agents.vmpo import Trajectory, VMPOConfig, make_update
+from comic.agents.learner import make_update
+from comic.agents.networks import NetworkConfig, Networks, Params, make_networks, reset_carry
+from comic.agents.spec import AgentSpec, ObsStats, concat_rows, flatten_obs, normalize_obs
+from comic.agents.vmpo import Trajectory, VMPOConfig
 from comic.tasks.types import HIGH, LEARNER, LOW, BatchedTask, TimeStep, obs_shapes
 
 

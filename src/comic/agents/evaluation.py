@@ -15,7 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from comic.agents.actor import AgentFunctions, agent_functions, policy_groups
-from comic.agents.networks import Networks, ObsStats, Params, flatten_obs, spec_from_task
+from comic.agents.networks import Networks, Params
+from comic.agents.spec import ObsStats, flatten_obs, spec_from_task
 from comic.tasks import registry
 from comic.tasks.types import BatchedTask, obs_shapes
 

@@ -48,16 +48,10 @@ from comic.agents.checkpoints import (
 )
 from comic.agents.config import TrainConfig, config_to_dict
 from comic.agents.evaluation import EVAL_FIGURES, evaluate_agent
-from comic.agents.networks import (
-    AgentSpec,
-    ObsStats,
-    Params,
-    init_obs_stats,
-    param_counts,
-    spec_from_tasks,
-    stats_key,
-)
-from comic.agents.vmpo import Diagnostics, TrainState, init_train_state
+from comic.agents.learner import init_train_state
+from comic.agents.networks import Params, param_counts
+from comic.agents.spec import AgentSpec, ObsStats, init_obs_stats, spec_from_tasks, stats_key
+from comic.agents.vmpo import Diagnostics, TrainState
 from comic.tasks import registry
 from comic.tasks.types import LOW, BatchedTask
 

@@ -1,24 +1,22 @@
-"""The V-MPO learner of CoMic (paper section 3 and 5.2; V-MPO: Song et al. 2020).
+"""The V-MPO agent of CoMic (paper sections 3 and 5.2; V-MPO: Song et al. 2020): its configuration,
+the `Trajectory` the actor records, the `TrainState` pytree, and `agent_loss`, which composes the
+pure losses of `comic.agents.losses` over the tasks of a batch (`comic.agents.learner` applies it):
 
-Pure loss functions over shape-annotated arrays (`[T, B, ...]`: time-major unrolls of B
-environments; `K` reward terms; `A` actions; `D` latent size), composed by `agent_loss` and applied
-by a jitted `update` on a `TrainState` pytree:
-
-- `lambda_returns`: per-term lambda-returns that bootstrap from the true last state of an episode
-  that was truncated (time or clip end) and not from one that terminated (failure).
-- `value_loss`: one value head per reward term (section 5.2), their sum is the value.
-- `vmpo_policy_loss`: `rlax.vmpo_loss` with learned Lagrange multipliers: the temperature of the
-  E-step over the top-k advantages, and the M-step KL bounds on the mean and covariance; for the
-  `mixture` low level a third bound on the mixture weights (on-policy RHPO).
-- `latent_kl_loss`: beta * KL(pi_HL(z | s, s_ref) || N(0, I)) (eq. 1).
-- for the `product` low level, an extra fixed-weight KL(pi_target || pi) regulariser (section 3).
+- per task: its value heads, one per reward term, and their lambda-returns; its high level's
+  posterior over z and the beta-KL of eq. 1; its own V-MPO E- and M-step (temperature and KL
+  multipliers), so tasks with rewards of other scales do not compete for the top-k samples;
+- the shared low level: the log-likelihood of the actions under pi_LL(a | s, z) and its KL to the
+  target network; for the `product` low level an extra fixed-weight KL(pi_target || pi)
+  regulariser (section 3);
 - an imitation loss (our addition, not the paper's; weight 0 turns it off): the squared distance of
   the policy's mode to a teacher action the task observes, PD position targets toward the
   reference pose a few frames ahead; its weight decays to 0, and V-MPO alone takes it from there.
 
 The policy pi(a | s, s_ref) marginalises z; we follow the reparameterised route: the actor draws
 z = mu + sigma * eps and stores eps, the learner rebuilds z from eps under the online (gradient) and
-the target (constraint) encoder, so the V-MPO log-likelihood trains encoder and low level together.
+the target (constraint) high level, so the V-MPO log-likelihood trains both levels together. With a
+frozen low level (transfer) the high level alone learns, and its action is z: V-MPO then acts on
+log pi_HL(z | o) of the z the actor drew, the low level being part of the environment.
 """
 
 from __future__ import annotations
@@ -29,26 +27,25 @@ from typing import Any, NamedTuple
 import chex
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
-import rlax
 
 from comic.agents import distributions as dists
-from comic.agents.networks import (
-    Carry,
-    Networks,
+from comic.agents.losses import (
+    Duals,
+    PolicyLossOutputs,
+    dual_values,
+    lambda_returns,
+    latent_kl_loss,
+    value_loss,
+    vmpo_policy_loss,
+)
+from comic.agents.networks import Carry, Networks, Params
+from comic.agents.spec import (
     ObsStats,
-    Params,
     concat_rows,
-    init_obs_stats,
-    normalize_obs,
     split_rows,
-    stats_key,
-    update_obs_stats,
 )
 from comic.tasks.types import LOW
-
-_DUAL_FLOOR = 1e-8
 
 
 def _softplus_inverse(y: float) -> float:
@@ -181,15 +178,6 @@ class Trajectory(NamedTuple):
     """Recurrent state of the low level before step 0, [B, H] leaves (() if feed-forward)."""
 
 
-class Duals(NamedTuple):
-    """Unconstrained dual variables; softplus maps them to the positive multipliers."""
-
-    temperature: chex.Array
-    alpha_mean: chex.Array
-    alpha_cov: chex.Array
-    alpha_weights: chex.Array
-
-
 class TrainState(NamedTuple):
     """Everything the learner updates, as one pytree (checkpointed whole)."""
 
@@ -233,141 +221,6 @@ class Diagnostics(NamedTuple):
     entropy: chex.Array
     num_top_k: chex.Array
     grad_norm: chex.Array
-
-
-# ---------------------------------------------------------------------------------------------
-# Pure loss functions.
-# ---------------------------------------------------------------------------------------------
-
-
-def lambda_returns(
-    rewards: chex.Array,
-    next_values: chex.Array,
-    terminated: chex.Array,
-    truncated: chex.Array,
-    discount: float,
-    lambda_: float,
-) -> chex.Array:
-    """lambda-returns per reward term that respect episode boundaries inside the unroll.
-
-    G_t = r_t + gamma (1 - term_t) [(1 - lambda c_t) V(s'_t) + lambda c_t G_{t+1}],
-    c_t = 1 - (term_t or trunc_t), and G_T = V(s'_{T-1}) closes the unroll. So a truncated step
-    bootstraps from the value of its true last state, a terminated step does not bootstrap, and a
-    step inside an episode mixes one-step and longer returns.
-
-    Args:
-      rewards: [T, B, K] reward contributions.
-      next_values: [T, B, K] V(s'_t), the value of the state each action led to (next_obs).
-      terminated: [T, B] 0/1.
-      truncated: [T, B] 0/1.
-      discount: gamma.
-      lambda_: lambda in [0, 1].
-    Returns:
-      [T, B, K] returns (no gradient flows into next_values).
-    """
-    chex.assert_rank([rewards, next_values, terminated, truncated], [3, 3, 2, 2])
-    chex.assert_equal_shape([rewards, next_values])
-    chex.assert_equal_shape([terminated, truncated])
-    chex.assert_equal_shape_prefix([rewards, terminated], 2)
-    next_values = jax.lax.stop_gradient(next_values)
-    term = terminated.astype(rewards.dtype)[..., None]
-    cont = (1.0 - jnp.maximum(terminated, truncated).astype(rewards.dtype))[..., None]
-
-    def body(g_next: chex.Array, xs: tuple[chex.Array, ...]) -> tuple[chex.Array, chex.Array]:
-        r, v, te, c = xs
-        g = r + discount * (1.0 - te) * ((1.0 - lambda_ * c) * v + lambda_ * c * g_next)
-        return g, g
-
-    _, returns = jax.lax.scan(
-        body, next_values[-1], (rewards, next_values, term, cont), reverse=True
-    )
-    return returns
-
-
-def value_loss(values: chex.Array, returns: chex.Array) -> tuple[chex.Array, chex.Array]:
-    """Squared error of each term's value head: values, returns [T, B, K] ->
-    (0.5 * mean over [T, B] of the sum over K, per-term losses [K])."""
-    chex.assert_equal_shape([values, returns])
-    err = 0.5 * (jax.lax.stop_gradient(returns) - values) ** 2
-    per_term = jnp.mean(err, axis=(0, 1))
-    return jnp.sum(per_term), per_term
-
-
-def latent_kl_loss(posterior: dists.Gaussian, beta: float) -> tuple[chex.Array, chex.Array]:
-    """beta * E[KL(pi_HL(z | s, s_ref) || N(0, I))] (eq. 1), posterior [T, B, D] ->
-    (loss, mean KL), the expectation taken as the mean over [T, B]."""
-    kl = dists.standard_normal_kl(posterior)
-    mean_kl = jnp.mean(kl)
-    return beta * mean_kl, mean_kl
-
-
-class PolicyLossOutputs(NamedTuple):
-    """Parts of the V-MPO policy loss (scalars)."""
-
-    policy_loss: chex.Array
-    temperature_loss: chex.Array
-    kl_penalty_loss: chex.Array
-    dual_kl_loss: chex.Array
-    num_top_k: chex.Array
-    normalized_weights: chex.Array
-    """[T, B] E-step weights (zero outside the top k)."""
-
-
-def dual_values(duals: Duals) -> Duals:
-    """Positive multipliers from the unconstrained duals (softplus)."""
-    return Duals(*(jax.nn.softplus(x) + _DUAL_FLOOR for x in duals))
-
-
-def vmpo_policy_loss(
-    log_probs: chex.Array,
-    advantages: chex.Array,
-    kl: dists.DecoupledKL,
-    duals: Duals,
-    config: VMPOConfig,
-    constrain_weights: bool,
-) -> tuple[chex.Array, PolicyLossOutputs]:
-    """The V-MPO policy loss via `rlax.vmpo_loss`.
-
-    E-step: keep the top-k advantages, weight them by softmax(A / eta) and fit the temperature eta
-    to the bound epsilon_temperature. M-step: maximise the weighted log-likelihood under the
-    decoupled KL bounds (mean, covariance and, for the mixture, weights), each with its own
-    Lagrange multiplier alpha.
-
-    Args:
-      log_probs: [T, B] log pi_theta(a_t | s_t, z_t) of the taken actions.
-      advantages: [T, B] G_t - V(s_t) (summed over terms; no gradient).
-      kl: decoupled KL(pi_target || pi_theta), fields [T, B].
-      duals: unconstrained duals (scalars).
-      config: the bounds.
-      constrain_weights: add the mixture-weight bound (mixture low level).
-    Returns:
-      (scalar loss: mean of rlax's per-example loss, its parts).
-    """
-    chex.assert_equal_shape([log_probs, advantages, kl.mean, kl.cov, kl.weights])
-    chex.assert_rank(log_probs, 2)
-    penalty = lambda alpha, eps: rlax.LagrangePenalty(alpha=alpha, epsilon=jnp.float32(eps))  # noqa: E731
-    constraints = [
-        (kl.mean, penalty(duals.alpha_mean, config.epsilon_mean)),
-        (kl.cov, penalty(duals.alpha_cov, config.epsilon_cov)),
-    ]
-    if constrain_weights:
-        constraints.append((kl.weights, penalty(duals.alpha_weights, config.epsilon_weights)))
-    loss, out = rlax.vmpo_loss(
-        sample_log_probs=log_probs,
-        advantages=jax.lax.stop_gradient(advantages),
-        temperature_constraint=penalty(duals.temperature, config.epsilon_temperature),
-        kl_constraints=constraints,
-        projection_operator=lambda x: jax.nn.softplus(x) + _DUAL_FLOOR,
-        top_k_fraction=config.top_k_fraction,
-    )
-    return jnp.mean(loss), PolicyLossOutputs(
-        policy_loss=jnp.mean(out.policy_loss),
-        temperature_loss=jnp.mean(out.temperature_loss),
-        kl_penalty_loss=jnp.mean(out.kl_loss),
-        dual_kl_loss=jnp.mean(out.alpha_loss),
-        num_top_k=out.num_samples,
-        normalized_weights=out.normalized_weights,
-    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -562,163 +415,3 @@ def _diagnostics(
         num_top_k=per_task(lambda i: out[i].num_top_k),
         grad_norm=jnp.zeros(()),
     )
-
-
-FROZEN_LEVELS = ("low_level",)
-"""What a frozen low level keeps fixed: its parameters (and the statistics of its inputs)."""
-
-
-def make_optimizers(
-    config: VMPOConfig, train_low_level: bool = True
-) -> tuple[optax.GradientTransformation, optax.GradientTransformation]:
-    """(network optimiser: clipped Adam, dual optimiser: Adam). With `train_low_level=False` the
-    low level's updates are zero (`optax.multi_transform`), so its parameters stay bit-identical."""
-    adam = optax.chain(
-        optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.learning_rate)
-    )
-    if not train_low_level:
-
-        def labels(params: Params) -> Params:
-            return {
-                k: jax.tree_util.tree_map(
-                    lambda _, k=k: "frozen" if k in FROZEN_LEVELS else "train", v
-                )
-                for k, v in params.items()
-            }
-
-        adam = optax.multi_transform({"train": adam, "frozen": optax.set_to_zero()}, labels)
-    return adam, optax.adam(config.dual_learning_rate)
-
-
-def init_duals(config: VMPOConfig, names: tuple[str, ...]) -> dict[str, Duals]:
-    """Each task's duals at their initial values."""
-    t0, a0 = _softplus_inverse(config.init_temperature), _softplus_inverse(config.init_alpha)
-    return {
-        n: Duals(jnp.float32(t0), jnp.float32(a0), jnp.float32(a0), jnp.float32(a0)) for n in names
-    }
-
-
-def init_train_state(
-    networks: Networks,
-    config: VMPOConfig,
-    key: chex.PRNGKey,
-    train_low_level: bool = True,
-    params: Params | None = None,
-    obs_stats: ObsStats | None = None,
-) -> TrainState:
-    """Fresh parameters (or `params`, e.g. with a loaded low level), target = online, duals at their
-    initial values, step 0."""
-    params = networks.init(key) if params is None else params
-    duals = init_duals(config, networks.spec.names)
-    opt, dual_opt = make_optimizers(config, train_low_level)
-    return TrainState(
-        params=params,
-        target_params=jax.tree_util.tree_map(jnp.array, params),
-        duals=duals,
-        opt_state=opt.init(params),
-        dual_opt_state=dual_opt.init(duals),
-        step=jnp.zeros((), jnp.int32),
-        obs_stats=init_obs_stats(networks.spec) if obs_stats is None else obs_stats,
-    )
-
-
-def take_envs(traj: Trajectory, idx: dict[str, chex.Array]) -> Trajectory:
-    """The unrolls of environments idx[task] [n_k] of each task (indices within the task's rows):
-    per-task [T, B_k, ...] fields sliced on axis 1; the shared [T, B, ...] fields and the recurrent
-    state ([B, H] leaves, axis 0) on the rows those environments have in the batch."""
-    names = list(traj.terminated)
-    offsets = np.cumsum([0] + [traj.terminated[n].shape[1] for n in names])[:-1]
-    rows = concat_rows([idx[n] + int(o) for n, o in zip(names, offsets, strict=True)], 0)
-
-    def per_task(d: dict[str, Any]) -> dict[str, Any]:
-        return {n: jax.tree_util.tree_map(lambda x, i=idx[n]: x[:, i], d[n]) for n in d}
-
-    shared = lambda x: x[:, rows]  # noqa: E731
-    return Trajectory(
-        obs=per_task(traj.obs),
-        next_obs=per_task(traj.next_obs),
-        reward_terms=per_task(traj.reward_terms),
-        terminated=per_task(traj.terminated),
-        truncated=per_task(traj.truncated),
-        action=shared(traj.action),
-        latent_noise=shared(traj.latent_noise),
-        latent=shared(traj.latent),
-        first=shared(traj.first),
-        carry=jax.tree_util.tree_map(lambda x: x[rows], traj.carry),
-    )
-
-
-def _minibatch_indices(
-    key: chex.PRNGKey, rows: dict[str, int], epochs: int, minibatches: int
-) -> dict[str, chex.Array]:
-    """Per task [epochs * minibatches, B_k / minibatches] environment indices: a fresh permutation
-    of each task's environments per epoch, cut into minibatches."""
-    out = {}
-    for i, (name, n) in enumerate(rows.items()):
-        if n % minibatches:
-            raise ValueError(f"{n} environments of {name!r} do not split into {minibatches}")
-        k = key if len(rows) == 1 else jax.random.fold_in(key, i)
-        perms = jax.vmap(lambda k, n=n: jax.random.permutation(k, n))(jax.random.split(k, epochs))
-        out[name] = perms.reshape(epochs * minibatches, -1)
-    return out
-
-
-def make_update(networks: Networks, config: VMPOConfig, train_low_level: bool = True) -> Any:
-    """The jitted learner step `update(state, traj) -> (state, Diagnostics)`: merge the batch into
-    the observation statistics, normalise, `epochs * minibatches` gradient steps on the networks
-    and the duals (minibatches of whole unrolls, reshuffled each epoch), then the target copy every
-    `target_period` batches. Diagnostics are averaged over the gradient steps. With
-    `train_low_level=False` the low level and the statistics of its inputs stay as they are."""
-    opt, dual_opt = make_optimizers(config, train_low_level)
-    grad_fn = jax.grad(agent_loss, argnums=(0, 1), has_aux=True)
-    spec = networks.spec
-    frozen_stats = tuple(
-        stats_key(t.name, g, gs) for t in spec.tasks for g, gs in t.groups
-        if LOW in gs.roles and not train_low_level
-    )  # fmt: skip
-
-    def sgd_step(carry, minibatch: Trajectory, target_params: Params, imitation_weight):
-        params, duals, opt_state, dual_opt_state = carry
-        (g_params, g_duals), diag = grad_fn(
-            params, duals, target_params, minibatch, networks, config, imitation_weight,
-            train_low_level,
-        )  # fmt: skip
-        updates, opt_state = opt.update(g_params, opt_state, params)
-        params = optax.apply_updates(params, updates)
-        dual_updates, dual_opt_state = dual_opt.update(g_duals, dual_opt_state, duals)
-        duals = optax.apply_updates(duals, dual_updates)
-        diag = diag._replace(grad_norm=optax.tree.norm(g_params))
-        return (params, duals, opt_state, dual_opt_state), diag
-
-    def update(state: TrainState, traj: Trajectory) -> tuple[TrainState, Diagnostics]:
-        obs_stats = state.obs_stats
-        if networks.config.normalize_observations:
-            obs_stats = update_obs_stats(obs_stats, traj.obs, spec, frozen_stats)
-        traj = traj._replace(
-            obs=normalize_obs(traj.obs, obs_stats, spec),
-            next_obs=normalize_obs(traj.next_obs, obs_stats, spec),
-        )
-        carry = (state.params, state.duals, state.opt_state, state.dual_opt_state)
-        w = config.imitation_weight_at(state.step)
-        if config.epochs * config.minibatches == 1:
-            carry, diag = sgd_step(carry, traj, state.target_params, w)
-        else:
-            # The shuffle is a function of the step count: same seed, same run.
-            key = jax.random.fold_in(jax.random.key(0), state.step)
-            rows = {n: traj.terminated[n].shape[1] for n in spec.names}
-            idx = _minibatch_indices(key, rows, config.epochs, config.minibatches)
-
-            def body(c, i):
-                return sgd_step(c, take_envs(traj, i), state.target_params, w)
-
-            carry, diags = jax.lax.scan(body, carry, idx)
-            diag = jax.tree_util.tree_map(lambda x: jnp.mean(x, axis=0), diags)
-        params, duals, opt_state, dual_opt_state = carry
-        step = state.step + 1
-        sync = step % config.target_period == 0
-        target = jax.tree_util.tree_map(
-            lambda new, old: jnp.where(sync, new, old), params, state.target_params
-        )
-        return TrainState(params, target, duals, opt_state, dual_opt_state, step, obs_stats), diag
-
-    return jax.jit(update)

@@ -15,7 +15,7 @@ from comic.agents.actor import agent_functions
 from comic.agents.checkpoints import load_run
 from comic.agents.config import TrainConfig
 from comic.agents.evaluation import mean_policy
-from comic.agents.networks import spec_from_task
+from comic.agents.spec import spec_from_task
 from comic.tasks import tracking
 from comic.tasks.tracking import ClipRollout, TrackingTask, TrackingTaskConfig
 
