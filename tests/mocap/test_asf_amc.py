@@ -10,6 +10,7 @@ import pytest
 from comic.errors import ClipError
 from comic.mocap import asf_amc
 from comic.mocap.asf_amc import Bone, Skeleton
+from comic.mocap.cleanup import Cleanup
 from comic.mocap.features import forward_kinematics as body_fk
 from comic.mocap.kinematic_tree import Y_UP_TO_Z_UP, forward_kinematics, quat_from_matrix
 from comic.mocap.source import KEYPOINTS
@@ -127,7 +128,8 @@ def test_retargeted_clip_is_close(tmp_path, cmu_motions, body2019):
     """Write a real clip of the 2019 body, import it onto the same body: the clip comes back."""
     motion = cmu_motions["cmuv2019_001"]
     asf, amc = _write_pair(tmp_path, motion)
-    clip = asf_amc.import_asf_amc(asf, amc, body2019, dt=motion.dt, fps=1 / motion.dt)
+    keep = Cleanup(keep_rest_pose=True)
+    clip = asf_amc.import_asf_amc(asf, amc, body2019, dt=motion.dt, fps=1 / motion.dt, cleanup=keep)
     assert clip.num_frames == len(motion.qpos) and clip.source.format == "asf_amc"
     want = body_fk(body2019, motion.qpos)["body_pos_world"]
     dist = np.linalg.norm(clip.body_pos_world - want, axis=-1)
@@ -135,6 +137,12 @@ def test_retargeted_clip_is_close(tmp_path, cmu_motions, body2019):
     # IK, not the file, sets these; the bounds leave it room to change).
     assert dist.mean() < 0.02 and dist.max() < 0.10
     assert clip.report["keypoint_error_cm"] < 4.0
+    # dm_control's clip starts in the body's rest pose (all 56 joints 0), then falls into the motion:
+    # by default that frame is dropped.
+    assert (motion.qpos[0, 7:] == 0).all() and (motion.qpos[1:, 7:] != 0).any(axis=1).all()
+    dropped = asf_amc.import_asf_amc(asf, amc, body2019, dt=motion.dt, fps=1 / motion.dt)
+    assert dropped.num_frames == len(motion.qpos) - 1
+    assert dropped.report["rest_frames_dropped"] == 1 and clip.report["rest_frames_dropped"] == 0
 
 
 def test_joint_map(tmp_path, cmu_motions, rig_keypoints):

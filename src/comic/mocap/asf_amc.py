@@ -22,6 +22,7 @@ Keypoints are bone starts: hip = start of the femur, knee = start of the tibia, 
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +31,13 @@ import numpy as np
 
 from comic.body import Body
 from comic.errors import ClipError
+from comic.mocap.cleanup import (
+    ANGLE_LIMIT_DEG,
+    POSITION_LIMIT_M,
+    Cleanup,
+    check_values,
+    rest_pose_frames,
+)
 from comic.mocap.clip import Clip, Source, atomic_write
 from comic.mocap.kinematic_tree import (
     Y_UP_TO_Z_UP,
@@ -536,13 +544,36 @@ def read_amc(
     if not fps > 0:
         raise ClipError(path, f"fps must be positive, got {fps}")
     values = parse_amc(path, skeleton)
+    rest = _check_values(values, skeleton, path)
     tree = joint_tree(skeleton)
     translation, local = local_motion(skeleton, values)
     pos, rot = forward_kinematics(tree, translation, local)
     keypoints = resolve_keypoints(tree.names, joint_map, KEYPOINT_BONES, path, str.lower)
     source = Source("asf_amc", path.name, path.stem)
     unit = skeleton.metres_per_unit
-    return to_source_motion(path.stem, 1.0 / fps, tree, pos, rot, keypoints, unit, "y", source)
+    motion = to_source_motion(path.stem, 1.0 / fps, tree, pos, rot, keypoints, unit, "y", source)
+    return dataclasses.replace(motion, rest_pose=rest)
+
+
+def _check_values(values: Mapping[str, np.ndarray], skeleton: Skeleton, path: Path) -> np.ndarray:
+    """Refuse AMC values far out of range (`cleanup.check_values`); the rest-pose frames [T]."""
+    order = skeleton.root_order
+    dofs = {"root": order, **{b.name: b.dofs for b in skeleton.bones if b.dofs}}
+    names = [f"{bone} {d}" for bone, ds in dofs.items() for d in ds]
+    flat = np.concatenate([values[bone] for bone in dofs], axis=1)
+    is_rot = np.array([n.split()[1].startswith("r") for n in names])
+    where = [n for n, r in zip(names, is_rot, strict=True) if not r]
+    unit = skeleton.metres_per_unit
+    check_values(path, flat[:, ~is_rot] * unit, where, POSITION_LIMIT_M, "m")
+    angles = np.degrees(flat[:, is_rot])
+    check_values(
+        path,
+        angles,
+        [n for n, r in zip(names, is_rot, strict=True) if r],
+        ANGLE_LIMIT_DEG,
+        "degrees",
+    )
+    return rest_pose_frames(angles)
 
 
 def import_asf_amc(
@@ -553,12 +584,14 @@ def import_asf_amc(
     fps: float = CMU_FPS,
     repeat: int = 1,
     joint_map: Mapping[str, str] | None = None,
+    cleanup: Cleanup | None = None,
 ) -> Clip:
-    """Read an ASF/AMC pair and retarget it onto `body` at frame time `dt`."""
+    """Read an ASF/AMC pair and retarget it onto `body` at frame time `dt` (`cleanup`: see
+    `cleanup.clean_source`)."""
     from comic.mocap.retarget import retarget
 
     motion = read_amc(amc_path, read_asf(asf_path), fps=fps, joint_map=joint_map)
-    return retarget(motion, body, dt=dt, repeat=repeat)
+    return retarget(motion, body, dt=dt, repeat=repeat, cleanup=cleanup)
 
 
 # --- writing -----------------------------------------------------------------------------------

@@ -17,6 +17,7 @@ write our own body's motion, so the reader can be tested on files of known motio
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +26,13 @@ import numpy as np
 
 from comic.body import Body
 from comic.errors import ClipError
+from comic.mocap.cleanup import (
+    ANGLE_LIMIT_DEG,
+    POSITION_LIMIT_M,
+    Cleanup,
+    check_values,
+    rest_pose_frames,
+)
 from comic.mocap.clip import Clip, Source, atomic_write
 from comic.mocap.kinematic_tree import (
     UP_AXES,
@@ -321,10 +329,30 @@ def read_bvh(
         scale = guess_unit(height)
     elif not (scale > 0 and np.isfinite(scale)):
         raise ClipError(path, f"scale must be positive, got {scale}")
+    rest = _check_channels(bvh, path, scale)
     trans, local = local_motion(bvh)
     pos, rot = forward_kinematics(tree, trans, local)
     source = Source("bvh", path.name, path.stem)
-    return to_source_motion(path.stem, bvh.frame_time, tree, pos, rot, keypoints, scale, up, source)
+    motion = to_source_motion(
+        path.stem, bvh.frame_time, tree, pos, rot, keypoints, scale, up, source
+    )
+    return dataclasses.replace(motion, rest_pose=rest)
+
+
+def channel_names(bvh: Bvh) -> list[str]:
+    """'<joint> <channel>' for each column of `bvh.frames`."""
+    return [f"{j.name} {c}" for j in bvh.joints for c in j.channels]
+
+
+def _check_channels(bvh: Bvh, path: Path, scale: float) -> np.ndarray:
+    """Refuse values far out of range (`cleanup.check_values`); the rest-pose frames [T]."""
+    names = channel_names(bvh)
+    rot = [i for i, n in enumerate(names) if n.endswith("rotation")]
+    pos = [i for i, n in enumerate(names) if n.endswith("position")]
+    check_values(path, bvh.frames[:, pos] * scale, [names[i] for i in pos], POSITION_LIMIT_M, "m")
+    angles = bvh.frames[:, rot]
+    check_values(path, angles, [names[i] for i in rot], ANGLE_LIMIT_DEG, "degrees")
+    return rest_pose_frames(angles)
 
 
 def import_bvh(
@@ -335,11 +363,14 @@ def import_bvh(
     up: str = "y",
     dt: float = 0.03,
     repeat: int = 1,
+    cleanup: Cleanup | None = None,
 ) -> Clip:
-    """Read a BVH file and retarget it onto `body` at frame time `dt`."""
+    """Read a BVH file and retarget it onto `body` at frame time `dt` (`cleanup`: see
+    `cleanup.clean_source`)."""
     from comic.mocap.retarget import retarget
 
-    return retarget(read_bvh(path, joint_map, scale, up), body, dt=dt, repeat=repeat)
+    motion = read_bvh(path, joint_map, scale, up)
+    return retarget(motion, body, dt=dt, repeat=repeat, cleanup=cleanup)
 
 
 # --- writing -----------------------------------------------------------------------------------

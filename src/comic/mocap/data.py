@@ -2,7 +2,7 @@
 
 `open_library("deepmimic")` is the bundled default; a directory holds `.npz` clips written by
 `comic data import`; a `.h5` file is read as dm_control's format (optionally with a subset name or
-clip ids); a single `.npz` is one clip.
+clip ids); a single `.npz` is one clip. `open_clip` names one clip: a clip file, or a name in `--data`.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from pathlib import Path
 
 from comic.body import Body, load_body
 from comic.errors import ClipError
-from comic.mocap.clip import CLIP_SUFFIX, load_clip
+from comic.mocap.clip import CLIP_SUFFIX, Clip, load_clip
 from comic.mocap.library import ClipLibrary
 
 BUNDLED = ("deepmimic",)
@@ -50,3 +50,16 @@ def open_library(
     raise ClipError(
         path, f"unknown data kind; expected a directory, .h5, {CLIP_SUFFIX} or {BUNDLED}"
     )
+
+
+def open_clip(
+    clip: str | Path,
+    data: str | Path = "deepmimic",
+    subset: str | Sequence[str] | None = None,
+    body: Body | None = None,
+) -> Clip:
+    """One clip: `clip` is a clip file (a path ending in .npz, read whatever `data` says) or the
+    name of a clip in the data `data` names."""
+    if str(clip).endswith(CLIP_SUFFIX):
+        return load_clip(clip, body or load_body())
+    return open_library(data, subset, body)[str(clip)]

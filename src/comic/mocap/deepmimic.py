@@ -26,6 +26,7 @@ import numpy as np
 
 from comic.errors import ClipError
 from comic.mocap import rotations as rot
+from comic.mocap.cleanup import ANGLE_LIMIT_DEG, POSITION_LIMIT_M, Cleanup, check_values
 from comic.mocap.clip import Source
 from comic.mocap.source import SourceMotion
 
@@ -59,6 +60,8 @@ at shoulder height, which is what the retargeter means by 'chest'."""
 TOE_FRACTION = (0.75, 0.25)
 """The toe keypoint (ball of the foot) on the foot box: this fraction of its length from the heel,
 and of its height above the sole."""
+
+ANGLE_LIMIT_RAD = math.radians(ANGLE_LIMIT_DEG)
 
 LICENCE = "DeepMimic motion data (Peng et al. 2018) as shipped in the pybullet wheel (zlib licence)"
 
@@ -238,7 +241,34 @@ def read_motion_file(path: str | Path) -> MotionFile:
             raise ClipError(
                 path, f"zero quaternion in frames {np.flatnonzero(norms < 1e-6)[:10].tolist()}"
             )
+    _check_ranges(frames, path)
     return MotionFile(path=path, loop=loop == "wrap", durations=durations, frames=frames)
+
+
+QUATERNION_LIMIT = 10.0
+"""No stored quaternion component is this large (they are unit quaternions, up to rounding)."""
+
+
+def field_names() -> list[str]:
+    """Name of each column of a frame after its duration, e.g. 'root position x', 'chest w'."""
+    axes = {3: "xyz", 4: "wxyz", 1: ("angle",)}
+    names, seen_root = [], False
+    for link, size in FRAME_LAYOUT:
+        kind = "position " if link == "root" and not seen_root else ""
+        seen_root |= link == "root"
+        names += [f"{link} {kind}{a}" for a in axes[size]]
+    return names
+
+
+def _check_ranges(frames: np.ndarray, path: Path) -> None:
+    """Refuse root positions, hinge angles and quaternion values far out of range."""
+    names = field_names()
+    limits = [
+        POSITION_LIMIT_M if "position" in n else ANGLE_LIMIT_RAD if n.endswith("angle")
+        else QUATERNION_LIMIT
+        for n in names
+    ]  # fmt: skip
+    check_values(path, frames, names, limits)
 
 
 def _quat_columns() -> list[tuple[int, int]]:
@@ -350,8 +380,11 @@ def files_digest(paths: list[Path]) -> str:
     return h.hexdigest()
 
 
-def import_deepmimic(path: str | Path, body, dt: float = 0.03, repeat: int = 1):
-    """Read a humanoid3d motion file and retarget it onto `body` (a `comic.body.Body`) as a `Clip`."""
+def import_deepmimic(
+    path: str | Path, body, dt: float = 0.03, repeat: int = 1, cleanup: Cleanup | None = None
+):
+    """Read a humanoid3d motion file and retarget it onto `body` (a `comic.body.Body`) as a `Clip`
+    (`cleanup`: see `cleanup.clean_source`)."""
     from comic.mocap.retarget import retarget
 
-    return retarget(load_motion(path), body, dt=dt, repeat=repeat)
+    return retarget(load_motion(path), body, dt=dt, repeat=repeat, cleanup=cleanup)

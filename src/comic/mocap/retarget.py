@@ -39,6 +39,7 @@ import numpy as np
 from comic.body import PREFIX, Body
 from comic.errors import ClipError
 from comic.mocap import rotations as rot
+from comic.mocap.cleanup import Cleanup, clean_source
 from comic.mocap.clip import Clip, clip_from_states
 from comic.mocap.source import SourceMotion
 
@@ -112,6 +113,7 @@ class IKWeights:
     """Pelvis orientation (when the source has it)."""
     bone: float = 3.0
     """Each bone direction of `REPORT_BONES` (and the feet when they have no orientation)."""
+    foot_bone: float = 1.0
     clavicle: float = 1.0
     """Each of `CLAVICLE_BONES` (weaker: the CMU clavicles barely move, and sources differ in where
     their 'chest' sits relative to the shoulders)."""
@@ -415,6 +417,7 @@ def tile(motion: SourceMotion, repeat: int) -> SourceMotion:
         motion,
         keypoints={k: np.concatenate(v) for k, v in kp.items()},
         orientations={k: np.concatenate(v) for k, v in ori.items()},
+        rest_pose=None,
     )
 
 
@@ -431,6 +434,7 @@ def resample(motion: SourceMotion, dt: float) -> SourceMotion:
         dt=dt,
         keypoints={k: rot.interp_positions(v, idx, frac) for k, v in motion.keypoints.items()},
         orientations={k: rot.interp_quats(v, idx, frac) for k, v in motion.orientations.items()},
+        rest_pose=None,
     )
 
 
@@ -474,14 +478,44 @@ SUPPORT_RANGE = 0.15
 body (feet when walking; also pelvis, knees, hands, head when crawling or lying), metres."""
 
 
+CLEARANCE_MAX = 0.05
+"""Swing feet are kept at least as high as the scaled source's, up to this height, metres: the
+clearance keeps the longer CMU toes off the floor; higher up it would only fight the bone directions
+(a foot overhead in a backflip pulled the knee straight to reach a height the placement did not give)."""
+
+GROUND_SPEED = 0.5
+"""A keypoint moving slower than this may be resting on the floor, m/s."""
+GROUND_QUANTILE = 0.1
+"""Where a keypoint rests on the floor: this quantile of its heights over its slow frames (a low
+one, so frames where it pauses in the air do not count, and not the least, so one stray frame does
+not set the floor)."""
+
+
+def contact_heights(motion: SourceMotion) -> dict[str, float]:
+    """Keypoint -> the height it has when it rests on the floor: the `GROUND_QUANTILE` of its
+    heights over the frames where it moves slower than `GROUND_SPEED` (all frames if it never does).
+
+    These place the ground: a foot that touches down is low and still, so the ground is found from
+    the stance frames of the whole clip rather than from the single lowest pose.
+    """
+    out = {}
+    for k, p in motion.keypoints.items():
+        speed = np.linalg.norm(np.gradient(p, motion.dt, axis=0), axis=1)
+        slow = speed < GROUND_SPEED
+        z = p[slow, 2] if slow.any() else p[:, 2]
+        out[k] = float(np.quantile(z, GROUND_QUANTILE))
+    return out
+
+
 def foot_clearance(motion: SourceMotion, tolerance: float = CONTACT_HEIGHT) -> np.ndarray:
     """[T, 2] how far each source foot (left, right) is lifted: the least rise of its ankle / toe
-    above their lowest heights in the clip, less `tolerance` (so a foot near the floor is free)."""
+    above their `contact_heights`, less `tolerance` (so a foot near the floor is free)."""
+    ground = contact_heights(motion)
     out = []
     for side in "lr":
         names = [k for k in (f"{side}ankle", f"{side}toe") if k in motion.keypoints]
-        z = np.stack([motion.keypoints[k][:, 2] for k in names], axis=1)
-        out.append((z - z.min(axis=0)).min(axis=1))
+        rise = np.stack([motion.keypoints[k][:, 2] - ground[k] for k in names], axis=1)
+        out.append(rise.min(axis=1))
     return np.maximum(np.stack(out, axis=1) - tolerance, 0.0)
 
 
@@ -509,12 +543,15 @@ a few centimetres from stance to stance), metres."""
 
 def support_clearance(motion: SourceMotion) -> np.ndarray:
     """[T] how high the source is off the floor: the least rise of a supporting keypoint above its
-    own lowest height in the clip, less `SUPPORT_DEADZONE` (0 while something rests on the floor,
-    > 0 in flight)."""
+    `contact_heights`, and no more than the height of its lowest keypoint over the floor (upside
+    down in a backflip, the head is nearer the floor than the feet), less `SUPPORT_DEADZONE` (0
+    while something rests on the floor, > 0 in flight)."""
     z = np.stack([v[:, 2] for v in motion.keypoints.values()], axis=1)
-    low = z.min(axis=0)
+    ground = contact_heights(motion)
+    low = np.array([ground[k] for k in motion.keypoints])
     support = low <= low.min() + SUPPORT_RANGE
     rise = (z[:, support] - low[support]).min(axis=1)
+    rise = np.minimum(rise, (z - low.min()).min(axis=1))
     return np.maximum(rise - SUPPORT_DEADZONE, 0.0)
 
 
@@ -636,7 +673,13 @@ class _Solver:
             v = pos[c] - pos[p]
             n = np.linalg.norm(v)
             u = v / n
-            wb = w.clavicle if (p, c) in CLAVICLE_BONES else w.bone
+            wb = (
+                w.clavicle
+                if (p, c) in CLAVICLE_BONES
+                else w.foot_bone
+                if (p, c) in FOOT_BONES
+                else w.bone
+            )
             res.append(wb * (u - u_src))
             jac.append(wb * ((np.eye(3) - np.outer(u, u)) / n) @ (pj[c] - pj[p]))
         frames = []
@@ -853,17 +896,9 @@ def _bridge_arm_jumps(
     where the branches do not meet (or the old one is much better) the switch is `_blend`ed.
     """
     out = out.copy()
-    for side in "lr":
-        joints = 7 + solver.rig.arm_seeds[side][0]
-        bones = [(f"{side}shoulder", f"{side}elbow"), (f"{side}elbow", f"{side}wrist")]
+    for joints, bones in _limbs(solver.rig, targets[0]):
         for k in range(1, len(out)):
-            jump = np.abs(out[k, joints] - out[k - 1, joints]).max()
-            turn = max(
-                (_angle(targets[k].directions[b], targets[k - 1].directions[b]) for b in bones
-                 if b in targets[k].directions and b in targets[k - 1].directions),
-                default=0.0,
-            )  # fmt: skip
-            if jump <= max(BRANCH_JUMP, BRANCH_RATIO * turn):
+            if not _is_jump(out, targets, k, joints, bones):
                 continue
             new = {k: out[k]}
             for u in range(k - 1, -1, -1):
@@ -882,6 +917,39 @@ def _bridge_arm_jumps(
                     out[u] = new[u]
             else:
                 _blend(out, k, joints)
+        for k in range(1, len(out)):  # a switch moved back to where the branches do not meet
+            if _is_jump(out, targets, k, joints, bones):
+                _blend(out, k, joints)
+    return out
+
+
+def _is_jump(
+    qpos: np.ndarray, targets: list[FrameTargets], k: int, joints: np.ndarray, bones
+) -> bool:
+    """Whether qpos [T, nq] `joints` change by more than `BRANCH_JUMP` from frame k-1 to k, and by
+    more than `BRANCH_RATIO` times the turn of the source `bones`: an IK branch switch."""
+    jump = np.abs(qpos[k, joints] - qpos[k - 1, joints]).max()
+    turn = max(
+        (_angle(targets[k].directions[b], targets[k - 1].directions[b]) for b in bones
+         if b in targets[k].directions and b in targets[k - 1].directions),
+        default=0.0,
+    )  # fmt: skip
+    return bool(jump > max(BRANCH_JUMP, BRANCH_RATIO * turn))
+
+
+def _limbs(rig: Rig, tgt: FrameTargets) -> list[tuple[np.ndarray, list[tuple[str, str]]]]:
+    """(qpos columns, the source bones they follow) of the limbs `_bridge_arm_jumps` watches: the
+    arms, and the feet where they follow a bone (an ankle held at a limit by a foot direction beyond
+    its reach can flip to the other limit in one frame)."""
+    body = rig.body
+    out = []
+    for side in "lr":
+        arm = [(f"{side}shoulder", f"{side}elbow"), (f"{side}elbow", f"{side}wrist")]
+        out.append((7 + rig.arm_seeds[side][0], arm))
+        foot = [(f"{side}knee", f"{side}ankle"), (f"{side}ankle", f"{side}toe")]
+        if foot[1] in tgt.directions:
+            cols = [7 + body.joint_index(f"{side}foot{ax}") for ax in ("rz", "rx")]
+            out.append((np.array(cols), foot))
     return out
 
 
@@ -1053,16 +1121,20 @@ def retarget(
     dt: float = TARGET_DT,
     repeat: int = 1,
     config: IKConfig | None = None,
+    cleanup: Cleanup | None = None,
 ) -> Clip:
     """A clip of `body` that performs `motion`, at frame time `dt`, with `report` figures.
 
-    Looping motions may be repeated `repeat` times (root travel and heading carried on). qvel comes
-    from finite differences of the result.
+    The motion is first cleaned (`cleanup.clean_source`: frame range, rest poses, discontinuities,
+    end bones; default `Cleanup()`). Looping motions may be repeated `repeat` times (root travel and
+    heading carried on). qvel comes from finite differences of the result.
     """
     if not (dt > 0 and math.isfinite(dt)):
         raise ValueError(f"dt must be positive, got {dt}")
     cfg = config or IKConfig()
     rig = make_rig(body)
+    source_frames = motion.num_frames
+    motion, cleaned = clean_source(motion, cleanup)
     src = resample(tile(motion, repeat), dt)
     scaled = scale_keypoints(src, rig)
     # Pass 1 follows the scaled source. Scaling by leg length puts the body's lowest point at the
@@ -1075,11 +1147,13 @@ def retarget(
     scaled = {k: v - drop[:, None] * [0.0, 0.0, 1.0] for k, v in scaled.items()}
     # Pass 2 solves again with contact points held where the feet touch the floor.
     scale = leg_scale(src, rig)
-    targets = frame_targets(src, scaled, scale * foot_clearance(src))
+    clearance = np.minimum(scale * foot_clearance(src), CLEARANCE_MAX)
+    targets = frame_targets(src, scaled, clearance)
     planted = foot_planted(src, scale)
     q2 = solve_frames(rig, targets, cfg, init=q1, planted=planted)
     pressed = limit_pressure(rig, targets, q2, cfg)
     qpos = lift_out_of_floor(rig, q2)
     report = report_figures(rig, src, scaled, qpos, pressed)
-    report["source_frames"] = float(motion.num_frames)
+    report["source_frames"] = float(source_frames)
+    report.update(cleaned)
     return clip_from_states(body, motion.name, dt, qpos, None, motion.source, report)

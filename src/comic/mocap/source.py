@@ -39,6 +39,11 @@ class SourceMotion:
     frame whose x axis points forward, y to the subject's left, z up, when the subject stands upright."""
     loop: bool = False
     """True for clips meant to repeat (DeepMimic `"Loop": "wrap"`): may be tiled into longer clips."""
+    rest_pose: np.ndarray | None = None
+    """[T] True for frames the importer recognised as its skeleton's rest pose (T-pose, all
+    rotations zero; `cleanup.rest_pose_frames`), None where it cannot tell."""
+    first_frame: int = 0
+    """Index in the file (counted from 0) of frame 0 here, so that messages name file frames."""
 
     def __post_init__(self):
         from comic.errors import ClipError
@@ -53,6 +58,8 @@ class SourceMotion:
         shapes_ok = all(v.ndim == 2 and v.shape[1] == 3 for v in self.keypoints.values())
         if len(n) != 1 or not shapes_ok:
             raise ClipError(self.source.file, "keypoints must all be [T, 3] with the same T")
+        if self.rest_pose is not None and np.shape(self.rest_pose) != (n.pop(),):
+            raise ClipError(self.source.file, "rest_pose must be [T] like the keypoints")
         for k, v in {**self.keypoints, **self.orientations}.items():
             if not np.isfinite(v).all():
                 bad = np.flatnonzero(~np.isfinite(v).reshape(v.shape[0], -1).all(1))
