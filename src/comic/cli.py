@@ -46,7 +46,7 @@ def render(
     policy tracking clips from their first frames, the reference in translucent blue over it (--run RUN).
 
     Args:
-        playback: Clip name to play back (see `comic data list`).
+        playback: Clip to play back: a name in --data (see `comic data list`) or a clip file (.npz).
         run: A tracking run directory: render its mean policy on each clip of --clip (default: all).
         clip: With --run, the clips to render.
         out: Output MP4 path (--playback; default playback.mp4), or output directory (--run; default
@@ -100,7 +100,7 @@ def _command(name: str) -> object:
     if name == "render":
         return render
     if name == "data":
-        from comic.mocap import commands as data
+        from comic import data_commands as data
 
         return {
             "list": data.list_clips,

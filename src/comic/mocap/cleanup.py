@@ -142,10 +142,11 @@ def check_values(
     bad = np.abs(values) > limits
     if bad.any():
         t, c = np.argwhere(bad)[0]
+        u = f" {unit}" if unit else ""
         raise ClipError(
             where,
-            f"frame {t}: {names[c]} = {values[t, c]:.6g} is far out of range (beyond "
-            f"{limits[c]:g}{' ' + unit if unit else ''}); a corrupt frame?",
+            f"frame {t}: {names[c]} = {values[t, c]:.6g}{u} is far out of range (beyond "
+            f"{limits[c]:g}{u}); a corrupt frame?",
         )
 
 
@@ -343,7 +344,11 @@ def clean_source(
     figures = dict.fromkeys(CLEANUP_FIGURES, 0.0)
     motion, rest = _drop_rest(motion, options.keep_rest_pose)
     figures.update(rest)
-    motion, trimmed = _trim_jumps(motion, jumps(motion))
+    steps = jumps(motion)
+    if options.keep_rest_pose and motion.rest_pose is not None:
+        rest = motion.rest_pose  # kept: the jump into or out of a rest pose is not trimmed either
+        steps = steps[~(rest[steps] | rest[steps + 1])]
+    motion, trimmed = _trim_jumps(motion, steps)
     figures["frames_trimmed"] = float(trimmed)
     motion, repaired = repair_end_bones(motion)
     figures["repaired_bone_frames"] = float(repaired)

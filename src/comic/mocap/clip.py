@@ -142,10 +142,12 @@ def finite_difference_qvel(body: Body, qpos: np.ndarray, dt: float) -> np.ndarra
 
 def validate(clip: Clip, body: Body, where: object) -> None:
     """Raise `ClipError` naming `where` if shapes disagree with `body` or any frame holds NaN/inf."""
-    n = clip.qpos.shape[0]
-    expected = {"qpos": (n, body.nq), "qvel": (n, body.nv)}
+    fields = ("qpos", "qvel", *FEATURE_SHAPES)
+    rows = [getattr(clip, f).shape[0] if getattr(clip, f).ndim else -1 for f in fields]
+    n = max(set(rows), key=rows.count)  # the frame count most fields agree on names the odd one
+    expected: dict[str, tuple[int, ...]] = {"qpos": (n, body.nq), "qvel": (n, body.nv)}
     for f, shape in FEATURE_SHAPES.items():
-        expected[f] = (n, *(len(body.body_ids) if s == "nb" else s for s in shape))
+        expected[f] = (n, *(len(body.body_ids) if s == "nb" else int(s) for s in shape))
     for f, shape in expected.items():
         arr = getattr(clip, f)
         if arr.shape != shape:
@@ -158,6 +160,28 @@ def validate(clip: Clip, body: Body, where: object) -> None:
         raise ClipError(where, f"frame time dt must be positive, got {clip.dt}")
     if n < 2:
         raise ClipError(where, f"a clip needs at least 2 frames, got {n}")
+    _check_plausible(clip, body, where)
+
+
+ROOT_NAMES = ("qpos root x", "qpos root y", "qpos root z")
+
+
+def _check_plausible(clip: Clip, body: Body, where: object) -> None:
+    """Refuse a root far from the origin, joint angles of more than ten turns, or a root that moves
+    faster than any body (`cleanup.ROOT_SPEED_MAX`), naming the frame and the field."""
+    from comic.mocap.cleanup import ANGLE_LIMIT_DEG, POSITION_LIMIT_M, ROOT_SPEED_MAX, check_values
+
+    check_values(where, clip.qpos[:, :3], ROOT_NAMES, POSITION_LIMIT_M, "m")
+    joints = [f"qpos joint {name}" for name in body.joint_names]
+    check_values(where, clip.qpos[:, 7:], joints, np.radians(ANGLE_LIMIT_DEG), "rad")
+    speed = np.linalg.norm(np.diff(clip.qpos[:, :3], axis=0), axis=1) / clip.dt
+    if (speed > ROOT_SPEED_MAX).any():
+        t = int(np.argmax(speed > ROOT_SPEED_MAX))
+        raise ClipError(
+            where,
+            f"frame {t + 1}: qpos root moves at {speed[t]:.3g} m/s, faster than any body "
+            f"({ROOT_SPEED_MAX:g} m/s); a corrupt frame?",
+        )
 
 
 def save_clip(clip: Clip, path: str | Path) -> Path:
@@ -203,7 +227,9 @@ def load_clip(path: str | Path, body: Body) -> Clip:
     except KeyError as e:
         raise ClipError(path, f"not a comic clip file: missing {e}") from None
     except (OSError, ValueError, zipfile.BadZipFile, EOFError, json.JSONDecodeError) as e:
-        raise ClipError(path, f"truncated or corrupt clip file ({e})") from None
+        # numpy reads a file that is no zip archive as a pickle and says so: not a hint to follow.
+        detail = "not a .npz archive" if "pickle" in str(e) else str(e)
+        raise ClipError(path, f"truncated or corrupt clip file ({detail})") from None
     if meta.get("format_version") != FORMAT_VERSION:
         raise ClipError(
             path, f"clip format version {meta.get('format_version')}, expected {FORMAT_VERSION}"

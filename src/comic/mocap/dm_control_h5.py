@@ -11,6 +11,7 @@ Layout (per clip group `<id>`): attrs `dt`, `num_steps`; `walkers/walker_0/<feat
 from __future__ import annotations
 
 import datetime
+import re
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -122,6 +123,7 @@ def _read_clip(f, path: Path, name: str, body: Body) -> Clip:
         raise ClipError(where, f"missing field {e}") from None
     except OSError as e:
         raise ClipError(where, f"truncated or corrupt data ({e})") from None
+    _check_body_version(w.attrs.get("name"), body, where)
     n = None
     for k, dim in _FIELDS.items():
         a = data[k]
@@ -139,6 +141,20 @@ def _read_clip(f, path: Path, name: str, body: Body) -> Clip:
         "dm_control", path.name, name, "CMU Graphics Lab Motion Capture Database (free use)"
     )
     return clip_from_states(body, name, dt, qpos, qvel, src)
+
+
+def _check_body_version(walker_name, body: Body, where: str) -> None:
+    """Refuse a clip whose walker name ('cmuv2019_CMU', as dm_control writes it) is for another body
+    version than `body`: the two bodies share joint names, so nothing else would tell."""
+    if isinstance(walker_name, bytes):
+        walker_name = walker_name.decode("utf-8", "replace")
+    match = re.match(r"cmuv(\d{4})", str(walker_name or ""))
+    if match and match.group(1) != body.version:
+        raise ClipError(
+            where,
+            f"clip is for the {match.group(1)} body (walker {walker_name!r}), reading it for the "
+            f"{body.version} body; pass --body {match.group(1)}",
+        )
 
 
 def export_h5(library: ClipLibrary | Sequence[Clip], path: str | Path, body: Body) -> Path:

@@ -43,7 +43,7 @@ from comic.mocap.cleanup import Cleanup, clean_source
 from comic.mocap.clip import Clip, clip_from_states
 from comic.mocap.source import SourceMotion
 
-RETARGET_VERSION = "1"
+RETARGET_VERSION = "2"
 """Bumped whenever retargeting output changes; part of the cache key of retargeted data sets."""
 
 TARGET_DT = 0.03

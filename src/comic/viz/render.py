@@ -142,12 +142,13 @@ def playback(
     width: int = 640,
     height: int = 480,
 ) -> None:
-    """Render reference clip CLIP of the clip data DATA (see `comic data list`) to an MP4 at OUT."""
-    from comic.mocap.data import open_library
+    """Render reference clip CLIP (a name in the clip data DATA, see `comic data list`, or a clip
+    file .npz) to an MP4 at OUT."""
+    from comic.mocap.data import open_clip
 
-    lib = open_library(data)
-    path = render_playback(lib[clip], out, width=width, height=height)
-    print(f"wrote {path} ({lib[clip].num_frames} frames, {lib[clip].duration:.1f} s)")
+    c = open_clip(clip, data)
+    path = render_playback(c, out, width=width, height=height)
+    print(f"wrote {path} ({c.num_frames} frames, {c.duration:.1f} s)")
 
 
 def policy_videos(
