@@ -342,8 +342,8 @@ def clean_source(
     if options.frames is not None:
         motion = _frame_range(motion, options.frames)
     figures = dict.fromkeys(CLEANUP_FIGURES, 0.0)
-    motion, rest = _drop_rest(motion, options.keep_rest_pose)
-    figures.update(rest)
+    motion, rest_figures = _drop_rest(motion, options.keep_rest_pose)
+    figures.update(rest_figures)
     steps = jumps(motion)
     if options.keep_rest_pose and motion.rest_pose is not None:
         rest = motion.rest_pose  # kept: the jump into or out of a rest pose is not trimmed either
