@@ -33,6 +33,7 @@ def source_foot_sliding(motion, dt: float = 0.03) -> float:
     from comic.mocap import deepmimic as D
     from comic.mocap import retarget as RT
     from comic.mocap import rotations as R
+    from comic.mocap.rig import CONTACT_HEIGHT
 
     m = RT.resample(motion, dt)
     centre, size = D.load_skeleton().foot_box
@@ -50,7 +51,7 @@ def source_foot_sliding(motion, dt: float = 0.03) -> float:
         z = pts[..., 2]
         for t in range(len(pts) - 1):
             k = int(np.argmin(z[t]))
-            if z[t, k] < RT.CONTACT_HEIGHT and z[t + 1].min() < RT.CONTACT_HEIGHT:
+            if z[t, k] < CONTACT_HEIGHT and z[t + 1].min() < CONTACT_HEIGHT:
                 slips.append(np.linalg.norm(pts[t + 1, k, :2] - pts[t, k, :2]))
     return 100 * float(np.mean(slips)) if slips else 0.0
 

@@ -39,7 +39,7 @@ def cmu_motions(dm_test_file, body2019, body2020) -> dict[str, Motion]:
 def _rig_keypoints(body: Body, qpos: np.ndarray) -> dict[str, np.ndarray]:
     """Keypoint -> [T, 3] world positions of the points `retarget` tracks on `body`, plus 'pelvis'
     (the root body's origin), by MuJoCo forward kinematics."""
-    from comic.mocap.retarget import make_rig
+    from comic.mocap.rig import make_rig
 
     rig = make_rig(body)
     data = body.make_data()
@@ -56,7 +56,7 @@ def _rig_keypoints(body: Body, qpos: np.ndarray) -> dict[str, np.ndarray]:
 
 def _rig_pelvis_frames(body: Body, qpos: np.ndarray) -> np.ndarray:
     """[T, 3, 3] the retargeter's pelvis frame (forward, left, up) of `body` in each frame."""
-    from comic.mocap.retarget import make_rig
+    from comic.mocap.rig import make_rig
 
     rig = make_rig(body)
     data = body.make_data()

@@ -11,7 +11,7 @@ import pytest
 
 from comic.errors import ClipError
 from comic.mocap import bvh as B
-from comic.mocap import retarget as RT
+from comic.mocap import rig as RIG
 from comic.mocap.asf_amc import import_asf_amc, read_amc, read_asf
 from comic.mocap.cleanup import Cleanup, clean_source, rest_pose_frames
 from comic.mocap.report import BOUNDS, out_of_bounds
@@ -34,7 +34,7 @@ def flip(body2020):
 
 def _keypoints(body, qpos: np.ndarray) -> dict[str, np.ndarray]:
     """The retargeter's keypoints of `body` at one pose qpos [nq]."""
-    rig = RT.make_rig(body)
+    rig = RIG.make_rig(body)
     d = body.make_data()
     d.qpos[:] = qpos
     mujoco.mj_kinematics(body.model, d)
@@ -83,11 +83,11 @@ def test_kept_tpose_snaps_and_is_out_of_bounds(body2020):
 @pytest.mark.parametrize("name", ["run", "flip"])
 def test_soles_touch_the_floor(request, body2020, name):
     clip = request.getfixturevalue(name)
-    _, feet = RT.lowest_heights(RT.make_rig(body2020), clip.qpos)  # [T, 2] lowest point per foot
+    _, feet = RIG.lowest_heights(RIG.make_rig(body2020), clip.qpos)  # [T, 2] lowest point per foot
     low = feet.min(axis=1)
     # Before: the T-pose set the ground and the soles never came closer than 4.3 cm to the floor.
     assert low.min() < 0.005 and feet.min(axis=0).max() < 0.005  # both feet touch down
-    in_contact = float(np.mean(low < RT.CONTACT_HEIGHT))
+    in_contact = float(np.mean(low < RIG.CONTACT_HEIGHT))
     # A run: one foot down about a third to two thirds of the time; the backflip stands, takes off,
     # turns in the air for ~0.6 s and lands.
     assert 0.3 < in_contact < 0.8, in_contact

@@ -12,23 +12,26 @@ import pytest
 
 from comic.errors import ClipError
 from comic.mocap import deepmimic as D
+from comic.mocap import ik as IK
 from comic.mocap import retarget as RT
+from comic.mocap import rig as RIG
 from comic.mocap import rotations as R
 from comic.mocap.clip import Source, finite_difference_qvel
+from comic.mocap.figures import report_figures
 from comic.mocap.source import SourceMotion
 
 
 def _body_motion(body, qpos, dt, rig_keypoints, rig_pelvis_frames, feet=True) -> SourceMotion:
     """A SourceMotion of `body` doing qpos [T, nq]: its own keypoints and canonical frames."""
-    rig = RT.make_rig(body)
+    rig = RIG.make_rig(body)
     ori = {"pelvis": R.mat_to_quat(rig_pelvis_frames(body, qpos))}
     if feet:
         data = body.make_data()
-        frames = {f: [] for f in RT.FEET}
+        frames = {f: [] for f in RIG.FEET}
         for q in qpos:
             data.qpos[:] = q
             mujoco.mj_kinematics(body.model, data)
-            for f in RT.FEET:
+            for f in RIG.FEET:
                 frames[f].append(data.xmat[rig.foot_body[f]].reshape(3, 3) @ rig.foot_offset[f])
         ori |= {f: R.mat_to_quat(np.array(v)) for f, v in frames.items()}
     src = Source(format="comic", file="own_body", clip_id="own_body")
@@ -86,7 +89,7 @@ def test_walk_travels_like_the_source(deepmimic_clips, body2020):
     source = RT.resample(D.load_motion(D.motions_dir() / "humanoid3d_walk.txt"), clip.dt)
     travel = clip.qpos[-1, :2] - clip.qpos[0, :2]
     src = source.keypoints["pelvis"][-1, :2] - source.keypoints["pelvis"][0, :2]
-    scale = RT.leg_scale(source, RT.make_rig(body2020))
+    scale = RT.leg_scale(source, RIG.make_rig(body2020))
     # Same direction, longer by the leg-length ratio.
     assert np.linalg.norm(travel - scale * src) < 0.05 * np.linalg.norm(scale * src)
 
@@ -97,9 +100,9 @@ def test_walk_travels_like_the_source(deepmimic_clips, body2020):
 def _report(body, clip, qpos):
     source = D.load_motion(D.motions_dir() / "humanoid3d_walk.txt")
     src = RT.resample(source, clip.dt)
-    rig = RT.make_rig(body)
+    rig = RIG.make_rig(body)
     scaled = RT.scale_keypoints(src, rig)
-    return RT.report_figures(rig, src, scaled, qpos)
+    return report_figures(rig, src, scaled, qpos)
 
 
 def test_report_sees_sinking_and_sliding(deepmimic_clips, body2020):
@@ -135,8 +138,8 @@ def test_tile_carries_travel_and_heading():
     two = RT.tile(walk, 2)
     n = walk.num_frames
     assert two.num_frames == 2 * n - 1
-    hm = RT._hipmid(walk.keypoints)
-    hm2 = RT._hipmid(two.keypoints)
+    hm = RIG.hipmid(walk.keypoints)
+    hm2 = RIG.hipmid(two.keypoints)
     # the second cycle starts where the first ended...
     assert hm2[n - 1] == pytest.approx(hm[-1])
     # ...and travels as far again, turned by the cycle's change of heading
@@ -167,10 +170,10 @@ def test_resample_keeps_span_and_is_linear():
 
 
 def test_scaled_bones_have_cmu_lengths(body2020):
-    rig = RT.make_rig(body2020)
+    rig = RIG.make_rig(body2020)
     walk = RT.resample(D.load_motion(D.motions_dir() / "humanoid3d_walk.txt"), 0.03)
     scaled = RT.scale_keypoints(walk, rig)
-    for child, parent in RT.SCALE_TREE:
+    for child, parent in RIG.SCALE_TREE:
         got = np.linalg.norm(scaled[child] - scaled[parent], axis=1)
         assert got == pytest.approx(rig.bone_length[(parent, child)])
     assert RT.leg_scale(walk, rig) == pytest.approx((0.486 + 0.499) / (0.4215 + 0.4099), abs=0.01)
@@ -190,17 +193,17 @@ def test_lowest_points_by_hand():
     m = mujoco.MjModel.from_xml_string(xml)
     d = mujoco.MjData(m)
     mujoco.mj_forward(m, d)
-    _, z = RT.lowest_points(m, d, np.arange(m.ngeom))
+    _, z = RIG.lowest_points(m, d, np.arange(m.ngeom))
     # sphere r 0.1; lying capsule r 0.05; standing capsule half 0.2 + r; box turned so its
     # half-size 0.2 is vertical; ellipsoid turned so its 0.1 semi-axis is vertical.
     assert z == pytest.approx([0.9, 0.95, 0.75, 0.8, 0.9])
 
 
 def test_rig_frames_are_upright_at_a_standing_pose(body2020):
-    rig = RT.make_rig(body2020)
+    rig = RIG.make_rig(body2020)
     source = RT.resample(D.load_motion(D.motions_dir() / "humanoid3d_walk.txt"), 0.03)
-    first = RT.frame_targets(source, RT.scale_keypoints(source, rig))[0]
-    q = RT.initial_pose(rig, first)
+    first = IK.frame_targets(source, RT.scale_keypoints(source, rig))[0]
+    q = IK.initial_pose(rig, first)
     data = body2020.make_data()
     data.qpos[:] = q
     mujoco.mj_kinematics(body2020.model, data)

@@ -51,12 +51,12 @@ def deepmimic_inputs() -> list[Path]:
 
 def cache_key(inputs: list[Path], body: Body, dt: float) -> str:
     """Hex digest naming a cached build: input bytes, retargeter version and code, body, dt."""
-    from comic.mocap import deepmimic, retarget, rotations
+    from comic.mocap import cleanup, deepmimic, figures, ik, retarget, rig, rotations
 
     h = hashlib.sha256()
     h.update(deepmimic.files_digest(inputs).encode())
     h.update(f"{retarget.RETARGET_VERSION}|{body.version}|{dt!r}".encode())
-    for module in (deepmimic, retarget, rotations):
+    for module in (deepmimic, cleanup, retarget, rig, ik, figures, rotations):
         h.update(Path(str(module.__file__)).read_bytes())
     return h.hexdigest()
 

@@ -284,7 +284,7 @@ def rest_frames(rest_kp: Mapping[str, np.ndarray], where: object) -> dict[str, n
     """Rest-pose frames [3, 3] (columns forward, left, up; z-up world) of 'pelvis', 'lfoot', 'rfoot'.
 
     rest_kp: keypoint -> [3] rest position, metres, z up. These are the frames the retargeter puts
-    on the CMU body (`retarget.make_rig`), defined from keypoints alone:
+    on the CMU body (`rig.make_rig`), defined from keypoints alone:
     - pelvis: left = right hip -> left hip, up = hip midpoint -> chest (world up without a chest),
       forward = left x up;
     - foot: the frame it has when the shin is turned vertical (by the smallest rotation), level and

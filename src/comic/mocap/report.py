@@ -1,6 +1,6 @@
 """The error report of a retargeted clip: each figure beside the bound it must keep (DESIGN 2).
 
-`retarget.report_figures` and `cleanup.clean_source` measure a clip; `BOUNDS` says which values are
+`figures.report_figures` and `cleanup.clean_source` measure a clip; `BOUNDS` says which values are
 plausible for a human motion on the CMU body, and `format_report` prints them with the ones out of
 bounds marked. The bounds hold for every bundled DeepMimic clip and for the real CMU files in the
 tests (a run and a backflip), with room; what they catch is what real files go wrong with: a T-pose
