@@ -47,12 +47,11 @@ def report_figures(
     (name → [T, 3], from `scale_keypoints`, set on the floor);
     bone_direction_error_deg: mean angle between CMU and source `REPORT_BONES` (plus the foot bones
     when the source has no foot orientations); foot_orientation_error_deg: mean sole-frame angle (when
-    it has); foot_penetration_{max,mean}_cm: depth of the lowest foot point below the floor (mean over
-    all frames and feet); foot_sliding_cm_per_step: mean horizontal slip per frame of the lowest
-    point of a foot that is in contact (below `CONTACT_HEIGHT`) in both frames; joint_limit_frames:
-    fraction of frames with a joint held at a limit (`pressed` [T, 56], from `limit_pressure`;
-    default: any joint at a bound); joint_limit_fraction: of (frame, joint) pairs;
-    joint_at_bound_frames: frames with any joint at a bound, pressed or resting; joint_speed_max_rad_s: fastest joint change between frames (a jump shows here).
+    it has); foot_penetration_{max,mean}_cm, foot_sliding_cm_per_step, foot_contact_fraction: see
+    `foot_figures`; joint_limit_frames: fraction of frames with a joint held at a limit (`pressed`
+    [T, 56], from `limit_pressure`; default: any joint at a bound); joint_limit_fraction: of (frame,
+    joint) pairs; joint_at_bound_frames: frames with any joint at a bound, pressed or resting;
+    joint_speed_max_rad_s: fastest joint change between frames (a jump shows here).
     """
     m, d = rig.body.model, mujoco.MjData(rig.body.model)
     kp = dict(motion.keypoints)
@@ -62,9 +61,6 @@ def report_figures(
     kerr: list[list[float]] = []
     berr: list[list[float]] = []
     ferr: list[float] = []
-    foot_low: dict[str, list[tuple[float, int, np.ndarray, np.ndarray]]] = {
-        f: [] for f in rig.foot_geoms
-    }
     lo, hi = rig.joint_range.T
     for t in range(n):
         d.qpos[:] = qpos[t]
@@ -81,14 +77,43 @@ def report_figures(
                 cur = d.xmat[rig.foot_body[f]].reshape(3, 3) @ rig.foot_offset[f]
                 tgt = rot.quat_to_mat(motion.orientations[f][t])
                 ferr.append(float(np.linalg.norm(rot.rotvec_from_mat(cur @ tgt.T))))
+    at_limit = (np.abs(qpos[:, 7:] - lo) < 1e-6) | (np.abs(qpos[:, 7:] - hi) < 1e-6)
+    pressed = at_limit if pressed is None else pressed
+    out = {
+        "frames": float(n),
+        "keypoint_error_cm": 100 * float(np.mean(np.concatenate(kerr))),
+        "bone_direction_error_deg": float(np.degrees(np.mean(np.concatenate(berr)))),
+        **foot_figures(rig, qpos),
+        "joint_limit_frames": float(np.mean(pressed.any(axis=1))),
+        "joint_limit_fraction": float(np.mean(pressed)),
+        "joint_at_bound_frames": float(np.mean(at_limit.any(axis=1))),
+        "joint_speed_max_rad_s": float(np.abs(np.diff(qpos[:, 7:], axis=0)).max() / motion.dt),
+    }
+    if ferr:
+        out["foot_orientation_error_deg"] = float(np.degrees(np.mean(ferr)))
+    return out
+
+
+def foot_figures(rig: Rig, qpos: np.ndarray) -> dict[str, float]:
+    """Foot penetration (deepest and mean depth of each foot's lowest point below the floor), foot
+    sliding (mean horizontal slip per frame of that point while the foot is below `CONTACT_HEIGHT`
+    in both frames) and foot contact (the fraction of (foot, step) pairs that are) of qpos [T, nq]."""
+    m, d = rig.body.model, mujoco.MjData(rig.body.model)
+    n = len(qpos)
+    lows: dict[str, list[tuple[float, int, np.ndarray, np.ndarray]]] = {
+        f: [] for f in rig.foot_geoms
+    }
+    for t in range(n):
+        d.qpos[:] = qpos[t]
+        mujoco.mj_kinematics(m, d)
         for f, geoms in rig.foot_geoms.items():
             p, z = lowest_points(m, d, geoms)
             g = int(np.argmin(z))
             b = m.geom_bodyid[geoms[g]]
             local = d.xmat[b].reshape(3, 3).T @ (p[g] - d.xpos[b])
-            foot_low[f].append((z[g], b, local, p[g]))
+            lows[f].append((z[g], b, local, p[g]))
     slide, pen = [], []
-    for rows in foot_low.values():
+    for rows in lows.values():
         pen += [max(0.0, -z) for z, *_ in rows]
         for t in range(n - 1):
             z0, b, local, p0 = rows[t]
@@ -98,21 +123,9 @@ def report_figures(
                 mujoco.mj_kinematics(m, d)
                 p1 = d.xpos[b] + d.xmat[b].reshape(3, 3) @ local
                 slide.append(np.linalg.norm((p1 - p0)[:2]))
-    at_limit = (np.abs(qpos[:, 7:] - lo) < 1e-6) | (np.abs(qpos[:, 7:] - hi) < 1e-6)
-    pressed = at_limit if pressed is None else pressed
-    out = {
-        "frames": float(n),
-        "keypoint_error_cm": 100 * float(np.mean(np.concatenate(kerr))),
-        "bone_direction_error_deg": float(np.degrees(np.mean(np.concatenate(berr)))),
+    return {
         "foot_penetration_max_cm": 100 * float(np.max(pen)),
         "foot_penetration_mean_cm": 100 * float(np.mean(pen)),
         "foot_sliding_cm_per_step": 100 * float(np.mean(slide)) if slide else 0.0,
         "foot_contact_fraction": len(slide) / (2 * max(n - 1, 1)),
-        "joint_limit_frames": float(np.mean(pressed.any(axis=1))),
-        "joint_limit_fraction": float(np.mean(pressed)),
-        "joint_at_bound_frames": float(np.mean(at_limit.any(axis=1))),
-        "joint_speed_max_rad_s": float(np.abs(np.diff(qpos[:, 7:], axis=0)).max() / motion.dt),
     }
-    if ferr:
-        out["foot_orientation_error_deg"] = float(np.degrees(np.mean(ferr)))
-    return out

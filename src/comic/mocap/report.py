@@ -55,6 +55,9 @@ its steps floats (the bundled clips: 8% for the run, 10-70% for the others); pen
 and bone direction: the acceptance figures of the retargeter; joint-limit time: the fraction of
 (frame, joint) pairs held at a limit (bundled: 1-5%)."""
 
+COUNTS = ("frames", "steps")
+"""Units of figures that count things (printed without decimals)."""
+
 NOTES = (
     ("source_frames", "source frames", "{:.0f}"),
     ("rest_frames_dropped", "rest-pose frames dropped", "{:.0f}"),
@@ -79,7 +82,8 @@ def format_report(name: str, report: Mapping[str, float]) -> str:
     for b in BOUNDS:
         if b.key in report:
             mark = "" if b.holds(report[b.key]) else "  OUT"
-            lines.append(f"  {b.label:<34}{report[b.key]:>8.2f} {b.unit:<16}{b.text:>9}{mark}")
+            value = f"{report[b.key]:.0f}" if b.unit in COUNTS else f"{report[b.key]:.2f}"
+            lines.append(f"  {b.label:<34}{value:>8} {b.unit:<16}{b.text:>9}{mark}")
     for key, label, fmt in NOTES:
         if report.get(key):
             lines.append(f"  {label:<34}{fmt.format(report[key]):>8}")
