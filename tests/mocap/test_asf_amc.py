@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from comic.errors import ClipError
-from comic.mocap import asf_amc
+from comic.mocap import asf_amc, asf_amc_writer
 from comic.mocap.asf_amc import Bone, Skeleton
 from comic.mocap.cleanup import Cleanup
 from comic.mocap.features import forward_kinematics as body_fk
@@ -17,12 +17,12 @@ from comic.mocap.source import KEYPOINTS
 
 
 def _write_pair(tmp_path, motion, units_length=0.45):
-    sk = asf_amc.skeleton_from_body(motion.body, units_length=units_length)
-    asf = asf_amc.write_asf(tmp_path / f"{motion.name}.asf", sk)
-    amc = asf_amc.write_amc(
+    sk = asf_amc_writer.skeleton_from_body(motion.body, units_length=units_length)
+    asf = asf_amc_writer.write_asf(tmp_path / f"{motion.name}.asf", sk)
+    amc = asf_amc_writer.write_amc(
         tmp_path / f"{motion.name}.amc",
         sk,
-        asf_amc.amc_values_from_qpos(motion.body, sk, motion.qpos),
+        asf_amc_writer.amc_values_from_qpos(motion.body, sk, motion.qpos),
     )
     return asf, amc
 
@@ -44,8 +44,8 @@ def test_keypoints_equal_body_fk(tmp_path, cmu_motions, rig_keypoints, rig_pelvi
 
 
 def test_asf_round_trip(tmp_path, body2020):
-    sk = asf_amc.skeleton_from_body(body2020)
-    back = asf_amc.read_asf(asf_amc.write_asf(tmp_path / "s.asf", sk))
+    sk = asf_amc_writer.skeleton_from_body(body2020)
+    back = asf_amc.read_asf(asf_amc_writer.write_asf(tmp_path / "s.asf", sk))
     assert back.bone_names == sk.bone_names
     assert [b.parent for b in back.bones] == [b.parent for b in sk.bones]
     assert back.metres_per_unit == pytest.approx(0.0254 / 0.45)
