@@ -7,8 +7,8 @@ DeepMimic foot box (same measure as ours: slip per frame of the lowest sole corn
 below 2 cm in both frames), so the target's figure can be read against what the data starts with.
 Columns: bone direction error (deg), keypoint error after scaling (cm), foot orientation error
 (deg), max foot penetration (cm), foot sliding in contact (cm per 0.03 s frame), the source's own
-sliding, fraction of frames with a joint at a limit, fastest joint change (rad/s). The last printed
-line is a JSON object of named figures.
+sliding, fraction of frames with a joint at a limit, fastest joint change (rad/s), foot contact
+(fraction of foot-steps in contact). The last printed line is a JSON object of named figures.
 """
 
 from __future__ import annotations
@@ -61,6 +61,7 @@ def bench_data(workers: int = 2) -> dict[str, float]:
     from comic.body import load_body
     from comic.mocap import datasets as DS
     from comic.mocap import deepmimic as D
+    from comic.mocap.report import out_of_bounds
 
     body = load_body("2020")
     files = DS.deepmimic_inputs()[:-1]
@@ -82,7 +83,7 @@ def bench_data(workers: int = 2) -> dict[str, float]:
     )
     print(
         f"{'clip':26s} {'frames':>6s} {'sec':>5s} {'bone°':>6s} {'kp cm':>6s} {'foot°':>6s} "
-        f"{'pen cm':>6s} {'slide':>6s} {'src sl':>6s} {'limits':>6s} {'jspeed':>6s}"
+        f"{'pen cm':>6s} {'slide':>6s} {'src sl':>6s} {'limits':>6s} {'jspeed':>6s} {'contact':>7s}"
     )
     source_slide = []
     for motion, (clip, sec) in zip(motions, built, strict=True):
@@ -92,7 +93,7 @@ def bench_data(workers: int = 2) -> dict[str, float]:
             f"{clip.name:26s} {clip.num_frames:6d} {sec:5.2f} "
             + " ".join(f"{r.get(k, float('nan')):6.2f}" for k in keys[:5])
             + f" {source_slide[-1]:6.2f} {r['joint_limit_frames']:6.2f}"
-            + f" {r['joint_speed_max_rad_s']:6.1f}",
+            + f" {r['joint_speed_max_rad_s']:6.1f} {r['foot_contact_fraction']:7.2f}",
             flush=True,
         )
     frames = sum(c.num_frames for c, _ in built)
@@ -115,6 +116,8 @@ def bench_data(workers: int = 2) -> dict[str, float]:
     figures["max_bone_direction_error_deg"] = max(r["bone_direction_error_deg"] for r in reports)
     figures["max_joint_speed_max_rad_s"] = max(r["joint_speed_max_rad_s"] for r in reports)
     figures["mean_source_foot_sliding_cm_per_step"] = float(np.mean(source_slide))
+    figures["min_foot_contact_fraction"] = min(r["foot_contact_fraction"] for r in reports)
+    figures["clips_out_of_bounds"] = sum(bool(out_of_bounds(r)) for r in reports)
     print(
         f"{len(built)} clips, {frames} frames: import {import_s:.2f} s, import + retarget "
         f"{total_s:.1f} s on {workers} workers ({frames / total_s:.0f} frames/s)",

@@ -51,7 +51,7 @@ BOUNDS = (
 )
 """Figures checked and their bounds. Joint speed: a kicking knee or a throwing elbow reaches 30-45
 rad/s, the bundled clips at most 38; contact: a clip whose feet touch the floor in fewer than 5% of
-its steps floats (the bundled clips: 8% for the run, 10-70% for the others); penetration, sliding
+its steps floats (the bundled clips: 12-72%; the real CMU run and backflip 28-29%); penetration, sliding
 and bone direction: the acceptance figures of the retargeter; joint-limit time: the fraction of
 (frame, joint) pairs held at a limit (bundled: 1-5%)."""
 
