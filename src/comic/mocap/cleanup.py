@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from comic.errors import ClipError
+from comic.mocap.rig import unit
 from comic.mocap.source import SourceMotion
 
 ZERO = 1e-9
@@ -283,7 +284,7 @@ def repair_end_bones(motion: SourceMotion) -> tuple[SourceMotion, int]:
         after = np.searchsorted(good, t).clip(1, good.size - 1)
         a, b = good[after - 1], good[after]
         frac = ((t - a) / (b - a)).clip(0.0, 1.0)
-        vec, parent = kp[c] - kp[p], _unit(kp[pc] - kp[pp])
+        vec, parent = kp[c] - kp[p], unit(kp[pc] - kp[pp])
         length = np.linalg.norm(vec, axis=1)
         u = vec / np.maximum(length, 1e-12)[:, None]
         from_a = _carry(u[a], parent[a], parent[t])
@@ -295,10 +296,6 @@ def repair_end_bones(motion: SourceMotion) -> tuple[SourceMotion, int]:
     return dataclasses.replace(motion, keypoints=out), repaired
 
 
-def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
-
-
 def _carry(u: np.ndarray, p_from: np.ndarray, p_to: np.ndarray) -> np.ndarray:
     """[N, 3] unit vectors u [N, 3] turned by the smallest rotation taking unit p_from onto p_to."""
     v = np.cross(p_from, p_to)
@@ -306,7 +303,7 @@ def _carry(u: np.ndarray, p_from: np.ndarray, p_to: np.ndarray) -> np.ndarray:
     turned = (
         u * c + np.cross(v, u) + v * (v * u).sum(axis=1, keepdims=True) / np.maximum(1 + c, 1e-9)
     )
-    return _unit(turned)
+    return unit(turned)
 
 
 def _slerp_directions(a: np.ndarray, b: np.ndarray, frac: np.ndarray) -> np.ndarray:
@@ -317,19 +314,21 @@ def _slerp_directions(a: np.ndarray, b: np.ndarray, frac: np.ndarray) -> np.ndar
     small = s < 1e-9
     wa = np.where(small, 1 - f, np.sin((1 - f) * angle) / np.where(small, 1.0, s))
     wb = np.where(small, f, np.sin(f * angle) / np.where(small, 1.0, s))
-    return _unit(wa * a + wb * b)
+    return unit(wa * a + wb * b)
 
 
-def check_root_speed(motion: SourceMotion) -> None:
-    """`ClipError` naming the file and frame where the hip midpoint outruns `ROOT_SPEED_MAX`."""
-    hipmid = _with_hipmid(motion)["hipmid"]
-    speed = np.linalg.norm(np.diff(hipmid, axis=0), axis=1) / motion.dt
+def check_root_speed(
+    where: object, root: np.ndarray, dt: float, field: str, first: int = 0
+) -> None:
+    """`ClipError` naming `where` and the frame (counted from `first`) where the root positions
+    root [T, 3] (`field`, as the message names them) move faster than `ROOT_SPEED_MAX`."""
+    speed = np.linalg.norm(np.diff(root, axis=0), axis=1) / dt
     if (speed > ROOT_SPEED_MAX).any():
         t = int(np.argmax(speed > ROOT_SPEED_MAX))
         raise ClipError(
-            motion.source.file,
-            f"frame {motion.first_frame + t + 1}: the root moves at {speed[t]:.3g} m/s, faster "
-            f"than any body ({ROOT_SPEED_MAX:g} m/s); a corrupt frame?",
+            where,
+            f"frame {first + t + 1}: {field} moves at {speed[t]:.3g} m/s, faster than any body "
+            f"({ROOT_SPEED_MAX:g} m/s); a corrupt frame?",
         )
 
 
@@ -356,5 +355,6 @@ def clean_source(
     figures["discontinuities"] = float(inner.size)
     if inner.size:
         figures["discontinuity_frame"] = float(motion.first_frame + inner[0])
-    check_root_speed(motion)
+    root = _with_hipmid(motion)["hipmid"]
+    check_root_speed(motion.source.file, root, motion.dt, "the root", motion.first_frame)
     return dataclasses.replace(motion, rest_pose=None), figures

@@ -169,19 +169,17 @@ ROOT_NAMES = ("qpos root x", "qpos root y", "qpos root z")
 def _check_plausible(clip: Clip, body: Body, where: object) -> None:
     """Refuse a root far from the origin, joint angles of more than ten turns, or a root that moves
     faster than any body (`cleanup.ROOT_SPEED_MAX`), naming the frame and the field."""
-    from comic.mocap.cleanup import ANGLE_LIMIT_DEG, POSITION_LIMIT_M, ROOT_SPEED_MAX, check_values
+    from comic.mocap.cleanup import (
+        ANGLE_LIMIT_DEG,
+        POSITION_LIMIT_M,
+        check_root_speed,
+        check_values,
+    )
 
     check_values(where, clip.qpos[:, :3], ROOT_NAMES, POSITION_LIMIT_M, "m")
     joints = [f"qpos joint {name}" for name in body.joint_names]
     check_values(where, clip.qpos[:, 7:], joints, np.radians(ANGLE_LIMIT_DEG), "rad")
-    speed = np.linalg.norm(np.diff(clip.qpos[:, :3], axis=0), axis=1) / clip.dt
-    if (speed > ROOT_SPEED_MAX).any():
-        t = int(np.argmax(speed > ROOT_SPEED_MAX))
-        raise ClipError(
-            where,
-            f"frame {t + 1}: qpos root moves at {speed[t]:.3g} m/s, faster than any body "
-            f"({ROOT_SPEED_MAX:g} m/s); a corrupt frame?",
-        )
+    check_root_speed(where, clip.qpos[:, :3], clip.dt, "qpos root")
 
 
 def save_clip(clip: Clip, path: str | Path) -> Path:

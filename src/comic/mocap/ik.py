@@ -62,8 +62,10 @@ class IKWeights:
     pelvis: float = 2.0
     """Pelvis orientation (when the source has it)."""
     bone: float = 3.0
-    """Each bone direction of `REPORT_BONES` (and the feet when they have no orientation)."""
+    """Each bone direction of `REPORT_BONES`."""
     foot_bone: float = 1.0
+    """Each of `FOOT_BONES`, for sources without foot orientations (weaker: a foot direction beyond
+    the ankle's reach would otherwise twist the hip and straighten the knee to point the foot)."""
     clavicle: float = 1.0
     """Each of `CLAVICLE_BONES` (weaker: the CMU clavicles barely move, and sources differ in where
     their 'chest' sits relative to the shoulders)."""

@@ -14,6 +14,7 @@ import mujoco
 import numpy as np
 
 from comic.body import PREFIX, Body
+from comic.mocap.kinematic_tree import rotation_between
 
 CMU_KEYPOINTS = {
     "lhip": "lfemur", "rhip": "rfemur", "lknee": "ltibia", "rknee": "rtibia",
@@ -201,14 +202,6 @@ def _arm_seeds(body: Body, side: str) -> tuple[np.ndarray, np.ndarray]:
     lo, hi = m.jnt_range[_joint_ids(body)[joints]].T
     axes = [np.linspace(a, b, ARM_GRID) for a, b in zip(lo, hi, strict=True)]
     return joints, np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 4)
-
-
-def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """[3, 3] smallest rotation taking the direction of a [3] onto that of b [3] (not opposite)."""
-    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
-    v, c = np.cross(a, b), float(a @ b)
-    vx = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-    return np.eye(3) + vx + vx @ vx / (1.0 + c)
 
 
 def _joint_ids(body: Body) -> np.ndarray:
