@@ -172,3 +172,20 @@ def test_bad_content(tmp_path, walk_json, edit, match):
     p = _write(tmp_path, walk_json)
     with _raises(p, match):
         D.load_motion(p)
+
+
+def test_rest_pose_frame_found_and_dropped(tmp_path, walk_json):
+    """A walk whose first frame has every joint at rest (identity quaternions, straight knees):
+    marked as the rest pose, and dropped before retargeting."""
+    from comic.mocap.cleanup import clean_source
+
+    data = walk_json
+    rest = data["Frames"][0][:8]  # duration, root position and orientation kept
+    for _, size in D.FRAME_LAYOUT[2:]:
+        rest += [1.0, 0.0, 0.0, 0.0] if size == 4 else [0.0]
+    data["Frames"][0] = rest
+    motion = D.load_motion(_write(tmp_path, data, "rest_walk.txt"))
+    assert motion.rest_pose[0] and not motion.rest_pose[1:].any()
+    cleaned, figures = clean_source(motion)
+    assert figures["rest_frames_dropped"] == 1 and cleaned.num_frames == motion.num_frames - 1
+    assert not D.load_motion(D.motions_dir() / "humanoid3d_walk.txt").rest_pose.any()

@@ -14,6 +14,7 @@ and pelvis / foot orientations in our z-up world.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import json
@@ -26,7 +27,13 @@ import numpy as np
 
 from comic.errors import ClipError
 from comic.mocap import rotations as rot
-from comic.mocap.cleanup import ANGLE_LIMIT_DEG, POSITION_LIMIT_M, Cleanup, check_values
+from comic.mocap.cleanup import (
+    ANGLE_LIMIT_DEG,
+    POSITION_LIMIT_M,
+    Cleanup,
+    check_values,
+    rest_pose_frames,
+)
 from comic.mocap.clip import Source
 from comic.mocap.source import SourceMotion
 
@@ -368,7 +375,18 @@ def load_motion(path: str | Path, skeleton: str | Path | None = None) -> SourceM
     skel = load_skeleton(skeleton)
     dt, frames = resample_uniform(motion)
     src = Source(format="deepmimic", file=path.name, clip_id=path.stem, licence=LICENCE)
-    return source_motion(skel, dt, frames, clip_name(path), src, motion.loop)
+    out = source_motion(skel, dt, frames, clip_name(path), src, motion.loop)
+    return dataclasses.replace(out, rest_pose=rest_pose_frames(frames[:, _rotation_columns()]))
+
+
+def _rotation_columns() -> list[int]:
+    """Columns of a frame (after its duration) that are zero in the rest pose: the vector parts of
+    the joint quaternions and the hinge angles (the root's orientation excluded)."""
+    names = field_names()
+    return [
+        i for i, n in enumerate(names)
+        if not n.startswith("root") and (n[-2:] in (" x", " y", " z") or n.endswith("angle"))
+    ]  # fmt: skip
 
 
 def files_digest(paths: list[Path]) -> str:
