@@ -112,6 +112,14 @@ def test_joint_map_for_other_names(capsys, tmp_path):
                                   "--joint-map", jmap, "--overwrite")  # fmt: skip
 
 
+def test_fps_sets_the_capture_rate_of_amc(capsys, tmp_path):
+    asf, amc = CMU / "backflip.asf", CMU / "backflip.amc"
+    out, _ = run(capsys, "data", "import", "asf_amc", asf, amc, "--out", tmp_path, "--frames",
+                 "0:120", "--fps", "60")  # fmt: skip
+    # 120 frames at 60 Hz span 1.98 s: 67 frames of 0.03 s (at the default 120 Hz: 34).
+    assert "67 frames  1.98 s" in out
+
+
 def test_fps_only_for_asf_amc(capsys, tmp_path):
     line = fails(capsys, "data", "import", "bvh", RUN, "--out", tmp_path, "--fps", "60")
     assert "--fps" in line and "bvh files state it" in line

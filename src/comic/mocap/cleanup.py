@@ -2,19 +2,19 @@
 
 Real files (the CMU database's BVH conversions, ASF/AMC captures) carry frames that are not part of
 the motion, and retargeting them as they are gives a clip that snaps from one pose to another and a
-ground placed by a pose nobody stood in. `clean_source` runs on a `SourceMotion` at its own frame rate:
+ground placed by a pose nobody stood in. The importers refuse values no capture holds (a coordinate
+1000 m from the origin, ten turns of a joint: `check_values`) with an error naming the file, the
+frame and the field, and mark their skeleton's rest pose (T-pose, all rotations zero:
+`rest_pose_frames`). Then `clean_source` runs on the `SourceMotion` at its own frame rate:
 
-1. values no capture holds (a coordinate 1000 m from the origin: `check_values`) are refused with
-   an error naming the file, the frame and the field;
-2. the frame range the user chose (`--frames A:B`, file frames counted from 0) is cut out;
-3. rest-pose frames (T-pose, all rotations zero; the importer marks them in `SourceMotion.rest_pose`)
-   at either end are dropped unless kept on request; ones inside the clip are counted;
-4. discontinuities, steps whose whole-pose speed is far beyond the clip's own neighbouring steps
-   (`jumps`), are trimmed where they lie at an end and counted elsewhere;
-5. end bones (ankle to toe, elbow to wrist, chest to head) that turn faster than any body segment
-   does (`BONE_SPEED_MAX`: marker drop-outs fold a foot onto its shin from one frame to the next)
-   have their direction interpolated over those frames;
-6. a hip midpoint that travels faster than any body does (`ROOT_SPEED_MAX`) is an error.
+1. the frame range the user chose (`--frames A:B`, file frames counted from 0) is cut out;
+2. rest-pose frames at either end are dropped unless kept on request; ones inside are counted;
+3. discontinuities, steps whose whole-pose speed is far beyond the clip's own neighbouring steps
+   (`jumps`), are trimmed where they lie within `END_FRAMES` of an end and counted elsewhere;
+4. foot directions (ankle to toe) that turn faster than any body segment does (`BONE_SPEED_MAX`:
+   marker drop-outs fold a foot onto its shin from one frame to the next) are rebuilt over those
+   frames (`repair_bones`);
+5. a hip midpoint that travels faster than any body does (`ROOT_SPEED_MAX`) is an error.
 
 Each step's findings go into the clip's report (`CLEANUP_FIGURES`).
 """
@@ -62,7 +62,7 @@ JUMP_FLOOR = 10.0
 JUMP_WINDOW = 10
 """Neighbouring steps on each side that a step is compared with."""
 END_FRAMES = 5
-"""A discontinuity or rest pose within this many frames of an end is trimmed with what lies beyond."""
+"""A discontinuity within this many steps of an end is trimmed with the frames beyond it."""
 
 POSE_BONES = (
     ("hipmid", "chest"), ("chest", "head"),
@@ -72,7 +72,7 @@ POSE_BONES = (
 )  # fmt: skip
 """Bones whose directions make the pose speed of a step (the mean of their angular speeds)."""
 
-END_BONES = {("lankle", "ltoe"): ("lknee", "lankle"), ("rankle", "rtoe"): ("rknee", "rankle")}
+REPAIR_BONES = {("lankle", "ltoe"): ("lknee", "lankle"), ("rankle", "rtoe"): ("rknee", "rankle")}
 """Bones repaired where they turn too fast -> the bone they hang from (a repaired direction turns
 with it). Only the feet: they end in a keypoint no other bone starts from, and their markers drop
 out most (the CMU backflip folds a foot onto its shin for a frame); a hand or head repaired alone
@@ -187,8 +187,7 @@ def _with_hipmid(motion: SourceMotion) -> dict[str, np.ndarray]:
 
 def _bone_speeds(kp: dict[str, np.ndarray], bones, dt: float) -> np.ndarray:
     """[T-1, B] angular speed of each bone's direction (rad/s) over each step."""
-    u = np.stack([kp[c] - kp[p] for p, c in bones], axis=1)
-    u = u / np.maximum(np.linalg.norm(u, axis=2, keepdims=True), 1e-12)
+    u = unit(np.stack([kp[c] - kp[p] for p, c in bones], axis=1))
     cos = np.clip((u[1:] * u[:-1]).sum(axis=2), -1.0, 1.0)
     return np.arccos(cos) / dt
 
@@ -256,9 +255,10 @@ def _drop_rest(motion: SourceMotion, keep: bool) -> tuple[SourceMotion, dict[str
     }
 
 
-def repair_end_bones(motion: SourceMotion) -> tuple[SourceMotion, int]:
-    """`motion` with each `END_BONES` direction rebuilt over the frames on either side of a step
-    where it turns faster than `BONE_SPEED_MAX`; returns the frames repaired.
+def repair_bones(motion: SourceMotion) -> tuple[SourceMotion, int]:
+    """`motion` with each `REPAIR_BONES` direction rebuilt over the frames on either side of a step
+    where it turns faster than `BONE_SPEED_MAX` (and between two such steps `REPAIR_GAP` apart or
+    less); returns the frames repaired.
 
     A bad frame takes the direction of the good frames before and after it, each carried along with
     the bone it hangs from (turned by the smallest rotation that takes that bone's direction there
@@ -267,7 +267,7 @@ def repair_end_bones(motion: SourceMotion) -> tuple[SourceMotion, int]:
     kp = _with_hipmid(motion)
     out = dict(motion.keypoints)
     repaired = 0
-    for (p, c), (pp, pc) in END_BONES.items():
+    for (p, c), (pp, pc) in REPAIR_BONES.items():
         if not all(k in kp for k in (p, c, pp, pc)):
             continue
         fast = np.flatnonzero(_bone_speeds(kp, [(p, c)], motion.dt)[:, 0] > BONE_SPEED_MAX)
@@ -349,7 +349,7 @@ def clean_source(
         steps = steps[~(rest[steps] | rest[steps + 1])]
     motion, trimmed = _trim_jumps(motion, steps)
     figures["frames_trimmed"] = float(trimmed)
-    motion, repaired = repair_end_bones(motion)
+    motion, repaired = repair_bones(motion)
     figures["repaired_bone_frames"] = float(repaired)
     inner = jumps(motion)
     figures["discontinuities"] = float(inner.size)

@@ -266,6 +266,7 @@ def hipmid(kp: dict[str, np.ndarray]) -> np.ndarray:
 
 
 def unit(v: np.ndarray) -> np.ndarray:
+    """Unit vectors [..., 3] along the last axis of v [..., 3] (zero stays near zero)."""
     return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-9)
 
 
