@@ -9,16 +9,25 @@ stepped with random actions, no networks), so the ratio says what the agent cost
 run without the imitation teacher (`--imitation 0`), for what the teacher costs.
 
     comic bench train            # or: python -m benchmarks.train --steps 61440 --repeats 3
+    comic bench train --against REV   # this checkout against git revision REV, side by side
+
+`--against REV` runs the default configuration of this checkout and of REV (checked out into a
+temporary git worktree) in fresh processes, alternating, `--repeats` rounds, and prints each
+round's ratio (ours over REV's env steps/s) and their median.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import json
+import os
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -71,6 +80,61 @@ def bench_train(steps: int = 61440, num_envs: int = 64, unroll: int | None = Non
     return {"steps_per_s": statistics.median(sps), "wall_s": wall, **{f"{k}_frac": v for k, v in frac.items()}}  # fmt: skip
 
 
+ROOT = Path(__file__).resolve().parents[1]
+
+_IN_CHECKOUT = """
+import json, sys
+sys.path[:0] = [sys.argv[1] + "/src", sys.argv[1]]
+from benchmarks.train import bench_train
+r = bench_train(int(sys.argv[2]), int(sys.argv[3]))
+import comic
+assert comic.__file__.startswith(sys.argv[1]), comic.__file__
+print(json.dumps(r))
+"""
+
+
+def bench_checkout(checkout: Path, steps: int, num_envs: int) -> dict:
+    """`bench_train` of the code in `checkout`, in a fresh process."""
+    out = subprocess.run(
+        [sys.executable, "-c", _IN_CHECKOUT, str(checkout), str(steps), str(num_envs)],
+        capture_output=True, text=True, check=True, cwd=checkout,
+        env={**os.environ, "PYTHONPATH": ""},
+    )  # fmt: skip
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def versus(rev: str, steps: int, num_envs: int, repeats: int) -> dict:
+    """This checkout against git revision `rev`: rounds of (ours, theirs), fresh processes."""
+    with tempfile.TemporaryDirectory() as d:
+        theirs = Path(d) / "rev"
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(theirs), rev],
+                       check=True, capture_output=True)  # fmt: skip
+        try:
+            ratios, ours_sps, theirs_sps = [], [], []
+            for k in range(repeats):
+                a = bench_checkout(ROOT, steps, num_envs)["steps_per_s"]
+                b = bench_checkout(theirs, steps, num_envs)["steps_per_s"]
+                ours_sps.append(a)
+                theirs_sps.append(b)
+                ratios.append(a / b)
+                print(f"[{k + 1}/{repeats}] this checkout {a:8.0f}, {rev} {b:8.0f} env steps/s: "
+                      f"ratio {a / b:.3f}", flush=True)  # fmt: skip
+        finally:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(theirs)],
+                           check=False, capture_output=True)  # fmt: skip
+    out = {
+        "against": rev,
+        "repeats": repeats,
+        "ours_steps_per_s": statistics.median(ours_sps),
+        "theirs_steps_per_s": statistics.median(theirs_sps),
+        "ratio_median": statistics.median(ratios),
+    }
+    print(f"median: this checkout {out['ours_steps_per_s']:.0f}, {rev} "
+          f"{out['theirs_steps_per_s']:.0f} env steps/s; ratio per round, median "
+          f"{out['ratio_median']:.3f}")  # fmt: skip
+    return out
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--steps", type=int, default=61440, help="measured env steps (after warm-up)")
@@ -81,9 +145,13 @@ def main(argv: list[str] | None = None) -> None:
         default=3,
         help="rounds of (task alone, each training variant), interleaved; figures are medians",
     )
+    p.add_argument("--against", metavar="REV", help="compare with git revision REV instead")
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
     if args.repeats < 1:
         p.error(f"--repeats must be >= 1, got {args.repeats}")
+    if args.against:
+        print_figures(versus(args.against, args.steps, args.num_envs, args.repeats))
+        return
     from comic.agents.vmpo import VMPOConfig
 
     default = VMPOConfig()
