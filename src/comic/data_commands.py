@@ -18,7 +18,7 @@ from comic.body import Body, load_body
 from comic.errors import ClipError
 from comic.mocap.cleanup import Cleanup, parse_frame_range
 from comic.mocap.clip import CLIP_SUFFIX, Clip, save_clip
-from comic.mocap.data import open_clip, open_library
+from comic.mocap.data import DEFAULT_DATA, open_clip, open_library
 from comic.mocap.library import ClipLibrary
 from comic.mocap.report import bounds_summary, format_report, out_of_bounds
 
@@ -29,7 +29,7 @@ Format = Literal["dm_control", "deepmimic", "asf_amc", "bvh"]
 class DataArgs:
     """Which clips a data command reads."""
 
-    data: str = "deepmimic"
+    data: str = DEFAULT_DATA
     """Bundled data set name, a directory of .npz clips, a dm_control .h5 file, or one .npz clip."""
     subset: str | None = None
     """For .h5 files: a dm_control subset name (walk_tiny, run_jump_tiny, locomotion_small, all,

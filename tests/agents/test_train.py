@@ -262,7 +262,7 @@ def test_take_envs_slices_unrolls_and_carry():
         first=x,
         carry=(np.arange(b * 2).reshape(b, 2),),
     )
-    mb = take_envs(traj, {"a": np.array([2, 0])})
+    mb = take_envs(traj, {"a": np.array([2, 0])}, ("a",))
     np.testing.assert_array_equal(mb.terminated["a"], x[:, [2, 0]])
     np.testing.assert_array_equal(mb.obs["a"]["proprio"][..., 0], x[:, [2, 0]])
     np.testing.assert_array_equal(mb.next_obs["a"]["proprio"][1, 0, 0], 100 + x[1, 2])
@@ -275,7 +275,15 @@ def test_take_envs_slices_unrolls_and_carry():
         terminated={"a": x[:, :3], "b": x[:, 3:]},
         truncated={"a": x[:, :3], "b": x[:, 3:]},
     )
-    mb = take_envs(two, {"a": np.array([1]), "b": np.array([0])})
+    mb = take_envs(two, {"a": np.array([1]), "b": np.array([0])}, ("a", "b"))
+    np.testing.assert_array_equal(mb.first, x[:, [1, 3]])
+    # the rows follow the order given, not the dicts' (JAX returns dicts with sorted keys)
+    swapped = two._replace(
+        obs={"b": {"p": x[:, :3, None]}, "a": {"p": x[:, 3:, None]}},
+        terminated={"b": x[:, :3], "a": x[:, 3:]},
+    )
+    mb2 = take_envs(swapped, {"a": np.array([0]), "b": np.array([1])}, ("b", "a"))
+    np.testing.assert_array_equal(mb2.first, x[:, [1, 3]])
     np.testing.assert_array_equal(mb.obs["a"]["p"][..., 0], x[:, [1]])
     np.testing.assert_array_equal(mb.obs["b"]["p"][..., 0], x[:, [3]])
     np.testing.assert_array_equal(mb.first, x[:, [1, 3]])

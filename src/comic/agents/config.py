@@ -78,6 +78,11 @@ class TrainConfig(Generic[T]):
     freeze_low_level: bool = True
     """With `low_level_from`: keep the loaded low level fixed (transfer: V-MPO then improves the
     high level, whose action is z); False fine-tunes it."""
+    joint: tuple[str, ...] = ()
+    """Joint training (section 3): complementary tasks as NAME=FRACTION (e.g. get_up=0.1
+    catch=0.2), each taking that fraction of the environments, with its own high level and value
+    heads and its default options (and the run's --data where it takes clips), all sharing the low
+    level with the main task, which keeps the rest."""
 
     def __post_init__(self) -> None:
         for name in (
@@ -103,6 +108,37 @@ class TrainConfig(Generic[T]):
         if not self.run_dir:
             raise ValueError("run_dir must be set")
         registry.entry_of(self.task)  # an options type of a registered task
+        self.joint_fractions()  # validates the entries
+
+    def joint_fractions(self) -> dict[str, float]:
+        """The complementary tasks of `joint`: name -> fraction of the environments."""
+        out: dict[str, float] = {}
+        for item in self.joint:
+            name, _, value = item.partition("=")
+            try:
+                fraction = float(value)
+            except ValueError:
+                raise ValueError(f"joint: {item!r} is not NAME=FRACTION") from None
+            registry.get(name)  # a registered task, or an error naming the known ones
+            if not 0.0 < fraction < 1.0 or name in out or name == self.task_name:
+                raise ValueError(
+                    f"joint: {item!r}: each task once, not the main task, a fraction in (0, 1)"
+                )
+            out[name] = fraction
+        if sum(out.values()) >= 1.0:
+            raise ValueError(
+                f"joint: the fractions {self.joint} leave no environment to the main task"
+            )
+        return out
+
+    def task_rows(self, num_envs: int) -> dict[str, int]:
+        """Environments of each task among `num_envs`: the complementary tasks' fractions (at least
+        one each), the main task the rest."""
+        rows = {n: max(1, round(f * num_envs)) for n, f in self.joint_fractions().items()}
+        main = num_envs - sum(rows.values())
+        if main < 1:
+            raise ValueError(f"{num_envs} environments are too few for the tasks {self.joint}")
+        return {self.task_name: main, **rows}
 
     @property
     def steps_per_update(self) -> int:

@@ -89,11 +89,11 @@ def init_train_state(
     )
 
 
-def take_envs(traj: Trajectory, idx: dict[str, chex.Array]) -> Trajectory:
+def take_envs(traj: Trajectory, idx: dict[str, chex.Array], names: tuple[str, ...]) -> Trajectory:
     """The unrolls of environments idx[task] [n_k] of each task (indices within the task's rows):
     per-task [T, B_k, ...] fields sliced on axis 1; the shared [T, B, ...] fields and the recurrent
     state ([B, H] leaves, axis 0) on the rows those environments have in the batch."""
-    names = list(traj.terminated)
+    # `names` gives the tasks' order in the batch: dicts that went through JAX come back sorted
     offsets = np.cumsum([0] + [traj.terminated[n].shape[1] for n in names])[:-1]
     rows = concat_rows([idx[n] + int(o) for n, o in zip(names, offsets, strict=True)], 0)
 
@@ -176,7 +176,7 @@ def make_update(networks: Networks, config: VMPOConfig, train_low_level: bool = 
             idx = _minibatch_indices(key, rows, config.epochs, config.minibatches)
 
             def body(c, i):
-                return sgd_step(c, take_envs(traj, i), state.target_params, w)
+                return sgd_step(c, take_envs(traj, i, spec.names), state.target_params, w)
 
             carry, diags = jax.lax.scan(body, carry, idx)
             diag = jax.tree_util.tree_map(lambda x: jnp.mean(x, axis=0), diags)

@@ -100,9 +100,20 @@ def _check_resume_config(saved: TrainConfig, config: TrainConfig) -> None:
         )
 
 
-def _tasks(config: TrainConfig, learner_groups: bool, num_envs: int) -> dict[str, BatchedTask]:
-    entry = registry.entry_of(config.task)
-    return {entry.name: entry.build(config.task, num_envs, learner_groups)}
+def _tasks(
+    config: TrainConfig, learner_groups: bool, rows: dict[str, int]
+) -> dict[str, BatchedTask]:
+    """The run's tasks with rows[name] environments each: the main task's options as configured,
+    the complementary tasks' defaults (with the main task's `data` where both take clips)."""
+    out = {}
+    data = getattr(config.task, "data", None)
+    for name, n in rows.items():
+        entry = registry.get(name)
+        options = config.task if name == config.task_name else entry.config_type()
+        if name != config.task_name and data is not None and hasattr(options, "data"):
+            options = dataclasses.replace(options, data=data)
+        out[name] = entry.build(options, n, learner_groups)
+    return out
 
 
 def _evaluations(
@@ -243,10 +254,15 @@ def train(
     imitate = config.vmpo.imitation_weight > 0
     name = config.task_name
     if tasks is None:
-        tasks = {name: task} if task is not None else _tasks(config, imitate, config.num_envs)
+        rows = config.task_rows(config.num_envs)
+        tasks = {name: task} if task is not None else _tasks(config, imitate, rows)
     if eval_tasks is None:
         eval_tasks = (
-            {name: eval_task} if eval_task is not None else _tasks(config, False, config.eval_envs)
+            {name: eval_task}
+            if eval_task is not None
+            else _tasks(
+                config, False, dict.fromkeys(config.task_rows(config.num_envs), config.eval_envs)
+            )
         )
     total = sum(t.num_envs for t in tasks.values())
     if total != config.num_envs:

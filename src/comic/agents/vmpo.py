@@ -357,19 +357,32 @@ def agent_loss(
     else:
         product_kl = jnp.zeros(())
     loss = loss + config.product_kl_weight * product_kl
-    imitation = jnp.full((), jnp.nan)
-    if train_low_level:
-        modes = split_rows(dists.mode(dist), rows, axis=1)
-        teach = [(m, traj.obs[n]["reference_action"]) for n, m in zip(names, modes, strict=True)
-                 if "reference_action" in traj.obs[n]]  # fmt: skip
-        if teach:
-            imitation = _mean([jnp.mean(jnp.sum((m - t) ** 2, axis=-1)) for m, t in teach])
-            loss = loss + imitation_weight * imitation
-    return loss, _diagnostics(loss, parts, policy, duals, kls, product_kl, imitation, entropy)
+    imitation = _imitation(dist, traj, names, rows) if train_low_level else None
+    if imitation is not None:
+        loss = loss + imitation_weight * imitation
+    else:
+        imitation = jnp.full((), jnp.nan)
+    return loss, _diagnostics(
+        loss, names, parts, policy, duals, kls, product_kl, imitation, entropy
+    )
+
+
+def _imitation(
+    dist: dists.Distribution, traj: Trajectory, names: tuple[str, ...], rows: list[int]
+) -> chex.Array | None:
+    """The squared distance (summed over actions) of the policy's mode to the teacher's action,
+    averaged over the rows of the tasks that observe one ('reference_action'); None without."""
+    modes = split_rows(dists.mode(dist), rows, axis=1)
+    teach = [(m, traj.obs[n]["reference_action"]) for n, m in zip(names, modes, strict=True)
+             if "reference_action" in traj.obs[n]]  # fmt: skip
+    if not teach:
+        return None
+    return _mean([jnp.mean(jnp.sum((m - t) ** 2, axis=-1)) for m, t in teach])
 
 
 def _diagnostics(
     loss: chex.Array,
+    names: tuple[str, ...],
     parts: list[_TaskLoss],
     policy: list[tuple[chex.Array, PolicyLossOutputs]],
     duals: dict[str, Duals],
@@ -387,7 +400,7 @@ def _diagnostics(
         ret, val = jnp.sum(parts[i].returns, axis=-1), jnp.sum(parts[i].values, axis=-1)
         return 1.0 - jnp.var(ret - val) / (jnp.var(ret) + 1e-8)
 
-    pos = [dual_values(d) for d in duals.values()]
+    pos = [dual_values(duals[n]) for n in names]
     out = [o for _, o in policy]
     return Diagnostics(
         loss=loss,

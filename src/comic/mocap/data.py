@@ -56,7 +56,7 @@ def open_library(
 
 def open_clip(
     clip: str | Path,
-    data: str | Path = "deepmimic",
+    data: str | Path = DEFAULT_DATA,
     subset: str | Sequence[str] | None = None,
     body: Body | None = None,
 ) -> Clip:

@@ -129,7 +129,7 @@ def _worker(argv: list[str]) -> None:
 
 
 def load_dataset(
-    name: str = "deepmimic",
+    name: str = DATASETS[0],
     body: Body | None = None,
     *,
     dt: float = 0.03,

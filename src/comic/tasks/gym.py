@@ -27,6 +27,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 
+from comic.mocap.data import DEFAULT_DATA
 from comic.mocap.library import ClipLibrary
 from comic.tasks.tracking import TrackingConfig, TrackingTask
 from comic.tasks.types import TimeStep
@@ -75,7 +76,7 @@ class TrackingVectorEnv(VectorEnv):
 
     def __init__(
         self,
-        library: ClipLibrary | str | Path = "deepmimic",
+        library: ClipLibrary | str | Path = DEFAULT_DATA,
         num_envs: int = 16,
         config: TrackingConfig | None = None,
         **config_overrides: Any,
@@ -122,7 +123,7 @@ class TrackingEnv(gymnasium.Env):
 
     def __init__(
         self,
-        library: ClipLibrary | str | Path = "deepmimic",
+        library: ClipLibrary | str | Path = DEFAULT_DATA,
         config: TrackingConfig | None = None,
         **config_overrides: Any,
     ):

@@ -17,6 +17,8 @@ from comic.tasks.types import BatchedTask
 MODULES: dict[str, str] = {
     "tracking": "comic.tasks.tracking",
     "toy": "comic.tasks.toy",
+    "get_up": "comic.tasks.get_up",
+    "catch": "comic.tasks.catch",
 }
 """Built-in task name → the module that registers it (imported when the task is first asked for)."""
 DEFAULT_TASK = "tracking"
