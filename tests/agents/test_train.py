@@ -280,7 +280,9 @@ def test_take_envs_slices_unrolls_and_carry():
     # the rows follow the order given, not the dicts' (JAX returns dicts with sorted keys)
     swapped = two._replace(
         obs={"b": {"p": x[:, :3, None]}, "a": {"p": x[:, 3:, None]}},
+        reward_terms={"b": x[:, :3, None], "a": x[:, 3:, None]},
         terminated={"b": x[:, :3], "a": x[:, 3:]},
+        truncated={"b": x[:, :3], "a": x[:, 3:]},
     )
     mb2 = take_envs(swapped, {"a": np.array([0]), "b": np.array([1])}, ("b", "a"))
     np.testing.assert_array_equal(mb2.first, x[:, [1, 3]])
