@@ -13,7 +13,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from comic.mocap.data import DEFAULT_DATA  # noqa: E402
 
-BENCHMARKS = ("data", "env", "train", "learning", "teacher", "planner")
+BENCHMARKS = ("data", "env", "train", "learning", "teacher", "planner", "joint")
 """Modules `benchmarks/<name>.py` of the repository, each with a `main()` whose last line is JSON."""
 
 

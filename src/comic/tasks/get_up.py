@@ -183,6 +183,9 @@ class GetUpTask(WalkerTask):
         self.lying_start[envs] = lie
         self._place(envs, qpos, np.zeros((n, self.body.nv)))
 
+    def _reset_info(self) -> dict[str, np.ndarray]:
+        return {"lying_start": self.lying_start.copy()}
+
     def _transition(self, f: WalkerFeatures, faults: np.ndarray) -> Transition:
         self.steps += 1
         h = f.body_pos_world[:, self.head, 2]
