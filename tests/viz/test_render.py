@@ -101,3 +101,26 @@ def test_comic_render_run_writes_one_video_per_clip(lib2020, tmp_path, capsys):
         render(run=str(run), clip=("nope",))
     with pytest.raises(SystemExit, match="one of --playback CLIP or --run RUN"):
         render()
+
+
+@pytest.mark.slow
+def test_comic_render_run_of_a_joint_run_shows_each_task(lib2020, tmp_path, capsys):
+    """A joint run (tracking with get-up and catching): one episode video of each complementary
+    task, the ball in the catching one, beside the clips' videos."""
+    import imageio.v3 as iio
+
+    from comic.agents.commands import train_cli
+    from comic.cli import render
+
+    lib2020.save(tmp_path / "clips")
+    run = tmp_path / "joint"
+    train_cli(
+        ["--data", str(tmp_path / "clips"), "--joint", "get_up=0.25", "catch=0.25",
+         "--num-envs", "8", "--steps", "64", "--eval-every-steps", "0", "--eval-envs", "2",
+         "--width", "16", "--latent-size", "8", "--no-progress", "--run-dir", str(run)]
+    )  # fmt: skip
+    render(run=str(run), width=96, height=64)
+    printed = capsys.readouterr().out
+    for name in ("get_up", "catch", *lib2020.names):
+        assert iio.imread(run / "videos" / f"{name}.mp4").shape[1:] == (64, 96, 3)
+    assert "get_up: 300 steps (ran its time)" in printed

@@ -59,23 +59,30 @@ def render_poses(
     strip: str | Path | None = None,
     strip_frames: int = 6,
     ghost_offset: tuple[float, float] = (0.0, 0.0),
+    model: mujoco.MjModel | None = None,
 ) -> Path:
     """Write an MP4 of the poses `qpos` [T, nq] of `body`, one frame each, with `ghost_qpos`
     [T, nq] (e.g. the reference being tracked) drawn over them in `GHOST_RGBA`, moved by
     `ghost_offset` (x, y metres; (0, 0): overlaid, where the gap is the tracking error); returns
-    the path. `strip`: also a PNG of `strip_frames` evenly spaced frames side by side."""
+    the path. `strip`: also a PNG of `strip_frames` evenly spaced frames side by side. `model`:
+    a model holding the body and more (a task's arena: a ball, boxes), whose qpos `qpos` is."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     import imageio.v2 as imageio
 
     qpos = np.asarray(qpos)
-    if qpos.ndim != 2 or qpos.shape[1] != body.model.nq or len(qpos) == 0:
-        raise ValueError(f"qpos must be [T >= 1, {body.model.nq}], got {qpos.shape}")
+    nq = (model or body.model).nq
+    if qpos.ndim != 2 or qpos.shape[1] != nq or len(qpos) == 0:
+        raise ValueError(f"qpos must be [T >= 1, {nq}], got {qpos.shape}")
     if ghost_qpos is not None and np.shape(ghost_qpos) != qpos.shape:
         raise ValueError(f"ghost_qpos must be {qpos.shape} like qpos, got {np.shape(ghost_qpos)}")
-    model, data = body.model, body.make_data()
-    if model.vis.global_.offwidth < width or model.vis.global_.offheight < height:
-        model = _with_framebuffer(body, width, height)
-        data = mujoco.MjData(model)
+    if model is not None:
+        model.vis.global_.offwidth = max(width, model.vis.global_.offwidth)
+        model.vis.global_.offheight = max(height, model.vis.global_.offheight)
+    else:
+        model = body.model
+        if model.vis.global_.offwidth < width or model.vis.global_.offheight < height:
+            model = _with_framebuffer(body, width, height)
+    data = mujoco.MjData(model)
     ghost = mujoco.MjData(model)
     option, perturb = mujoco.MjvOption(), mujoco.MjvPerturb()
     cam = mujoco.MjvCamera()
@@ -161,16 +168,22 @@ def policy_videos(
     height: int = 480,
     ghost_offset: tuple[float, float] = (0.0, 0.0),
 ) -> list[Path]:
-    """Render the mean policy of tracking run `run` on each clip of `clips` (default: all its
-    clips) from the clip's first frame, the reference drawn over it, to OUT_DIR/CLIP.mp4, and six
-    of its frames to OUT_DIR/CLIP.png (default OUT_DIR: RUN/videos); prints each clip's tracked
-    fraction. Returns the MP4 paths."""
+    """Render the mean policy of run `run`: for a tracking run, on each clip of `clips` (default:
+    all its clips) from the clip's first frame, the reference drawn over it, to OUT_DIR/CLIP.mp4,
+    and six of its frames to OUT_DIR/CLIP.png (default OUT_DIR: RUN/videos), printing each clip's
+    tracked fraction; for each other task of the run (its main task, or joint ones: get_up,
+    catch), one episode to OUT_DIR/TASK.mp4 and TASK.png (`task_video`). Returns the MP4 paths."""
     from comic.agents.checkpoints import run_config
-    from comic.viz.rollouts import rollout_clips, run_tracking_task
+    from comic.viz.rollouts import rollout_clips, run_task_names, run_tracking_task
 
-    task = run_tracking_task(run_config(run))
+    config = run_config(run)
     out = Path(out_dir) if out_dir is not None else Path(run) / "videos"
-    paths = []
+    paths = [
+        task_video(run, name, out, checkpoint, width, height) for name in run_task_names(config)
+    ]
+    if config.task_name != "tracking":
+        return paths
+    task = run_tracking_task(config)
     for r in rollout_clips(run, clips, checkpoint, task):
         name = r.clip
         path = render_poses(
@@ -185,3 +198,27 @@ def policy_videos(
         )
         paths.append(path)
     return paths
+
+
+def task_video(
+    run: str | Path,
+    name: str,
+    out: Path,
+    checkpoint: str | Path | None = None,
+    width: int = 640,
+    height: int = 480,
+) -> Path:
+    """OUT/NAME.mp4 (and NAME.png, six frames) of one episode of the run's mean policy in its
+    task NAME (a get-up, a catch, ...), the arena's bodies included; prints its figures."""
+    from comic.viz.rollouts import rollout_task
+
+    r = rollout_task(run, name, checkpoint)
+    path = render_poses(
+        load_body(), r.qpos, r.fps, out / f"{name}.mp4", width=width, height=height,
+        strip=out / f"{name}.png", model=r.model,
+    )  # fmt: skip
+    end = "terminated" if r.terminated else "ran its time"
+    print(
+        f"{name}: {len(r.reward)} steps ({end}), reward per step {r.reward.mean():.3f}; wrote {path}"
+    )
+    return path

@@ -6,18 +6,22 @@ Each clip is tracked from its first frame, as the whole-clip evaluation does
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import mujoco
+import numpy as np
 
 from comic.agents.actor import agent_functions
 from comic.agents.checkpoints import load_run
 from comic.agents.config import TrainConfig
 from comic.agents.evaluation import mean_policy
 from comic.agents.spec import spec_from_task
-from comic.tasks import tracking
+from comic.tasks import registry, tracking
 from comic.tasks.tracking import ClipRollout, TrackingTask, TrackingTaskConfig
+from comic.tasks.walker import WalkerTask
 
 
 def run_tracking_task(config: TrainConfig) -> TrackingTask:
@@ -58,3 +62,57 @@ def rollout_clips(
         )
         for name in (clips or tuple(names[c] for c in task.usable_clips))
     ]
+
+
+@dataclass(frozen=True)
+class TaskRollout:
+    """The mean policy in one episode of a walker task, frame by frame."""
+
+    task: str
+    model: mujoco.MjModel
+    """The task's model (the walker in its arena: a ball, boxes)."""
+    qpos: np.ndarray
+    """[n, model.nq] the poses of the episode's first n frames (the arena's bodies included)."""
+    reward: np.ndarray
+    """[n] the reward of each step."""
+    terminated: bool
+    fps: float
+
+
+def run_task_names(config: TrainConfig) -> tuple[str, ...]:
+    """The walker tasks of a run that are not tracking: its main task and its joint ones."""
+    names = (config.task_name, *config.joint_fractions())
+    return tuple(n for n in names if n != "tracking")
+
+
+def rollout_task(
+    run_dir: str | Path, name: str, checkpoint: str | Path | None = None, seed: int = 0,
+    max_steps: int = 1000,
+) -> TaskRollout:  # fmt: skip
+    """The mean policy of task `name` of a run (its main or a joint task) for one episode from a
+    start of the task's own (seeded), at most `max_steps` steps."""
+    config, ck = load_run(run_dir, checkpoint)
+    if name not in (config.task_name, *config.joint_fractions()):
+        raise ValueError(f"{config.run_dir} trains no task {name!r}")
+    entry = registry.get(name)
+    options = config.task if name == config.task_name else entry.config_type()
+    task = entry.build(options, 1, False)
+    if not isinstance(task, WalkerTask):
+        raise ValueError(f"task {name!r} is not a walker task: nothing to render")
+    fns = agent_functions(config.network, spec_from_task(task, name), None)
+    ts = jax.tree_util.tree_map(jnp.asarray, ck["train_state"])
+    act = mean_policy(fns.networks, ts.params, ts.obs_stats, 1, seed, fns.act_mean_by_task[name])
+    step = task.reset(seed)
+    qpos, reward, first = [task.sim.qpos[0].copy()], [], np.ones(1, bool)
+    for _ in range(max_steps):
+        obs = {g: v.reshape(1, -1) for g, v in step.obs.items()}
+        step = task.step(np.clip(act(obs, first), -1.0, 1.0))
+        reward.append(float(step.reward[0]))
+        first = step.terminated | step.truncated
+        if first[0]:
+            break
+        qpos.append(task.sim.qpos[0].copy())
+    return TaskRollout(
+        name, task.tm.model, np.array(qpos), np.array(reward), bool(step.terminated[0]),
+        1.0 / task.control_timestep,
+    )  # fmt: skip
