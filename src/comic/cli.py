@@ -1,4 +1,4 @@
-"""The `comic` command: `comic train | transfer | eval | render | data | report | bench`.
+"""The `comic` command: `comic train | transfer | eval | render | view | data | report | bench`.
 
 Each subcommand is a function whose typed, documented arguments tyro turns into options; the functions
 live beside the code they drive (`comic.mocap.commands`, ...), this module only lists them.
@@ -81,10 +81,41 @@ def render(
         raise SystemExit(f"error: {e}") from None
 
 
+def view(
+    target: str | None = None,
+    /,
+    data: str = DEFAULT_DATA,
+    show: str | None = None,
+    checkpoint: str | None = None,
+    save: str | None = None,
+    live: bool = False,
+    port: int = 8080,
+) -> None:
+    """View in the browser (served on 127.0.0.1 only): reference clips, or a run's mean policy on
+    its clips with the reference as a translucent ghost and the reward over time; or --save the
+    shown track as one file that plays with no server.
+
+    Args:
+        target: A clip name in --data, a clip file (.npz), or a run directory (default: the clips
+            of --data).
+        data: Clip data the clips are in (bundled set name, clip directory or file).
+        show: What to show first: a clip name (or, for a run, a task such as get_up).
+        checkpoint: With a run, a checkpoint file of it (default: the newest).
+        save: Write the shown track to this file instead of serving: .html (one page that plays
+            offline) or .viser (viser's recording format).
+        live: With a run, follow its training: re-roll when a newer checkpoint appears.
+        port: Port on 127.0.0.1 to serve on (the next free one if it is taken).
+    """
+    from comic.viz.viewer import view_command
+
+    view_command(target, data, show, checkpoint, save, live, port)
+
+
 COMMANDS = {
     "train": None,
     "eval": None,
     "render": None,
+    "view": None,
     "data": ("list", "import", "show", "export"),
     "bench": BENCHMARKS,
 }
@@ -100,6 +131,8 @@ def _command(name: str) -> object:
         return eval_cli
     if name == "render":
         return render
+    if name == "view":
+        return view
     if name == "data":
         from comic import data_commands as data
 

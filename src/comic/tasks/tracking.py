@@ -534,6 +534,8 @@ class ClipRollout:
     """The episode ended by a tracking failure (False: it reached the clip's end)."""
     max_length: int
     """Steps the episode could have lasted."""
+    terms: dict[str, np.ndarray] = field(default_factory=dict)
+    """Reward term name -> [n] its weighted share of each step's reward."""
 
     @property
     def tracked(self) -> float:
@@ -553,11 +555,14 @@ def rollout_clip(task: TrackingTask, c: int, act: Policy) -> ClipRollout:
     task.reset_to(np.arange(n), np.full(n, c), np.zeros(n, np.int64))
     ref_row = task.ref.offset[c]
     qpos, ref_qpos, reward = [task.sim.qpos[0].copy()], [task.ref.qpos[ref_row]], []
+    terms: dict[str, list[float]] = {}
     obs, first = task.obs, np.ones(n, bool)
     while True:
         flat = {g: v.reshape(n, -1) for g, v in obs.items()}
         step = task.step(np.clip(act(flat, first), -1.0, 1.0))
         reward.append(float(step.reward[0]))
+        for k, v in step.reward_terms.items():
+            terms.setdefault(k, []).append(float(v[0]))
         first = np.asarray(step.terminated) | np.asarray(step.truncated)
         if first[0]:
             break
@@ -571,4 +576,5 @@ def rollout_clip(task: TrackingTask, c: int, act: Policy) -> ClipRollout:
         reward=np.array(reward),
         terminated=bool(step.terminated[0]),
         max_length=int(step.info["max_episode_length"][0]),
+        terms={k: np.array(v) for k, v in terms.items()},
     )

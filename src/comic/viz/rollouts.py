@@ -6,7 +6,7 @@ Each clip is tracked from its first frame, as the whole-clip evaluation does
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import jax
@@ -77,6 +77,8 @@ class TaskRollout:
     """[n] the reward of each step."""
     terminated: bool
     fps: float
+    terms: dict[str, np.ndarray] = field(default_factory=dict)
+    """Reward term name -> [n] its weighted share of each step's reward."""
 
 
 def run_task_names(config: TrainConfig) -> tuple[str, ...]:
@@ -104,15 +106,18 @@ def rollout_task(
     act = mean_policy(fns.networks, ts.params, ts.obs_stats, 1, seed, fns.act_mean_by_task[name])
     step = task.reset(seed)
     qpos, reward, first = [task.sim.qpos[0].copy()], [], np.ones(1, bool)
+    terms: dict[str, list[float]] = {}
     for _ in range(max_steps):
         obs = {g: v.reshape(1, -1) for g, v in step.obs.items()}
         step = task.step(np.clip(act(obs, first), -1.0, 1.0))
         reward.append(float(step.reward[0]))
+        for k, v in step.reward_terms.items():
+            terms.setdefault(k, []).append(float(v[0]))
         first = step.terminated | step.truncated
         if first[0]:
             break
         qpos.append(task.sim.qpos[0].copy())
     return TaskRollout(
         name, task.tm.model, np.array(qpos), np.array(reward), bool(step.terminated[0]),
-        1.0 / task.control_timestep,
+        1.0 / task.control_timestep, {k: np.array(v) for k, v in terms.items()},
     )  # fmt: skip
