@@ -66,6 +66,7 @@ class Player:
         self.body = [self._add(f"/body/{m.geom}_{_safe(m.name)}", m, m.rgba) for m in self.meshes]
         self.ghost = [self._add(f"/ghost/{m.geom}_{_safe(m.name)}", m, GHOST_RGBA) for m in moving]
         self._moving = np.array([m.geom for m in moving], np.intp)
+        self.grids = [self._grid(m) for m in self.meshes if _is_plane(model, m)]
         self._poses = self._ghost_poses = None
         self.set_ghost_visible(ghost)
 
@@ -74,6 +75,15 @@ class Player:
         return self.scene.add_mesh_simple(
             name, m.vertices, m.faces, color=_rgb(rgba), opacity=opacity,
             flat_shading=False, side="double" if not m.moving else "front",
+        )  # fmt: skip
+
+    def _grid(self, m: GeomMesh):
+        """Lines a metre apart on a plane (a floor of one colour gives no sense of distance)."""
+        size = np.ptp(m.vertices, axis=0)
+        pos, wxyz = (p[0, m.geom] for p in geom_poses(self.model, self.model.qpos0[None]))
+        return self.scene.add_grid(
+            f"/grid/{m.geom}", float(size[0]), float(size[1]), cell_size=1.0, section_size=5.0,
+            position=pos + 1e-3 * _z_axis(wxyz), wxyz=wxyz,
         )  # fmt: skip
 
     def set_ghost_visible(self, visible: bool) -> None:
@@ -103,8 +113,18 @@ class Player:
                 h.position, h.wxyz = gpos[g], gwxyz[g]
 
     def remove(self) -> None:
-        for h in (*self.body, *self.ghost):
+        for h in (*self.body, *self.ghost, *self.grids):
             h.remove()
+
+
+def _is_plane(model: mujoco.MjModel, m: GeomMesh) -> bool:
+    return int(model.geom_type[m.geom]) == mujoco.mjtGeom.mjGEOM_PLANE
+
+
+def _z_axis(wxyz: np.ndarray) -> np.ndarray:
+    rot = np.empty(9)
+    mujoco.mju_quat2Mat(rot, wxyz)
+    return rot.reshape(3, 3)[:, 2]
 
 
 def _safe(name: str) -> str:
@@ -128,6 +148,14 @@ def quiet_server(host: str = "127.0.0.1", port: int | None = None):
     return server
 
 
+def aim(server, track: Track) -> None:
+    """Point the camera new viewers open with at where the track's body starts."""
+    x, y = (float(v) for v in track.qpos[0, :2])
+    server.initial_camera.look_at = (x, y, 0.9)
+    server.initial_camera.position = (x + 2.5, y - 3.0, 1.8)
+    server.initial_camera.up = (0.0, 0.0, 1.0)
+
+
 def save_recording(track: Track, path: str | Path) -> Path:
     """Write `track` played once as a recording: PATH.viser (viser's static client) or PATH.html
     (one self-contained page); returns the path."""
@@ -138,6 +166,7 @@ def save_recording(track: Track, path: str | Path) -> Path:
     try:
         player = Player(server.scene, track.model)
         player.load(track)
+        aim(server, track)
         recorder = server.get_scene_serializer()
         for t in range(len(track.qpos)):
             player.show(t)

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from comic.viz.recording import Player, Track
+from comic.viz.recording import Player, Track, aim
 
 Loaders = dict[str, Callable[[], Track]]
 """Name shown in the picker -> a function making its track (called when first picked)."""
@@ -129,6 +129,7 @@ class Viewer:
                     self.player.remove()
                 self.player = Player(self.server.scene, track.model)
             self.player.load(track)
+            aim(self.server, track)
             self.track, self._clock = track, 0.0
             self.frame.max = max(len(track.qpos) - 1, 1)
             self.frame.value = 0
@@ -157,7 +158,8 @@ class Viewer:
         ]
         data = (x, *(np.asarray(v, np.float64) for v in track.curves.values()))
         self._plot = self.server.gui.add_uplot(
-            data, tuple(series), title="over time", aspect=1.4
+            data, tuple(series), title="over time", aspect=1.4,
+            scales={"x": uplot.Scale(time=False)},  # seconds, not dates
         )  # fmt: skip
 
     def _show(self, t: int) -> None:
