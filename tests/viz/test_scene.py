@@ -61,7 +61,9 @@ def test_every_geom_type_lies_on_mujocos_surface_at_mujocos_pose():
     model = mujoco.MjModel.from_xml_string(EVERY_TYPE)
     meshes = model_meshes(model)
     types = {mujoco.mjtGeom(int(model.geom_type[m.geom])).name for m in meshes}
-    assert types == {f"mjGEOM_{t}" for t in "PLANE BOX SPHERE CAPSULE ELLIPSOID CYLINDER MESH".split()}
+    assert types == {
+        f"mjGEOM_{t}" for t in "PLANE BOX SPHERE CAPSULE ELLIPSOID CYLINDER MESH".split()
+    }
     rng = np.random.default_rng(0)
     qpos = np.tile(model.qpos0, (3, 1))
     qpos[:, :3] += rng.normal(size=(3, 3))
@@ -79,7 +81,9 @@ def test_every_geom_type_lies_on_mujocos_surface_at_mujocos_pose():
             if m.name == "mesh":  # flat faces: their centres (a ray may slip past a sharp corner)
                 verts = verts[m.faces].mean(axis=1)
             far = [
-                _surface_distance(model, data, m.geom, v, data.geom_xpos[m.geom], data.geom_xmat[m.geom])
+                _surface_distance(
+                    model, data, m.geom, v, data.geom_xpos[m.geom], data.geom_xmat[m.geom]
+                )
                 for v in verts
             ]
             assert max(far) < 1e-5, f"{m.name}: a vertex {max(far):.2g} m off MuJoCo's surface"

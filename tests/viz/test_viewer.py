@@ -76,6 +76,7 @@ def test_server_on_loopback_serves_the_client_page_plays_and_stops(lib2020, clip
         urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=2)
 
 
+@pytest.mark.slow
 def test_run_rollouts_with_the_reference_ghost_and_reward_terms(tiny_run, lib2020):
     from comic.viz.rollouts import rollout_clips
 
@@ -98,6 +99,7 @@ def test_run_rollouts_with_the_reference_ghost_and_reward_terms(tiny_run, lib202
         stop(server)
 
 
+@pytest.mark.slow
 def test_live_rerolls_on_a_newer_checkpoint(tiny_run, tmp_path):
     """`--live`: a new checkpoint in the run makes the viewer roll out again."""
     from comic.agents.checkpoints import latest_checkpoint
@@ -145,3 +147,28 @@ def test_comic_view_save_and_bad_input(clips_dir, lib2020, tmp_path, capsys):
         view(None, data=str(clips_dir), show="x")
     with pytest.raises(ValueError, match="--checkpoint goes with a run"):
         open_viewer(name, str(clips_dir), None, "ck.pkl")
+
+
+def test_comic_view_serves_until_ctrl_c(clips_dir, lib2020):
+    """The command itself: `comic view CLIP` prints its 127.0.0.1 address, serves the page there,
+    and Ctrl-C (SIGINT) stops it with status 0."""
+    import re
+    import signal
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "comic.cli", "view", lib2020.names[0], "--data", str(clips_dir),
+         "--port", "0"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    try:
+        line = proc.stdout.readline()
+        found = re.search(r"http://127\.0\.0\.1:(\d+)", line)
+        assert found, line
+        page = urllib.request.urlopen(found.group(0), timeout=10).read().decode()
+        assert "<html" in page.lower()
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=30) == 0
+    finally:
+        proc.kill()

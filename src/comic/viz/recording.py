@@ -67,7 +67,9 @@ class Player:
         self.ghost = [self._add(f"/ghost/{m.geom}_{_safe(m.name)}", m, GHOST_RGBA) for m in moving]
         self._moving = np.array([m.geom for m in moving], np.intp)
         self.grids = [self._grid(m) for m in self.meshes if _is_plane(model, m)]
-        self._poses = self._ghost_poses = None
+        Poses = tuple[np.ndarray, np.ndarray] | None
+        self._poses: Poses = None
+        self._ghost_poses: Poses = None
         self.set_ghost_visible(ghost)
 
     def _add(self, name: str, m: GeomMesh, rgba: tuple[float, ...]):

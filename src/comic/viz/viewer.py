@@ -80,7 +80,9 @@ def run_loaders(run: str | Path, checkpoint: str | Path | None = None) -> tuple[
         def make() -> Track:
             r = rollout_task(run, name, checkpoint)
             # the episode's first frame has no reward yet: its frames are one more than its steps
-            curves = {k: np.resize(v, len(r.qpos)) for k, v in {"reward": r.reward, **r.terms}.items()}
+            curves = {
+                k: np.resize(v, len(r.qpos)) for k, v in {"reward": r.reward, **r.terms}.items()
+            }
             end = "terminated" if r.terminated else "ran its time"
             caption = f"{name}: {len(r.reward)} steps ({end})"
             return Track(name, r.model, r.qpos, r.fps, None, curves, caption)
@@ -170,7 +172,10 @@ class Viewer:
             self.player.show(t)
             figures = ", ".join(f"{k} {v[t]:.3f}" for k, v in self.track.curves.items())
             lines = [
-                self.track.caption, f"frame {t + 1} of {len(self.track.qpos)}", figures, self.note
+                self.track.caption,
+                f"frame {t + 1} of {len(self.track.qpos)}",
+                figures,
+                self.note,
             ]
             self.info.content = "\n\n".join(x for x in lines if x)
 
@@ -242,10 +247,9 @@ def view_command(
     save: str | None, live: bool, port: int,
 ) -> None:  # fmt: skip
     """`comic view` (see `comic.cli.view`): serve until Ctrl-C, or write --save's file."""
+    from comic.agents.checkpoints import latest_checkpoint
     from comic.errors import ClipError
     from comic.viz.recording import save_recording, stop
-
-    from comic.agents.checkpoints import latest_checkpoint
 
     try:
         shown = latest_checkpoint(target) if live and target is not None else None
