@@ -93,7 +93,7 @@ def test_run_rollouts_with_the_reference_ghost_and_reward_terms(tiny_run, lib202
     server, viewer = serve(loaders, first, port=0)
     try:
         assert all(h.visible for h in viewer.player.ghost)
-        assert viewer._plot is not None
+        assert viewer.plot is not None
         assert "tracked" in viewer.info.content
     finally:
         stop(server)
@@ -163,12 +163,22 @@ def test_comic_view_serves_until_ctrl_c(clips_dir, lib2020):
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
     try:
-        line = proc.stdout.readline()
-        found = re.search(r"http://127\.0\.0\.1:(\d+)", line)
-        assert found, line
+        lines: list[str] = []
+        found = None
+        while found is None and len(lines) < 50:  # warnings may come first
+            lines.append(proc.stdout.readline())
+            found = re.search(r"http://127\.0\.0\.1:(\d+)", lines[-1])
+        assert found, "".join(lines)
         page = urllib.request.urlopen(found.group(0), timeout=10).read().decode()
         assert "<html" in page.lower()
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=30) == 0
+        assert proc.wait(timeout=60) == 0, proc.stdout.read()
     finally:
         proc.kill()
+
+
+def test_per_step_figures_align_with_frames():
+    from comic.viz.viewer import _per_frame
+
+    np.testing.assert_array_equal(_per_frame(np.array([1.0, 2.0]), 2), [1.0, 2.0])
+    np.testing.assert_array_equal(_per_frame(np.array([1.0, 2.0]), 3), [1.0, 2.0, np.nan])

@@ -20,10 +20,8 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from comic.viz.render import GHOST_RGBA
 from comic.viz.scene import GeomMesh, geom_poses, model_meshes
-
-GHOST_RGBA = (0.3, 0.6, 1.0, 0.35)
-"""The reference drawn beside the simulated body: translucent blue (as in `comic render`)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -76,7 +74,7 @@ class Player:
         opacity = float(rgba[3]) if rgba[3] < 1 else None
         return self.scene.add_mesh_simple(
             name, m.vertices, m.faces, color=_rgb(rgba), opacity=opacity,
-            flat_shading=False, side="double" if not m.moving else "front",
+            side="front" if m.moving else "double",  # a floor seen from below too
         )  # fmt: skip
 
     def _grid(self, m: GeomMesh):

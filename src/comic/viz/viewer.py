@@ -96,6 +96,14 @@ def run_loaders(run: str | Path, checkpoint: str | Path | None = None) -> tuple[
     return loaders, next(iter(loaders))
 
 
+def _per_frame(per_step: np.ndarray, frames: int) -> np.ndarray:
+    """[frames] a figure of the step leaving each frame; NaN for a last frame no step left (an
+    episode cut at its step limit keeps one frame more than it took steps)."""
+    out = np.full(frames, np.nan)
+    out[: min(frames, len(per_step))] = per_step[:frames]
+    return out
+
+
 class Viewer:
     """The GUI of one viser server: a picker over `loaders`, play/pause, frame, speed, a plot."""
 
@@ -105,7 +113,7 @@ class Viewer:
         self._cache: dict[str, Track] = {}
         self.player: Player | None = None
         self.track: Track | None = None
-        self._plot = None
+        self.plot = None
         self._clock = 0.0
         self.note = ""
         """A line shown under the figures (the checkpoint shown, with --live)."""
@@ -148,9 +156,9 @@ class Viewer:
     def _set_plot(self, track: Track) -> None:
         from viser import uplot
 
-        if self._plot is not None:
-            self._plot.remove()
-            self._plot = None
+        if self.plot is not None:
+            self.plot.remove()
+            self.plot = None
         if not track.curves:
             return
         x = np.arange(len(track.qpos)) / track.fps
@@ -159,7 +167,7 @@ class Viewer:
             for i, k in enumerate(track.curves)
         ]
         data = (x, *(np.asarray(v, np.float64) for v in track.curves.values()))
-        self._plot = self.server.gui.add_uplot(
+        self.plot = self.server.gui.add_uplot(
             data, tuple(series), title="over time", aspect=1.4,
             scales={"x": uplot.Scale(time=False)},  # seconds, not dates
         )  # fmt: skip
@@ -256,6 +264,8 @@ def view_command(
         loaders, first, is_run = open_viewer(target, data, show, checkpoint)
         if live and not is_run:
             raise ValueError("--live follows a run: give a run directory")
+        if live and checkpoint is not None:
+            raise ValueError("--live follows the newest checkpoint: drop --checkpoint")
         if save is not None:
             track = loaders[first]()
             path = save_recording(track, save)
