@@ -165,3 +165,23 @@ def test_bad_clip_files_name_the_problem(capsys, tmp_path, run_clip):
     assert "frame 20: qpos root x = 1e+30 m is far out of range" in fails(
         capsys, "data", "show", far
     )
+
+
+def test_loop_seconds_repeats_a_cyclic_deepmimic_motion(capsys, tmp_path):
+    from comic.mocap import deepmimic as D
+
+    walk = D.motions_dir() / "humanoid3d_walk.txt"
+    out, _ = run(
+        capsys, "data", "import", "deepmimic", walk, "--out", tmp_path, "--loop-seconds", "3"
+    )
+    assert "deepmimic_walk_loop:\n  joint speed" in out  # the report covers the looped clip
+    clip = np.load(tmp_path / "deepmimic_walk_loop.npz")
+    frames = clip["qpos"].shape[0]
+    assert 3.0 <= (frames - 1) * 0.03 < 3.0 + 1.3  # whole cycles of 1.27 s: three of them
+    kick = D.motions_dir() / "humanoid3d_kick.txt"  # not cyclic
+    line = fails(
+        capsys, "data", "import", "deepmimic", kick, "--out", tmp_path, "--loop-seconds", "3"
+    )
+    assert "does not loop" in line
+    line = fails(capsys, "data", "import", "bvh", RUN, "--out", tmp_path, "--loop-seconds", "3")
+    assert "--loop-seconds" in line and "only deepmimic" in line

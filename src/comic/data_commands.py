@@ -94,6 +94,7 @@ def import_clips(
     fps: float | None = None,
     joint_map: Path | None = None,
     keep_rest_pose: bool = False,
+    loop_seconds: float | None = None,
     strict: bool = False,
     overwrite: bool = False,
 ) -> None:
@@ -120,11 +121,14 @@ def import_clips(
             names the defaults do not know (keypoints: pelvis, chest, head, lhip, rhip, lknee, rknee,
             lankle, rankle, ltoe, rtoe, lshoulder, rshoulder, lelbow, relbow, lwrist, rwrist).
         keep_rest_pose: Keep rest-pose (T-pose) frames at the ends of a clip instead of dropping them.
+        loop_seconds: deepmimic only: repeat a cyclic motion ("Loop": "wrap": walk, run, ...) to
+            last at least this long, root travel and heading carried on, the seams blended; the
+            clip is named <name>_loop and its report covers the seams.
         strict: Fail (write nothing) when a clip is out of bounds, instead of warning.
         overwrite: Replace clip files already in --out.
     """
     options = _ImportOptions(format, load_body(body), subset, dt, frames, fps, joint_map,
-                             keep_rest_pose)  # fmt: skip
+                             keep_rest_pose, loop_seconds)  # fmt: skip
     clips = _import_all(paths, options)
     _check_names(clips, out, overwrite)
     bad = [(p, c) for p, c in clips if out_of_bounds(c.report)]
@@ -153,6 +157,7 @@ class _ImportOptions:
     fps: float | None
     joint_map: Path | None
     keep_rest_pose: bool
+    loop_seconds: float | None = None
 
     def cleanup(self) -> Cleanup:
         try:
@@ -172,6 +177,12 @@ def _import_all(paths: tuple[Path, ...], o: _ImportOptions) -> list[tuple[Path, 
         raise ClipError("--joint-map", f"only bvh and asf_amc files name joints, not {o.format}")
     if not (o.dt > 0):
         raise ClipError("--dt", f"the frame time must be positive, got {o.dt}")
+    if o.loop_seconds is not None and o.format != "deepmimic":
+        raise ClipError(
+            "--loop-seconds", f"only deepmimic files mark cyclic motions, not {o.format}"
+        )
+    if o.loop_seconds is not None and not (0 < o.loop_seconds < 3600):
+        raise ClipError("--loop-seconds", f"must be in (0, 3600) seconds, got {o.loop_seconds}")
     cleanup, joint_map = o.cleanup(), read_joint_map(o.joint_map)
     if o.format == "dm_control":
         from comic.mocap.dm_control_h5 import import_h5
@@ -184,7 +195,11 @@ def _import_all(paths: tuple[Path, ...], o: _ImportOptions) -> list[tuple[Path, 
     if o.format == "deepmimic":
         from comic.mocap.deepmimic import import_deepmimic
 
-        return [(p, import_deepmimic(p, o.body, dt=o.dt, cleanup=cleanup)) for p in paths]
+        loop = o.loop_seconds
+        return [
+            (p, import_deepmimic(p, o.body, dt=o.dt, cleanup=cleanup, loop_seconds=loop))
+            for p in paths
+        ]
     if o.format == "bvh":
         from comic.mocap.bvh import import_bvh
 

@@ -100,3 +100,18 @@ def test_whole_data_set_under_a_minute(tmp_path, body2020):
     assert len(lib) == 15 and lib.dt == 0.03
     assert seconds < 60.0
     assert max(c.report["foot_penetration_max_cm"] for c in lib.clips) <= 1.0
+
+
+@pytest.mark.slow
+def test_deepmimic_loops_adds_ten_second_walk_and_run(tmp_path, body2020):
+    from comic.mocap.datasets import load_dataset
+
+    lib = load_dataset("deepmimic_loops", body2020, cache_dir=tmp_path)
+    assert len(lib) == 17
+    for name in ("deepmimic_walk_loop", "deepmimic_run_loop"):
+        clip = lib[name]
+        assert 10.0 <= clip.duration < 11.5
+        assert clip.report["joint_speed_max_rad_s"] < 20.0
+        assert clip.report["loop_cycles"] > 5
+    again = load_dataset("deepmimic_loops", body2020, cache_dir=tmp_path)  # from the cache
+    np.testing.assert_array_equal(again["deepmimic_run_loop"].qpos, lib["deepmimic_run_loop"].qpos)

@@ -242,3 +242,23 @@ def test_legs_only_source(body2020):
     # Measured: legs 0.2 degrees off, sliding 0.8 cm per step, no penetration.
     assert r["bone_direction_error_deg"] < 1.0 and r["foot_penetration_max_cm"] < 0.01
     assert r["foot_sliding_cm_per_step"] < 2.0 and "foot_orientation_error_deg" not in r
+
+
+@pytest.mark.parametrize("name", ["walk", "run"])
+def test_tiled_seams_are_blended(name):
+    """At each seam of a tiled cycle the keypoints move no faster than beside it (the source's
+    last pose differs from its first: unblended, the seam step is 1.7-2.1x its neighbours)."""
+    motion = D.load_motion(D.motions_dir() / f"humanoid3d_{name}.txt")
+    n = motion.num_frames
+
+    def seam_ratio(tiled: SourceMotion) -> float:
+        kp = np.stack(list(tiled.keypoints.values()), axis=1)
+        speed = np.linalg.norm(np.diff(kp, axis=0), axis=-1).max(axis=1)
+        beside = np.r_[speed[n - 4 : n - 1], speed[n : n + 3]]
+        return float(speed[n - 1] / np.median(beside))
+
+    blended = RT.tile(motion, 3)
+    assert blended.num_frames == 3 * (n - 1) + 1
+    assert seam_ratio(blended) < 1.3
+    assert seam_ratio(RT.tile(motion, 3, blend_seconds=1e-9)) > 1.5
+    assert RT.loop_repeats(motion, 10.0) * (n - 1) * motion.dt >= 10.0

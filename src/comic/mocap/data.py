@@ -15,7 +15,7 @@ from comic.errors import ClipError
 from comic.mocap.clip import CLIP_SUFFIX, Clip, load_clip
 from comic.mocap.library import ClipLibrary
 
-BUNDLED = ("deepmimic",)
+BUNDLED = ("deepmimic", "deepmimic_loops")
 """Data sets built from files that installed packages ship (no download)."""
 DEFAULT_DATA = BUNDLED[0]
 """The data set every command takes when given no `--data`."""

@@ -2,6 +2,9 @@
 
 `deepmimic` is the offline default: the 15 DeepMimic humanoid3d motions in the pybullet wheel,
 retargeted onto the CMU body on first use (paper section 4 trains on CMU-body clips) and cached.
+`deepmimic_loops` holds the same 15 clips and, beside them, the cyclic walk and run repeated to
+about 10 s each (`deepmimic_walk_loop`, `deepmimic_run_loop`: root travel and heading carried from
+cycle to cycle, the seams blended), for skills that walk and run for many seconds.
 The cache lives in `$COMIC_CACHE` (default `~/.cache/comic`), one directory per data set keyed by
 a hash of the input files, the retargeter's version and source, the body version and frame time;
 it is written to a temporary directory and renamed into place, so a crash never leaves half of it.
@@ -24,8 +27,10 @@ from comic.errors import ClipError
 from comic.mocap.clip import CLIP_SUFFIX, Clip, atomic_write, load_clip, save_clip
 from comic.mocap.library import ClipLibrary
 
-DATASETS = ("deepmimic",)
+DATASETS = ("deepmimic", "deepmimic_loops")
 """Names `load_dataset` knows."""
+LOOPED = {"deepmimic_loops": (("walk", "run"), 10.0)}
+"""Data sets that add looped clips to `deepmimic`: the motions repeated, and for how many seconds."""
 
 DEFAULT_WORKERS = 2
 """Processes that retarget in parallel (the machines this runs on have two cores)."""
@@ -145,6 +150,9 @@ def load_dataset(
     if name not in DATASETS:
         raise ClipError(name, f"unknown data set; bundled data sets are {', '.join(DATASETS)}")
     body = body or load_body()
+    if name in LOOPED:
+        base = load_dataset(DATASETS[0], body, dt=dt, cache_dir=cache_dir, workers=workers)
+        return ClipLibrary(base.clips + _looped(name, body, dt, cache_dir, rebuild).clips)
     inputs = deepmimic_inputs()
     key = cache_key(inputs, body, dt)
     target = cache_root(cache_dir) / f"{name}-{body.version}-{key[:16]}"
@@ -155,6 +163,28 @@ def load_dataset(
             pass  # unreadable entry (e.g. edited by hand): rebuild it below
     clips = [c for c, _ in retarget_files(inputs[:-1], body, dt, workers)]
     library = ClipLibrary(tuple(sorted(clips, key=lambda c: c.name)))
+    _store(library, target, {"dataset": name, "body": body.version, "dt": dt, "key": key})
+    return library
+
+
+def _looped(
+    name: str, body: Body, dt: float, cache_dir: str | Path | None, rebuild: bool
+) -> ClipLibrary:
+    """The looped clips of data set `name` (`LOOPED`), cached like the others."""
+    from comic.mocap import deepmimic
+
+    motions, seconds = LOOPED[name]
+    files = [deepmimic.motions_dir() / f"humanoid3d_{m}.txt" for m in motions]
+    key = cache_key([*files, deepmimic.skeleton_file()], body, dt)
+    key = hashlib.sha256(f"{key}|loops {seconds!r}".encode()).hexdigest()
+    target = cache_root(cache_dir) / f"{name}-{body.version}-{key[:16]}"
+    if target.is_dir() and not rebuild:
+        try:
+            return ClipLibrary.load(target, body)
+        except ClipError:
+            pass
+    clips = [deepmimic.import_deepmimic(f, body, dt=dt, loop_seconds=seconds) for f in files]
+    library = ClipLibrary(tuple(clips))
     _store(library, target, {"dataset": name, "body": body.version, "dt": dt, "key": key})
     return library
 

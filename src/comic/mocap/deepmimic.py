@@ -399,10 +399,20 @@ def files_digest(paths: list[Path]) -> str:
 
 
 def import_deepmimic(
-    path: str | Path, body, dt: float = 0.03, repeat: int = 1, cleanup: Cleanup | None = None
+    path: str | Path,
+    body,
+    dt: float = 0.03,
+    repeat: int = 1,
+    cleanup: Cleanup | None = None,
+    loop_seconds: float | None = None,
 ):
     """Read a humanoid3d motion file and retarget it onto `body` (a `comic.body.Body`) as a `Clip`
-    (`cleanup`: see `cleanup.clean_source`)."""
+    (`cleanup`: see `cleanup.clean_source`; a looping motion repeated `repeat` times, or for
+    `loop_seconds`, is named '<name>_loop')."""
     from comic.mocap.retarget import retarget
 
-    return retarget(load_motion(path), body, dt=dt, repeat=repeat, cleanup=cleanup)
+    motion = load_motion(path)
+    clip = retarget(motion, body, dt=dt, repeat=repeat, cleanup=cleanup, loop_seconds=loop_seconds)
+    if clip.report.get("loop_cycles", 1.0) > 1:
+        clip = dataclasses.replace(clip, name=f"{clip.name}_loop")
+    return clip

@@ -81,12 +81,29 @@ def heading(motion: SourceMotion) -> np.ndarray:
     return np.arctan2(left[:, 1], left[:, 0]) - np.pi / 2
 
 
-def tile(motion: SourceMotion, repeat: int) -> SourceMotion:
+def loop_repeats(motion: SourceMotion, seconds: float) -> int:
+    """The cycles of a looping motion that last at least `seconds`."""
+    if not (seconds > 0 and math.isfinite(seconds)):
+        raise ValueError(f"loop seconds must be positive, got {seconds}")
+    cycle = (motion.num_frames - 1) * motion.dt
+    return max(1, math.ceil(seconds / cycle - 1e-9))
+
+
+SEAM_BLEND_SECONDS = 0.2
+"""Over this long after each seam of a tiled loop, the next cycle is blended into the last one."""
+
+
+def tile(
+    motion: SourceMotion, repeat: int, blend_seconds: float = SEAM_BLEND_SECONDS
+) -> SourceMotion:
     """A looping motion repeated `repeat` times, each cycle carried on from where the last ended.
 
     Cycle i+1 is cycle i moved rigidly (yaw about z, horizontal shift) so that its first frame's
     hip midpoint and heading land on cycle i's last frame; its first frame (a duplicate of that last
-    frame in a wrapping clip) is dropped. [T, 3] keypoints become [(T - 1) * repeat + 1, 3].
+    frame in a wrapping clip) is dropped. [T, 3] keypoints become [(T - 1) * repeat + 1, 3]. Where
+    the file's last pose differs from its first, the seam is blended: the difference (per keypoint,
+    and per orientation as a relative rotation) is added to the new cycle's first frames, fading
+    linearly to nothing over `blend_seconds`, so the motion is continuous across the seam.
     """
     if repeat < 1:
         raise ValueError(f"repeat must be >= 1, got {repeat}")
@@ -101,16 +118,22 @@ def tile(motion: SourceMotion, repeat: int) -> SourceMotion:
     c1 = hm[-1] * [1, 1, 0]
     rz = rot.rot_z(dyaw)
     qz = rot.axis_angle_quat(np.array([0.0, 0.0, 1.0]), dyaw)
+    n = motion.num_frames
+    fade = np.clip(1.0 - np.arange(n) / max(blend_seconds / motion.dt, 1.0), 0.0, 1.0)
     kp = {k: [v] for k, v in motion.keypoints.items()}
     ori = {k: [v] for k, v in motion.orientations.items()}
     cur_k, cur_o = dict(motion.keypoints), dict(motion.orientations)
     for _ in range(repeat - 1):
+        last_k, last_o = {k: v[-1] for k, v in cur_k.items()}, {k: v[-1] for k, v in cur_o.items()}
         cur_k = {k: (v - c0) @ rz.T + c1 for k, v in cur_k.items()}
         cur_o = {k: rot.quat_mul(qz, v) for k, v in cur_o.items()}
         for k, v in cur_k.items():
-            kp[k].append(v[1:])
+            kp[k].append((v + fade[:, None] * (last_k[k] - v[0]))[1:])
         for k, v in cur_o.items():
-            ori[k].append(v[1:])
+            delta = rot.quat_mul(last_o[k], rot.quat_conj(v[0]))
+            ident = np.broadcast_to([1.0, 0.0, 0.0, 0.0], (n, 4))
+            blend = rot.slerp(ident, np.broadcast_to(delta, (n, 4)), fade)
+            ori[k].append(rot.quat_mul(blend, v)[1:])
     return dataclasses.replace(
         motion,
         keypoints={k: np.concatenate(v) for k, v in kp.items()},
@@ -259,12 +282,14 @@ def retarget(
     repeat: int = 1,
     config: IKConfig | None = None,
     cleanup: Cleanup | None = None,
+    loop_seconds: float | None = None,
 ) -> Clip:
     """A clip of `body` that performs `motion`, at frame time `dt`, with `report` figures.
 
     The motion is first cleaned (`cleanup.clean_source`: frame range, rest poses, discontinuities,
-    end bones; default `Cleanup()`). Looping motions may be repeated `repeat` times (root travel and
-    heading carried on). qvel comes from finite differences of the result.
+    end bones; default `Cleanup()`). Looping motions may be repeated `repeat` times, or as many
+    times as last `loop_seconds` (root travel and heading carried on, the seams blended: `tile`);
+    the report then covers the seams. qvel comes from finite differences of the result.
     """
     if not (dt > 0 and math.isfinite(dt)):
         raise ValueError(f"dt must be positive, got {dt}")
@@ -272,6 +297,8 @@ def retarget(
     rig = make_rig(body)
     source_frames = motion.num_frames
     motion, cleaned = clean_source(motion, cleanup)
+    if loop_seconds is not None:
+        repeat = loop_repeats(motion, loop_seconds)
     src = resample(tile(motion, repeat), dt)
     scaled = scale_keypoints(src, rig)
     # Pass 1 follows the scaled source. Scaling by leg length puts the body's lowest point at the
@@ -292,5 +319,6 @@ def retarget(
     qpos = lift_out_of_floor(rig, q2)
     report = report_figures(rig, src, scaled, qpos, pressed)
     report["source_frames"] = float(source_frames)
+    report["loop_cycles"] = float(repeat)
     report.update(cleaned)
     return clip_from_states(body, motion.name, dt, qpos, None, motion.source, report)
