@@ -122,15 +122,16 @@ def test_checkpoint_round_trip_and_evaluate(tmp_path, capsys):
     cfg = _config(tmp_path, total_steps=2 * 64, keep_checkpoints=1)
     tr.train(cfg)
     run = tmp_path / "run"
-    files = sorted((run / "checkpoints").glob("*.pkl"))
-    assert [f.name for f in files] == ["step_000000000128.pkl"]
-    assert not list((run / "checkpoints").glob("*.tmp"))
+    files = sorted((run / "checkpoints").iterdir())
+    assert [f.name for f in files] == ["step_000000000128.msgpack"]
     ck = ckpt.load_checkpoint(files[0])
-    again = tmp_path / "again"
-    ckpt.save_checkpoint(again, ck, keep=1)
-    ck2 = ckpt.load_checkpoint(ckpt.latest_checkpoint(again))
-    jax.tree_util.tree_map(np.testing.assert_array_equal, ck["train_state"], ck2["train_state"])
-    assert ck2["env_steps"] == 128 and ck2["tasks"] == ck["tasks"]
+    assert ck["env_steps"] == 128 and ck["tasks"]["toy"][0] == "state"
+    # the toy task's random generator state (PCG64: 128-bit integers) survives the file
+    rng = ck["tasks"]["toy"][1]["rng"]
+    assert rng["bit_generator"] == "PCG64" and rng["state"]["state"] >= 0
+    again = tmp_path / "again.msgpack"
+    ckpt.write_checkpoint_file(again, ckpt.read_checkpoint_file(files[0]))
+    assert again.read_bytes() == files[0].read_bytes()
 
     task = ToyTrackingTask(4)
     nets = make_networks(cfg.network, spec_from_task(task))
@@ -207,8 +208,12 @@ def test_truncation_bootstrap_data_reaches_learner(tmp_path):
 
 
 class _UnsavableToy(ToyTrackingTask):
-    def __reduce__(self):
-        raise TypeError("cannot pickle this task")
+    """A task with no get_state/set_state (a checkpoint keeps nothing of it)."""
+
+    def __getattribute__(self, name):
+        if name in ("get_state", "set_state"):
+            raise AttributeError(name)
+        return super().__getattribute__(name)
 
 
 def test_resume_with_a_task_that_cannot_be_saved_warns(tmp_path):

@@ -1,26 +1,46 @@
 """A run directory: its config.json, its checkpoints, and reading them back.
 
     config.json        the TrainConfig (`comic.agents.config`)
-    checkpoints/       step_<env steps>.pkl, written atomically, the newest `keep` kept
+    checkpoints/       step_<env steps>.msgpack, written atomically, the newest `keep` kept
 
 A checkpoint holds the learner state, the actor's RNG key, recurrent state and pending
-observation, and each task (its `get_state()`, or the task pickled: simulator state and RNG), so
-that a resumed run is the uninterrupted run, update for update.
+observation, each task's `get_state()` (simulator state and RNG), the counters and the metrics
+rows in progress, so that a resumed run is the uninterrupted run, update for update.
+
+It holds only arrays and plain data: a header, the SHA-256 of the body, and the body, msgpack
+(`flax.serialization`) of nested dicts and lists of arrays, numbers, strings and None; integers
+beyond 64 bits (PCG64 generator states) as {"__int__": "<digits>"}. Reading one executes nothing
+from the file; the learner and actor state get their structure from a template our code builds
+(`restore_tree`). Checkpoints of earlier versions were pickles (step_*.pkl): they are refused, and
+`comic checkpoint convert RUN --trust-pickle` rewrites those of a run one trusts.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
 import math
 import os
-import pickle
+import sys
 from pathlib import Path
 from typing import Any
 
 import jax
+import msgpack
+import numpy as np
+from flax import serialization
 
 from comic.agents.config import TrainConfig, config_from_dict
+from comic.errors import CheckpointError, UserError
 from comic.tasks.types import BatchedTask
+
+MAGIC = b"comic checkpoint 1\n"
+"""The first bytes of a checkpoint file (format 1), then 32 bytes of SHA-256, then the body."""
+SUFFIX = ".msgpack"
+OLD_SUFFIX = ".pkl"
+CONVERT_HINT = "if you trust it, convert the run's checkpoints with: comic checkpoint convert {run} --trust-pickle"
+INT64 = 2**63
 
 
 def atomic_write(path: Path, data: bytes) -> None:
@@ -33,69 +53,238 @@ def atomic_write(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
+def clean_tmp(run_dir: str | Path) -> list[Path]:
+    """Delete the temporary files an interrupted `atomic_write` left in a run directory."""
+    run_dir = Path(run_dir)
+    stale = [*run_dir.glob("*.tmp"), *(run_dir / "checkpoints").glob("*.tmp")]
+    for p in stale:
+        p.unlink()
+    return stale
+
+
+# ---------------------------------------------------------------------------------------------
+# Plain data.
+# ---------------------------------------------------------------------------------------------
+
+
+def plain(x: Any) -> Any:
+    """`x` as msgpack-able plain data: NamedTuples and dataclasses as dicts of their fields,
+    tuples as lists, jax arrays as numpy, big integers tagged."""
+    if isinstance(x, dict):
+        return {str(k): plain(v) for k, v in x.items()}
+    if isinstance(x, tuple) and hasattr(x, "_fields"):
+        return {k: plain(getattr(x, k)) for k in x._fields}
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return {f.name: plain(getattr(x, f.name)) for f in dataclasses.fields(x)}
+    if isinstance(x, list | tuple):
+        return [plain(v) for v in x]
+    if isinstance(x, jax.Array):
+        return np.asarray(x)
+    if isinstance(x, bool | float | str | bytes | np.ndarray | np.generic) or x is None:
+        return x
+    if isinstance(x, int):
+        return x if -INT64 <= x < INT64 else {"__int__": str(x)}
+    raise TypeError(f"a checkpoint holds arrays and plain data, not {type(x).__name__}")
+
+
+def unplain(x: Any) -> Any:
+    """Inverse of `plain` for what it tags (big integers); lists stay lists."""
+    if isinstance(x, dict):
+        if set(x) == {"__int__"} and isinstance(x["__int__"], str):
+            return int(x["__int__"])
+        return {k: unplain(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [unplain(v) for v in x]
+    return x
+
+
+def restore_tree(template: Any, state: Any, what: str, check_dtype: bool = True) -> Any:
+    """`template`'s structure (a pytree of our own, e.g. from `jax.eval_shape`) filled with the
+    arrays of `state` (its `serialization.to_state_dict` form); every leaf's shape (and dtype)
+    must match the template's."""
+    try:
+        tree = serialization.from_state_dict(template, state)
+    except (ValueError, KeyError, TypeError) as e:
+        raise CheckpointError(what, f"does not match this run: {e}") from None
+
+    def leaf(path: Any, want: Any, got: Any) -> np.ndarray:
+        ok = isinstance(got, np.ndarray | np.generic) and np.shape(got) == np.shape(want)
+        if ok and check_dtype:
+            ok = np.asarray(got).dtype == want.dtype
+        if not ok:
+            found = (np.shape(got), getattr(got, "dtype", type(got).__name__))
+            raise CheckpointError(
+                what,
+                f"{jax.tree_util.keystr(path)} is {found}, this run expects "
+                f"{(np.shape(want), want.dtype)}",
+            )
+        return np.array(got)  # a writable copy
+
+    return jax.tree_util.tree_map_with_path(leaf, template, tree)
+
+
+# ---------------------------------------------------------------------------------------------
+# Files.
+# ---------------------------------------------------------------------------------------------
+
+
+def write_checkpoint_file(path: Path, tree: dict[str, Any]) -> None:
+    body = serialization.msgpack_serialize(plain(tree))
+    atomic_write(path, MAGIC + hashlib.sha256(body).digest() + body)
+
+
+def read_checkpoint_file(path: str | Path) -> dict[str, Any]:
+    """The plain data of checkpoint `path`; CheckpointError if it is missing, truncated, corrupt
+    or no checkpoint of ours (an old pickle: never unpickled)."""
+    path = Path(path)
+    run = path.parent.parent
+    if path.suffix == OLD_SUFFIX:
+        raise CheckpointError(
+            path, "a pickle checkpoint of an earlier comic (loading it could run code in it); "
+            + CONVERT_HINT.format(run=run)
+        )  # fmt: skip
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise CheckpointError(path, "no such checkpoint file") from None
+    except IsADirectoryError:
+        raise CheckpointError(path, "a directory, not a checkpoint file") from None
+    head, digest, body = (
+        data[: len(MAGIC)],
+        data[len(MAGIC) : len(MAGIC) + 32],
+        data[len(MAGIC) + 32 :],
+    )
+    if head != MAGIC:
+        raise CheckpointError(path, "not a comic checkpoint (its first bytes are not the header)")
+    if hashlib.sha256(body).digest() != digest:
+        raise CheckpointError(path, f"truncated or corrupt ({len(data)} bytes; checksum mismatch)")
+    try:
+        tree = serialization.msgpack_restore(body)
+    except (ValueError, TypeError, msgpack.UnpackException) as e:
+        raise CheckpointError(path, f"corrupt ({e})") from None
+    if not isinstance(tree, dict) or not {"train_state", "env_steps"} <= set(tree):
+        raise CheckpointError(path, "holds no learner state")
+    return unplain(tree)
+
+
+def checkpoint_files(run_dir: str | Path, suffix: str = SUFFIX) -> list[Path]:
+    """A run's checkpoint files, oldest first."""
+    return sorted((Path(run_dir) / "checkpoints").glob(f"step_*{suffix}"))
+
+
+def latest_checkpoint(run_dir: str | Path) -> Path | None:
+    """The newest checkpoint of a run, or None."""
+    found = checkpoint_files(run_dir)
+    return found[-1] if found else None
+
+
+def has_checkpoints(run_dir: str | Path) -> bool:
+    """Whether the run saved any checkpoint (of this format or an earlier one)."""
+    return bool(checkpoint_files(run_dir) or checkpoint_files(run_dir, OLD_SUFFIX))
+
+
+# ---------------------------------------------------------------------------------------------
+# What a checkpoint holds.
+# ---------------------------------------------------------------------------------------------
+
+
 def save_checkpoint(run_dir: Path, payload: dict[str, Any], keep: int) -> Path:
-    """Write checkpoints/step_<env_steps>.pkl atomically and delete all but the newest `keep`."""
+    """Write checkpoints/step_<env_steps>.msgpack atomically and delete all but the newest `keep`.
+    `payload`: train_state (TrainState), actor (ActorState), tasks ({name: `task_snapshot`}), and
+    plain data (counters, the metrics window)."""
     ckpt_dir = Path(run_dir) / "checkpoints"
     ckpt_dir.mkdir(parents=True, exist_ok=True)
-    path = ckpt_dir / f"step_{payload['env_steps']:012d}.pkl"
-    atomic_write(path, pickle.dumps(jax.device_get(payload), protocol=pickle.HIGHEST_PROTOCOL))
-    for old in sorted(ckpt_dir.glob("step_*.pkl"))[:-keep]:
+    path = ckpt_dir / f"step_{payload['env_steps']:012d}{SUFFIX}"
+    actor = payload["actor"]
+    tree = {
+        **payload,
+        "train_state": serialization.to_state_dict(jax.device_get(payload["train_state"])),
+        "actor": serialization.to_state_dict(
+            {f.name: getattr(actor, f.name) for f in dataclasses.fields(actor)}
+        ),
+    }
+    write_checkpoint_file(path, tree)
+    for old in checkpoint_files(run_dir)[:-keep]:
         old.unlink()
     return path
 
 
 def task_snapshot(task: BatchedTask) -> tuple[str, Any]:
     """What a checkpoint keeps of the task: ('state', task.get_state()) if the task offers
-    get_state/set_state, else ('pickle', bytes) if it pickles, else ('none', None)."""
+    get_state/set_state, else ('none', None) (the task is reset on resume)."""
     if hasattr(task, "get_state") and hasattr(task, "set_state"):
         return ("state", task.get_state())
-    try:
-        return ("pickle", pickle.dumps(task, protocol=pickle.HIGHEST_PROTOCOL))
-    except (TypeError, AttributeError, pickle.PicklingError):
-        return ("none", None)
+    return ("none", None)
 
 
-def restore_task(task: BatchedTask, snapshot: tuple[str, Any]) -> BatchedTask:
-    """The task as `task_snapshot` saw it (for 'none', `task` unchanged: the caller resets it)."""
+def restore_task(task: BatchedTask, snapshot: Any) -> bool:
+    """Give `task` the state of `snapshot`; False if the checkpoint kept none (reset it)."""
     kind, data = snapshot
-    if kind == "state":
-        task.set_state(data)  # type: ignore[attr-defined]
-        return task
-    if kind == "pickle":
-        return pickle.loads(data)
-    return task
-
-
-def latest_checkpoint(run_dir: str | Path) -> Path | None:
-    """The newest checkpoint of a run, or None."""
-    found = sorted((Path(run_dir) / "checkpoints").glob("step_*.pkl"))
-    return found[-1] if found else None
+    if kind != "state" or not hasattr(task, "set_state"):
+        return False
+    task.set_state(data)
+    return True
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """Read a checkpoint written by `save_checkpoint` (a pickle: load only your own runs)."""
-    with open(path, "rb") as f:
-        return pickle.load(f)
+    """The data of a checkpoint: 'train_state' a `TrainState` of its plain data (params and
+    obs_stats usable as they are; `restore_tree` gives the exact state of a run), 'actor' a state
+    dict, 'tasks' {name: (kind, state)}, 'env_steps', 'updates', ... and 'window'."""
+    from comic.agents.spec import ObsStats
+    from comic.agents.vmpo import TrainState
+
+    ck = read_checkpoint_file(path)
+    try:
+        ts = ck["train_state"]
+        ck["train_state"] = TrainState(**{**ts, "obs_stats": ObsStats(**ts["obs_stats"])})
+        ck["tasks"] = {n: tuple(s) for n, s in ck.get("tasks", {}).items()}
+    except (TypeError, KeyError, AttributeError) as e:
+        raise CheckpointError(path, f"holds no learner state of this comic ({e!r})") from None
+    return ck
 
 
 def run_config(run_dir: str | Path) -> TrainConfig:
     """The config saved in the run directory `run_dir` (its config.json)."""
-    cfg_path = Path(run_dir) / "config.json"
+    run_dir = Path(run_dir)
+    if not run_dir.exists():
+        raise UserError(run_dir, "no such run directory")
+    if not run_dir.is_dir():
+        raise UserError(run_dir, "a file, not a run directory")
+    cfg_path = run_dir / "config.json"
     if not cfg_path.exists():
-        raise FileNotFoundError(f"{run_dir}: no config.json, not a comic run directory")
-    return config_from_dict(json.loads(cfg_path.read_text()))
+        raise UserError(run_dir, "no config.json: not a comic run directory")
+    try:
+        return config_from_dict(json.loads(cfg_path.read_text()))
+    except (ValueError, TypeError) as e:
+        raise UserError(cfg_path, f"unreadable ({e})") from None
+
+
+def load_newest(run_dir: str | Path) -> tuple[Path, dict[str, Any]]:
+    """The newest readable checkpoint of a run; an unreadable newer one is passed over, saying so."""
+    run_dir = Path(run_dir)
+    found = checkpoint_files(run_dir)
+    if not found:
+        if checkpoint_files(run_dir, OLD_SUFFIX):
+            read_checkpoint_file(checkpoint_files(run_dir, OLD_SUFFIX)[-1])  # raises, with the hint
+        raise CheckpointError(run_dir, "the run saved no checkpoint")
+    for i, path in enumerate(reversed(found)):
+        try:
+            return path, load_checkpoint(path)
+        except CheckpointError as e:
+            older = found[-2 - i] if i + 1 < len(found) else None
+            if older is None:
+                raise
+            print(f"warning: {e}; using the previous checkpoint {older.name}", file=sys.stderr)
+    raise AssertionError("unreachable")
 
 
 def load_run(
     run_dir: str | Path, checkpoint: str | Path | None = None
 ) -> tuple[TrainConfig, dict[str, Any]]:
-    """The config of the run in `run_dir` and its newest (or the given) checkpoint."""
-    run_dir = Path(run_dir)
+    """The config of the run in `run_dir` and its newest readable (or the given) checkpoint."""
     config = run_config(run_dir)
-    path = Path(checkpoint) if checkpoint is not None else latest_checkpoint(run_dir)
-    if path is None or not path.exists():
-        raise FileNotFoundError(f"{path or run_dir}: no checkpoint to load")
-    return config, load_checkpoint(path)
+    ck = load_checkpoint(checkpoint) if checkpoint is not None else load_newest(run_dir)[1]
+    return config, ck
 
 
 def json_safe(d: dict[str, Any]) -> dict[str, Any]:

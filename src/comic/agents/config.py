@@ -21,6 +21,7 @@ from tyro.conf import arg
 
 from comic.agents.networks import NetworkConfig
 from comic.agents.vmpo import VMPOConfig
+from comic.errors import OptionError, require_finite
 from comic.tasks import registry
 
 T = TypeVar("T")
@@ -80,6 +81,7 @@ class TrainConfig(Generic[T]):
     high level, whose action is z); False fine-tunes it."""
 
     def __post_init__(self) -> None:
+        require_finite(self)
         for name in (
             "num_envs",
             "unroll_length",
@@ -89,13 +91,13 @@ class TrainConfig(Generic[T]):
             "keep_checkpoints",
         ):
             if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+                raise OptionError(name, getattr(self, name), "must be >= 1")
         if self.seed < 0:
-            raise ValueError(f"seed must be >= 0, got {self.seed}")
+            raise OptionError("seed", self.seed, "must be >= 0")
         if self.eval_every_steps < 0:
-            raise ValueError(f"eval_every_steps must be >= 0, got {self.eval_every_steps}")
+            raise OptionError("eval_every_steps", self.eval_every_steps, "must be >= 0")
         if not (self.checkpoint_minutes > 0 and math.isfinite(self.checkpoint_minutes)):
-            raise ValueError(f"checkpoint_minutes must be > 0, got {self.checkpoint_minutes}")
+            raise OptionError("checkpoint_minutes", self.checkpoint_minutes, "must be > 0")
         if self.vmpo.top_k_fraction * self.num_envs * self.unroll_length < 1:
             raise ValueError(
                 "top_k_fraction * num_envs * unroll_length must keep at least one sample"

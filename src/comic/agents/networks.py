@@ -37,6 +37,7 @@ import numpy as np
 
 from comic.agents.distributions import Distribution, Gaussian, Mixture, product_of_gaussians
 from comic.agents.spec import AgentSpec, Obs
+from comic.errors import OptionError, require_finite
 from comic.tasks.types import HIGH, VALUE
 
 Architecture = Literal["mlp", "lstm", "mixture", "product"]
@@ -83,28 +84,27 @@ class NetworkConfig:
     running mean and variance (`ObsStats`)."""
 
     def __post_init__(self) -> None:
+        require_finite(self)
         if self.architecture not in ARCHITECTURES:
-            raise ValueError(
-                f"architecture must be one of {ARCHITECTURES}, got {self.architecture!r}"
-            )
+            raise OptionError("architecture", self.architecture, f"must be one of {ARCHITECTURES}")
         if self.preset not in PRESET_WIDTH:
-            raise ValueError(f"preset must be one of {tuple(PRESET_WIDTH)}, got {self.preset!r}")
+            raise OptionError("preset", self.preset, f"must be one of {tuple(PRESET_WIDTH)}")
         if self.latent_size < 1:
-            raise ValueError(f"latent_size must be >= 1, got {self.latent_size}")
+            raise OptionError("latent_size", self.latent_size, "must be >= 1")
         if self.width is not None and self.width < 4:
-            raise ValueError(f"width must be >= 4, got {self.width}")
+            raise OptionError("width", self.width, "must be >= 4")
         if self.num_components < 1:
-            raise ValueError(f"num_components must be >= 1, got {self.num_components}")
+            raise OptionError("num_components", self.num_components, "must be >= 1")
         for name in ("init_action_std", "min_action_std", "init_latent_std", "min_latent_std"):
             if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+                raise OptionError(name, getattr(self, name), "must be > 0")
         if (
             self.init_action_std <= self.min_action_std
             or self.init_latent_std <= self.min_latent_std
         ):
             raise ValueError("initial standard deviations must exceed their floors")
         if not 0 < self.min_product_weight < 1:
-            raise ValueError(f"min_product_weight must be in (0, 1), got {self.min_product_weight}")
+            raise OptionError("min_product_weight", self.min_product_weight, "must be in (0, 1)")
 
     @property
     def hidden(self) -> int:

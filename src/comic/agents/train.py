@@ -33,15 +33,19 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import serialization
 
 from comic.agents.actor import Actor, ActorState, AgentFunctions, UnrollStats, agent_functions
 from comic.agents.checkpoints import (
     atomic_write,
+    clean_tmp,
+    has_checkpoints,
     json_safe,
-    latest_checkpoint,
     load_checkpoint,
+    load_newest,
     load_run,
     restore_task,
+    restore_tree,
     run_config,
     save_checkpoint,
     task_snapshot,
@@ -52,6 +56,7 @@ from comic.agents.learner import init_train_state
 from comic.agents.networks import Params, param_counts
 from comic.agents.spec import AgentSpec, ObsStats, init_obs_stats, spec_from_tasks, stats_key
 from comic.agents.vmpo import Diagnostics, TrainState
+from comic.errors import CheckpointError, RunError, RunExistsError, UserError
 from comic.tasks import registry
 from comic.tasks.types import LOW, BatchedTask
 
@@ -91,12 +96,34 @@ class Progress:
     window: dict[str, Any] | None = None
 
 
-def _check_resume_config(saved: TrainConfig, config: TrainConfig) -> None:
-    a, b = config_to_dict(saved), config_to_dict(config)
-    diff = sorted(k for k in a if k not in RUN_CONTROL_FIELDS and a[k] != b[k])
-    if diff:
-        raise ValueError(
-            f"--resume with a config that differs from the run's config.json in {diff}"
+def _check_run_dir(run_dir: Path, config: TrainConfig, resume: bool) -> None:
+    """Refuse a run directory that would lose work or mix two runs: a fresh start where a run
+    saved checkpoints, a resume with nothing to resume or with other options."""
+    if run_dir.exists() and not run_dir.is_dir():
+        raise RunError(f"--run-dir {run_dir}", "a file, not a directory")
+    has_config = (run_dir / "config.json").exists()
+    if resume:
+        if not has_config:
+            raise RunError(f"--resume {run_dir}", "no run there to resume (no config.json)")
+        a, b = config_to_dict(run_config(run_dir)), config_to_dict(config)
+        diff = sorted(k for k in a if k not in RUN_CONTROL_FIELDS and a[k] != b[k])
+        if diff:
+            raise RunError(
+                f"--resume {run_dir}", f"options differ from the run's config.json in {diff}"
+            )
+        if not has_checkpoints(run_dir):
+            raise RunError(
+                f"--resume {run_dir}",
+                "the run saved no checkpoint to resume from; start it again without --resume",
+            )
+    elif has_checkpoints(run_dir):
+        raise RunExistsError(
+            run_dir, "already holds a run: continue it with --resume, or choose another --run-dir"
+        )
+    elif has_config:
+        print(
+            f"note: {run_dir} holds a run that saved no checkpoint: starting afresh",
+            file=sys.stderr,
         )
 
 
@@ -122,31 +149,28 @@ def load_low_level(
     """`params` and `obs_stats` with the low level, and the statistics of its inputs, of
     `config.low_level_from` (a run directory or one of its checkpoint files)."""
     source = Path(config.low_level_from or "")
+    where = f"--low-level-from {source}"
     if source.is_dir():
         saved, ck = load_run(source)
-    else:
+    elif source.is_file():
         saved, ck = run_config(source.parent.parent), load_checkpoint(source)
+    else:
+        raise UserError(where, "no such run directory or checkpoint file")
     if saved.network != config.network:
         a, b = dataclasses.asdict(saved.network), dataclasses.asdict(config.network)
         diff = {k: (a[k], b[k]) for k in a if a[k] != b[k]}
-        raise ValueError(
-            f"--low-level-from {source}: its network options differ from this run's (theirs, "
-            f"ours): {diff}"
-        )
+        raise UserError(where, f"its network options differ from this run's (theirs, ours): {diff}")
     theirs: TrainState = ck["train_state"]
-    params = {
-        **params,
-        "low_level": jax.tree_util.tree_map(jnp.asarray, theirs.params["low_level"]),
-    }
+    their_stats = theirs.obs_stats
+    low = restore_tree(params["low_level"], theirs.params.get("low_level", {}), where)
+    params = {**params, "low_level": jax.tree_util.tree_map(jnp.asarray, low)}
     mean, m2, count = dict(obs_stats.mean), dict(obs_stats.m2), dict(obs_stats.counts)
     keys = {stats_key(t.name, g, gs) for t in spec.tasks for g, gs in t.groups if LOW in gs.roles}
     for key in sorted(keys & set(mean)):
-        if key not in theirs.obs_stats.mean or theirs.obs_stats.mean[key].shape != mean[key].shape:
-            raise ValueError(
-                f"--low-level-from {source}: its low level saw no '{key}' of this size"
-            )
-        mean[key], m2[key] = theirs.obs_stats.mean[key], theirs.obs_stats.m2[key]
-        count[key] = theirs.obs_stats.counts[key]
+        if key not in their_stats.mean or np.shape(their_stats.mean[key]) != mean[key].shape:
+            raise UserError(where, f"its low level saw no '{key}' of this size")
+        mean[key], m2[key] = their_stats.mean[key], their_stats.m2[key]
+        count[key] = their_stats.counts[key]
     stats = jax.tree_util.tree_map(jnp.asarray, ObsStats(mean, m2, count))
     return params, stats
 
@@ -166,25 +190,46 @@ def _fresh_state(config: TrainConfig, fns: AgentFunctions) -> TrainState:
 
 
 def _resume(
-    ck: dict[str, Any], actor: Actor, config: TrainConfig
+    ck: dict[str, Any], actor: Actor, config: TrainConfig, fns: AgentFunctions, where: Path
 ) -> tuple[TrainState, ActorState, Progress]:
-    """The learner, actor and counters of checkpoint `ck`; the actor's tasks restored."""
-    state: TrainState = jax.tree_util.tree_map(jnp.asarray, ck["train_state"])
-    snapshots = ck["tasks"]
-    actor.tasks = {n: restore_task(t, snapshots[n]) for n, t in actor.tasks.items()}
-    actor_state = ck["actor"]
-    if any(s[0] == "none" for s in snapshots.values()):
+    """The learner, actor and counters of checkpoint `ck`, each restored into the structure a
+    fresh run of `config` has (the file's own structure is not trusted); the tasks restored."""
+    what = str(where)
+    key = jax.random.key(config.seed)
+    template = init_train_state(fns.networks, config.vmpo, key, config.train_low_level)
+    state = restore_tree(template, serialization.to_state_dict(ck["train_state"]), what)
+    state = jax.tree_util.tree_map(jnp.asarray, state)
+    try:
+        fresh = actor.initial_state(config.seed + ck["updates"])
+        saved = restore_tree(vars(fresh), ck["actor"], what, check_dtype=False)
+        restored = [restore_task(t, ck["tasks"][n]) for n, t in actor.tasks.items()]
+        window = _window_from(ck["window"])
+        progress = Progress(
+            ck["env_steps"], ck["updates"], ck["csv_rows"], ck["wall_s"], ck["next_eval"], window
+        )
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(what, f"unreadable actor, task or counters ({e!r})") from None
+    if all(restored):
+        actor_state = ActorState(**saved)
+    else:
         warnings.warn(
-            "a task can be neither pickled nor saved (get_state/set_state): the resumed run "
-            "restarts its episodes and is not identical to an uninterrupted one",
+            "a task has no get_state/set_state: the resumed run restarts its episodes and is "
+            "not identical to an uninterrupted one",
             stacklevel=3,
         )
-        fresh = actor.initial_state(config.seed + ck["updates"])
-        actor_state = dataclasses.replace(fresh, key=actor_state.key)
-    progress = Progress(
-        ck["env_steps"], ck["updates"], ck["csv_rows"], ck["wall_s"], ck["next_eval"], ck["window"]
-    )
+        actor_state = dataclasses.replace(fresh, key=saved["key"])
     return state, actor_state, progress
+
+
+def _window_from(window: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The metrics window of a checkpoint (the updates since the last metrics row)."""
+    if window is None:
+        return None
+    return {
+        "stats": [UnrollStats(**s) for s in window["stats"]],
+        "diag": [Diagnostics(**d) for d in window["diag"]],
+        "learn_s": float(window["learn_s"]),
+    }
 
 
 # ---------------------------------------------------------------------------------------------
@@ -231,15 +276,7 @@ def train(
     `tasks`/`eval_tasks` give several tasks that share one batch and one low level (their
     `num_envs` summing to `config.num_envs`), each with its own high level and value."""
     run_dir = Path(config.run_dir)
-    cfg_path = run_dir / "config.json"
-    ckpt_path = latest_checkpoint(run_dir)
-    if cfg_path.exists():
-        saved = run_config(run_dir)
-        if not resume:
-            raise FileExistsError(
-                f"{run_dir} already holds a run: pass resume=True (--resume) or another run_dir"
-            )
-        _check_resume_config(saved, config)
+    _check_run_dir(run_dir, config, resume)
     imitate = config.vmpo.imitation_weight > 0
     name = config.task_name
     if tasks is None:
@@ -255,16 +292,18 @@ def train(
     fns = agent_functions(config.network, spec, config.vmpo, config.train_low_level)
     actor = Actor(fns.networks, tasks)
     evaluations = _evaluations(config, eval_tasks)
-    # Written once the tasks are built, so a run that failed to start leaves no run directory.
-    run_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write(cfg_path, json.dumps(config_to_dict(config), indent=2).encode())
-    if resume and ckpt_path is not None:
-        state, actor_state, progress = _resume(load_checkpoint(ckpt_path), actor, config)
+    if resume:
+        clean_tmp(run_dir)
+        ckpt_path, ck = load_newest(run_dir)
+        state, actor_state, progress = _resume(ck, actor, config, fns, ckpt_path)
     else:
         state = _fresh_state(config, fns)
         actor_state = actor.initial_state(config.seed)
         next_eval = config.eval_every_steps if config.eval_every_steps > 0 else math.inf
         progress = Progress(next_eval=next_eval)
+    # Written once the run can start, so a run that failed to start leaves no run directory.
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write(run_dir / "config.json", json.dumps(config_to_dict(config), indent=2).encode())
     print(
         f"comic train: {config.network.architecture} low level, D={config.network.latent_size}, "
         f"beta={config.vmpo.beta}, parameters {param_counts(state.params)}"

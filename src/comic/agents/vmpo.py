@@ -45,6 +45,7 @@ from comic.agents.spec import (
     concat_rows,
     split_rows,
 )
+from comic.errors import OptionError, require_finite
 from comic.tasks.types import LOW
 
 
@@ -115,12 +116,13 @@ class VMPOConfig:
     environment steps."""
 
     def __post_init__(self) -> None:
+        require_finite(self)
         if not 0.0 <= self.discount <= 1.0:
-            raise ValueError(f"discount must be in [0, 1], got {self.discount}")
+            raise OptionError("discount", self.discount, "must be in [0, 1]")
         if not 0.0 <= self.lambda_ <= 1.0:
-            raise ValueError(f"lambda_ must be in [0, 1], got {self.lambda_}")
+            raise OptionError("lambda_", self.lambda_, "must be in [0, 1]")
         if not 0.0 < self.top_k_fraction <= 1.0:
-            raise ValueError(f"top_k_fraction must be in (0, 1], got {self.top_k_fraction}")
+            raise OptionError("top_k_fraction", self.top_k_fraction, "must be in (0, 1]")
         for name in (
             "epsilon_temperature",
             "epsilon_mean",
@@ -133,15 +135,15 @@ class VMPOConfig:
             "max_grad_norm",
         ):
             if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+                raise OptionError(name, getattr(self, name), "must be > 0")
         for name in ("beta", "product_kl_weight", "value_loss_weight", "imitation_weight"):
             if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+                raise OptionError(name, getattr(self, name), "must be >= 0")
         for name in ("target_period", "epochs", "minibatches"):
             if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+                raise OptionError(name, getattr(self, name), "must be >= 1")
         if self.imitation_updates < 0:
-            raise ValueError(f"imitation_updates must be >= 0, got {self.imitation_updates}")
+            raise OptionError("imitation_updates", self.imitation_updates, "must be >= 0")
 
     def imitation_weight_at(self, step: chex.Array) -> chex.Array:
         """The imitation weight after `step` learner steps (linear decay, see `imitation_updates`)."""

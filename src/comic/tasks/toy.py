@@ -99,6 +99,27 @@ class ToyTrackingTask:
         self._frame = np.zeros(num_envs, np.int64)
         self._start = np.zeros(num_envs, np.int64)
 
+    _STATE = ("_pos", "_vel", "_clip", "_frame", "_start")
+
+    def get_state(self) -> dict:
+        """Everything the next steps depend on, as plain arrays and the random generator's state;
+        `set_state` on a task of the same config continues exactly."""
+        return {
+            **{name: getattr(self, name).copy() for name in self._STATE},
+            "rng": self._rng.bit_generator.state,
+        }
+
+    def set_state(self, state: dict) -> None:
+        """Continue from a `get_state` snapshot."""
+        for name in self._STATE:
+            want = getattr(self, name)
+            got = np.asarray(state[name])
+            if got.shape != want.shape:
+                raise ValueError(f"snapshot's {name} is {got.shape}, this task's {want.shape}")
+            setattr(self, name, got.astype(want.dtype, copy=True))
+        self._rng = np.random.default_rng()
+        self._rng.bit_generator.state = state["rng"]
+
     # ---------------------------------------------------------------------------------------------
     def _start_episodes(self, mask: np.ndarray) -> None:
         n = int(mask.sum())
