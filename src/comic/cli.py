@@ -62,6 +62,8 @@ def render(
     """
     from pathlib import Path
 
+    from comic.errors import check_output_dir, check_output_file
+
     if (playback is None) == (run is None):
         raise SystemExit("error: comic render takes one of --playback CLIP or --run RUN")
     if playback is not None:
@@ -71,10 +73,12 @@ def render(
             raise SystemExit("error: --ghost-offset goes with --run, not --playback")
         from comic.viz.render import playback as play
 
+        check_output_file(out or "playback.mp4", "--out")
         play(playback, Path(out or "playback.mp4"), data=data, width=width, height=height)
         return
     from comic.viz.render import policy_videos
 
+    check_output_dir(out or Path(str(run)) / "videos", "--out")
     try:
         policy_videos(run, clip, out, checkpoint, width, height, ghost_offset)  # type: ignore[arg-type]
     except (FileNotFoundError, ValueError) as e:
@@ -86,6 +90,7 @@ COMMANDS = {
     "eval": None,
     "render": None,
     "data": ("list", "import", "show", "export"),
+    "checkpoint": ("convert",),
     "bench": BENCHMARKS,
 }
 """Command names (and subcommand names of groups), known without importing anything heavy."""
@@ -100,6 +105,10 @@ def _command(name: str) -> object:
         return eval_cli
     if name == "render":
         return render
+    if name == "checkpoint":
+        from comic.agents.checkpoints import convert_checkpoints
+
+        return {"convert": convert_checkpoints}
     if name == "data":
         from comic import data_commands as data
 
@@ -113,11 +122,19 @@ def _command(name: str) -> object:
 
 
 def main(argv: list[str] | None = None) -> None:
+    """`comic ARGV`: a user's mistake (`comic.errors.UserError`) prints one line and exits 1 or 2."""
+    from comic.errors import UserError, error_line
+
+    try:
+        _main(sys.argv[1:] if argv is None else argv)
+    except UserError as e:
+        print(error_line(e), file=sys.stderr)
+        sys.exit(e.status)
+
+
+def _main(argv: list[str]) -> None:
     import tyro
 
-    from comic.errors import ClipError
-
-    argv = sys.argv[1:] if argv is None else argv
     if not argv or argv[0] not in COMMANDS:
         print("usage: comic {" + ",".join(COMMANDS) + "} ...\n")
         for g, subs in COMMANDS.items():
@@ -132,22 +149,14 @@ def main(argv: list[str] | None = None) -> None:
     if argv[0] == "train":
         from comic.agents.commands import train_cli
 
-        try:
-            train_cli(argv[1:])
-        except ClipError as e:
-            print(f"error: {e}", file=sys.stderr)
-            sys.exit(1)
+        train_cli(argv[1:])
         return
     command = _command(argv[0])
     prog = f"comic {argv[0]}"
-    try:
-        if isinstance(command, dict):
-            tyro.extras.subcommand_cli_from_dict(command, args=argv[1:], prog=prog)
-        else:
-            tyro.cli(command, args=argv[1:], prog=prog)  # type: ignore[call-overload]
-    except ClipError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(1)
+    if isinstance(command, dict):
+        tyro.extras.subcommand_cli_from_dict(command, args=argv[1:], prog=prog)
+    else:
+        tyro.cli(command, args=argv[1:], prog=prog)  # type: ignore[call-overload]
 
 
 if __name__ == "__main__":

@@ -15,7 +15,7 @@ from typing import Annotated, Literal
 import tyro
 
 from comic.body import Body, load_body
-from comic.errors import ClipError
+from comic.errors import ClipError, check_output_dir, check_output_file
 from comic.mocap.cleanup import Cleanup, parse_frame_range
 from comic.mocap.clip import CLIP_SUFFIX, Clip, save_clip
 from comic.mocap.data import open_clip, open_library
@@ -123,6 +123,7 @@ def import_clips(
         strict: Fail (write nothing) when a clip is out of bounds, instead of warning.
         overwrite: Replace clip files already in --out.
     """
+    check_output_dir(out, "--out")
     options = _ImportOptions(format, load_body(body), subset, dt, frames, fps, joint_map,
                              keep_rest_pose)  # fmt: skip
     clips = _import_all(paths, options)
@@ -287,6 +288,7 @@ def export_clips(
     """
     from comic.mocap.dm_control_h5 import export_h5
 
+    check_output_file(out, "--out")
     lib = args.library()
     export_h5(lib, out, load_body(args.body))
     print(f"wrote {len(lib)} clips ({lib.total_duration:.1f} s) to {out}")

@@ -1,6 +1,10 @@
 """Errors that users see: each names the file or option and what is wrong with it. `comic.cli.main`
 prints any of them as one line, `error: <what> <where>: <why>`, and exits with `status`."""
 
+from __future__ import annotations
+
+from pathlib import Path
+
 
 class UserError(Exception):
     """A mistake of the user's (a bad option, path, run directory or checkpoint), not a bug."""
@@ -25,9 +29,10 @@ class CheckpointError(UserError, ValueError):
     """A checkpoint file or run directory cannot be read: missing, truncated, corrupt, a pickle."""
 
 
-class OptionError(UserError, ValueError):
+class OptionError(UserError):
     """A configuration value out of its range: `where` is the field's name (the command line's
-    option names it `--field-name`), `value` its value."""
+    option names it `--field-name`), `value` its value. No ValueError, which tyro would catch
+    and draw as a box of its own."""
 
     status = 2
 
@@ -37,6 +42,20 @@ class OptionError(UserError, ValueError):
 
     def __str__(self) -> str:
         return f"{self.field} {self.problem}, got {self.value!r}"
+
+    @property
+    def option(self) -> str:
+        """The command-line option of the field (`total_steps` is `--steps`)."""
+        return "--" + {"total_steps": "steps"}.get(self.field, self.field).strip("_").replace(
+            "_", "-"
+        )
+
+
+def error_line(e: UserError) -> str:
+    """The line a command prints for `e`: `error: <what> <where>: <why>`."""
+    if isinstance(e, OptionError):
+        return f"error: {e.option} {e.value}: {e.problem}"
+    return f"error: {e}"
 
 
 def require_finite(options: object) -> None:
@@ -57,3 +76,35 @@ class RunError(UserError, ValueError):
 
 class RunExistsError(UserError, FileExistsError):
     """A fresh run asked for in a directory that holds a run's checkpoints (they would be lost)."""
+
+
+def _check_writable_dir(directory: Path, where: str) -> None:
+    """Refuse unless files can be created in `directory` (or in the ancestor it would be made in)."""
+    import tempfile
+
+    existing = directory
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise UserError(where, f"{existing} is a file, not a directory")
+    try:
+        with tempfile.TemporaryFile(dir=existing):
+            pass
+    except OSError as e:
+        raise UserError(where, f"cannot write in {existing} ({e.strerror})") from None
+
+
+def check_output_file(path: str | Path, option: str) -> None:
+    """Refuse an output file `path` (the value of `option`) that is a directory or unwritable."""
+    path = Path(path)
+    if path.is_dir():
+        raise UserError(f"{option} {path}", "is a directory, not a file")
+    _check_writable_dir(path.parent, f"{option} {path}")
+
+
+def check_output_dir(path: str | Path, option: str) -> None:
+    """Refuse an output directory `path` (the value of `option`) that is a file or unwritable."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise UserError(f"{option} {path}", "is a file, not a directory")
+    _check_writable_dir(path, f"{option} {path}")

@@ -151,6 +151,7 @@ def test_a_low_level_of_other_network_options_is_refused(lib2020, stand_register
     )  # fmt: skip
     with pytest.raises(ValueError, match=r"network options differ .*'latent_size': \(8, 4\)"):
         tr.train(config)
+    assert not (tmp_path / "stand").exists()  # a run that failed to start leaves no directory
 
 
 # ---------------------------------------------------------------------------------------------

@@ -10,6 +10,7 @@ import pytest
 from comic.agents import networks as nw
 from comic.agents import spec as sp
 from comic.agents.distributions import Gaussian, Mixture
+from comic.errors import OptionError
 from comic.tasks.types import HIGH, LOW, VALUE, ObsGroup
 
 
@@ -128,9 +129,9 @@ def test_value_heads_and_clip_one_hot():
 
 
 def test_config_validation():
-    with pytest.raises(ValueError, match="architecture"):
+    with pytest.raises(OptionError, match="architecture"):
         nw.NetworkConfig(architecture="transformer")  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="latent_size"):
+    with pytest.raises(OptionError, match="latent_size"):
         nw.NetworkConfig(latent_size=0)
 
 

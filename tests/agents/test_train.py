@@ -19,6 +19,7 @@ from comic.agents.config import TrainConfig, config_from_dict, config_to_dict
 from comic.agents.networks import NetworkConfig, make_networks
 from comic.agents.spec import init_obs_stats, spec_from_task
 from comic.agents.vmpo import VMPOConfig
+from comic.errors import OptionError
 from comic.tasks.toy import ToyTaskConfig, ToyTrackingTask
 from comic.tasks.tracking import TrackingConfig, TrackingTaskConfig
 
@@ -184,7 +185,7 @@ def test_config_json_round_trip_and_validation(tmp_path):
         config_from_dict(current)
     with pytest.raises(ValueError, match="format version 9"):
         config_from_dict({**config_to_dict(cfg), "version": 9})
-    with pytest.raises(ValueError, match="num_envs"):
+    with pytest.raises(OptionError, match="num_envs"):
         _config(tmp_path, num_envs=0)
 
 
@@ -245,7 +246,7 @@ def test_minibatch_epochs_are_deterministic_and_take_more_steps(tmp_path):
     leaves = zip(jax.tree_util.tree_leaves(pa), jax.tree_util.tree_leaves(one), strict=True)
     assert any(not np.array_equal(x, y) for x, y in leaves)
     assert all(np.isfinite(x).all() for x in jax.tree_util.tree_leaves(pa))
-    with pytest.raises(ValueError, match="minibatches must be >= 1"):
+    with pytest.raises(OptionError, match="minibatches must be >= 1"):
         VMPOConfig(minibatches=0)
 
 

@@ -12,6 +12,7 @@ import pytest
 
 from comic.agents import distributions as d
 from comic.agents import losses, vmpo
+from comic.errors import OptionError
 
 
 def _raw(x: float) -> jnp.ndarray:
@@ -158,9 +159,9 @@ def test_value_loss_per_term():
 
 
 def test_config_validation():
-    with pytest.raises(ValueError, match="top_k_fraction"):
+    with pytest.raises(OptionError, match="top_k_fraction"):
         vmpo.VMPOConfig(top_k_fraction=0.0)
-    with pytest.raises(ValueError, match="discount"):
+    with pytest.raises(OptionError, match="discount"):
         vmpo.VMPOConfig(discount=1.5)
 
 
@@ -169,9 +170,9 @@ def test_imitation_weight_decays_linearly_to_zero():
     assert [float(cfg.imitation_weight_at(s)) for s in (0, 25, 100, 400)] == [2.0, 1.5, 0.0, 0.0]
     never = vmpo.VMPOConfig(imitation_weight=0.5, imitation_updates=0)
     assert float(never.imitation_weight_at(10**6)) == 0.5
-    with pytest.raises(ValueError, match="imitation_weight"):
+    with pytest.raises(OptionError, match="imitation_weight"):
         vmpo.VMPOConfig(imitation_weight=-1.0)
-    with pytest.raises(ValueError, match="imitation_updates"):
+    with pytest.raises(OptionError, match="imitation_updates"):
         vmpo.VMPOConfig(imitation_updates=-1)
 
 

@@ -30,6 +30,7 @@ import jax
 import msgpack
 import numpy as np
 from flax import serialization
+from tyro.conf import Positional
 
 from comic.agents.config import TrainConfig, config_from_dict
 from comic.errors import CheckpointError, UserError
@@ -246,16 +247,17 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
 def run_config(run_dir: str | Path) -> TrainConfig:
     """The config saved in the run directory `run_dir` (its config.json)."""
     run_dir = Path(run_dir)
+    where = f"run directory {run_dir}"
     if not run_dir.exists():
-        raise UserError(run_dir, "no such run directory")
+        raise UserError(where, "does not exist")
     if not run_dir.is_dir():
-        raise UserError(run_dir, "a file, not a run directory")
+        raise UserError(where, "is a file")
     cfg_path = run_dir / "config.json"
     if not cfg_path.exists():
-        raise UserError(run_dir, "no config.json: not a comic run directory")
+        raise UserError(where, "holds no config.json (not a comic run directory)")
     try:
         return config_from_dict(json.loads(cfg_path.read_text()))
-    except (ValueError, TypeError) as e:
+    except (ValueError, TypeError, UserError) as e:
         raise UserError(cfg_path, f"unreadable ({e})") from None
 
 
@@ -266,7 +268,9 @@ def load_newest(run_dir: str | Path) -> tuple[Path, dict[str, Any]]:
     if not found:
         if checkpoint_files(run_dir, OLD_SUFFIX):
             read_checkpoint_file(checkpoint_files(run_dir, OLD_SUFFIX)[-1])  # raises, with the hint
-        raise CheckpointError(run_dir, "the run saved no checkpoint")
+        raise CheckpointError(
+            f"run directory {run_dir}", "holds no checkpoint (the run saved none)"
+        )
     for i, path in enumerate(reversed(found)):
         try:
             return path, load_checkpoint(path)
@@ -290,3 +294,35 @@ def load_run(
 def json_safe(d: dict[str, Any]) -> dict[str, Any]:
     """NaN and infinities as null, so the output is strict JSON."""
     return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
+
+
+def convert_checkpoints(run: Positional[str], trust_pickle: bool = False) -> None:
+    """Rewrite the pickle checkpoints (step_*.pkl) of an earlier comic in a run directory as
+    checkpoints of this format, beside them. Unpickling runs whatever code a file holds: convert
+    only checkpoints you made yourself or trust.
+
+    Args:
+      run: the run directory.
+      trust_pickle: required: you trust the pickles (they are loaded with `pickle.load`).
+    """
+    import pickle
+
+    run_config(run)
+    old = checkpoint_files(run, OLD_SUFFIX)
+    if not old:
+        raise CheckpointError(run, "no pickle checkpoints (step_*.pkl) to convert")
+    if not trust_pickle:
+        raise CheckpointError(
+            run, "loading pickle checkpoints runs any code they hold: pass --trust-pickle if "
+            "you trust them"
+        )  # fmt: skip
+    for path in old:
+        with open(path, "rb") as f:
+            payload = pickle.load(f)  # trusted by the user's --trust-pickle
+        for name, (kind, data) in list(payload["tasks"].items()):
+            if kind == "pickle":
+                task = pickle.loads(data)
+                payload["tasks"][name] = task_snapshot(task)
+        new = save_checkpoint(Path(run), payload, keep=len(old) + len(checkpoint_files(run)))
+        print(f"converted {path} -> {new}")
+    print(f"the .pkl files are no longer read; delete them once {run} resumes")

@@ -18,6 +18,7 @@ from tyro.conf import OmitArgPrefixes, Positional
 from comic.agents.checkpoints import json_safe, latest_checkpoint, run_config
 from comic.agents.config import TrainConfig
 from comic.agents.evaluation import evaluate
+from comic.errors import OptionError
 from comic.tasks import registry
 
 DESCRIPTION = """Learn a skill space by V-MPO (paper section 3): by default, by tracking motion capture.
@@ -123,6 +124,8 @@ def eval_cli(
       per_clip: also each clip's tracked fraction and reward per step from its first frame
         (the task's fixed evaluations, environment by environment: clip/<name>/...).
     """
+    if num_envs is not None and num_envs < 1:
+        raise OptionError("num_envs", num_envs, "must be >= 1")
     out = evaluate(run, checkpoint=checkpoint, num_envs=num_envs, seed=seed, per_clip=per_clip)
     for k, v in out.items():
         print(f"{k:32s} {v:.4f}")

@@ -56,7 +56,7 @@ from comic.agents.learner import init_train_state
 from comic.agents.networks import Params, param_counts
 from comic.agents.spec import AgentSpec, ObsStats, init_obs_stats, spec_from_tasks, stats_key
 from comic.agents.vmpo import Diagnostics, TrainState
-from comic.errors import CheckpointError, RunError, RunExistsError, UserError
+from comic.errors import CheckpointError, RunError, RunExistsError
 from comic.tasks import registry
 from comic.tasks.types import LOW, BatchedTask
 
@@ -155,11 +155,11 @@ def load_low_level(
     elif source.is_file():
         saved, ck = run_config(source.parent.parent), load_checkpoint(source)
     else:
-        raise UserError(where, "no such run directory or checkpoint file")
+        raise RunError(where, "no such run directory or checkpoint file")
     if saved.network != config.network:
         a, b = dataclasses.asdict(saved.network), dataclasses.asdict(config.network)
         diff = {k: (a[k], b[k]) for k in a if a[k] != b[k]}
-        raise UserError(where, f"its network options differ from this run's (theirs, ours): {diff}")
+        raise RunError(where, f"its network options differ from this run's (theirs, ours): {diff}")
     theirs: TrainState = ck["train_state"]
     their_stats = theirs.obs_stats
     low = restore_tree(params["low_level"], theirs.params.get("low_level", {}), where)
@@ -168,7 +168,7 @@ def load_low_level(
     keys = {stats_key(t.name, g, gs) for t in spec.tasks for g, gs in t.groups if LOW in gs.roles}
     for key in sorted(keys & set(mean)):
         if key not in their_stats.mean or np.shape(their_stats.mean[key]) != mean[key].shape:
-            raise UserError(where, f"its low level saw no '{key}' of this size")
+            raise RunError(where, f"its low level saw no '{key}' of this size")
         mean[key], m2[key] = their_stats.mean[key], their_stats.m2[key]
         count[key] = their_stats.counts[key]
     stats = jax.tree_util.tree_map(jnp.asarray, ObsStats(mean, m2, count))
