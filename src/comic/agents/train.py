@@ -118,7 +118,8 @@ def _check_run_dir(run_dir: Path, config: TrainConfig, resume: bool) -> None:
             )
     elif has_checkpoints(run_dir):
         raise RunExistsError(
-            run_dir, "already holds a run: continue it with --resume, or choose another --run-dir"
+            f"--run-dir {run_dir}",
+            "already holds a run: continue it with --resume, or choose another --run-dir",
         )
     elif has_config:
         print(

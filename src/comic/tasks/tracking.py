@@ -27,6 +27,7 @@ import mujoco
 import numpy as np
 from tyro.conf import Suppress
 
+from comic.errors import ClipError
 from comic.mocap.data import DEFAULT_DATA, open_library
 from comic.mocap.library import ClipLibrary
 from comic.tasks import registry, rewards
@@ -228,9 +229,10 @@ class TrackingTask(WalkerTask):
         self.max_ref_step = int(self.ref_steps[-1])
         self._start_counts = start_counts(self.ref.num_frames, self.max_ref_step, config.min_steps)
         if self._start_counts.sum() == 0:
-            raise ValueError(
+            raise ClipError(
+                "the clips",
                 f"no clip has more than max(ref_steps) + min_steps = "
-                f"{self.max_ref_step + config.min_steps} frames: nowhere to start an episode"
+                f"{self.max_ref_step + config.min_steps} frames: nowhere to start an episode",
             )
         self._last_step = self.ref.num_frames - self.max_ref_step - 1
         self._obs_order = self.body.actuator_joint_ids
@@ -488,7 +490,10 @@ def build(options: TrackingTaskConfig, num_envs: int, learner_groups: bool = Fal
     config = dataclasses.replace(
         options.tracking, num_envs=num_envs, reference_action=learner_groups
     )
-    return TrackingTask(library, config)
+    try:
+        return TrackingTask(library, config)
+    except ClipError as e:  # say which option gave the clips
+        raise ClipError(f"--data {options.data}", e.problem) from None
 
 
 def whole_clip_task(task: TrackingTask) -> TrackingTask:

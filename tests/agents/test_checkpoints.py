@@ -1,0 +1,274 @@
+"""Runs that never lose work: checkpoints of plain data only (a pickle is refused, its code never
+runs), resume past a corrupt newest checkpoint, from a moved directory, from converted pickles,
+exactly; and one error line, with nothing written or lost, for each bad input of a table."""
+
+from __future__ import annotations
+
+import hashlib
+import pickle
+import shutil
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from comic.agents import checkpoints as ckpt
+from comic.agents import train as tr
+from comic.cli import main
+
+CMU = Path(__file__).parents[1] / "data" / "cmu"
+TOY = ["--task", "toy", "--num-envs", "8", "--unroll-length", "8", "--eval-every-steps", "128",
+       "--eval-envs", "4", "--log-every-updates", "1", "--seed", "3", "--width", "16",
+       "--latent-size", "4", "--no-progress"]  # fmt: skip
+CK64, CK128 = "step_000000000064.msgpack", "step_000000000128.msgpack"
+
+
+def _train(run_dir: Path, steps: int, *extra: str) -> None:
+    main(["train", *TOY, "--run-dir", str(run_dir), "--steps", str(steps), *extra])
+
+
+class SideEffect:
+    """Unpickling it creates the file `marker`: the code a shared pickle could run."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (Path.touch, (self.marker,))
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> Path:
+    """run/: a toy run stopped at 64 steps and resumed to 128 (checkpoints at both);
+    straight/: the same run to 192 steps; short/: a clip directory of one 8-frame clip."""
+    root = tmp_path_factory.mktemp("runs")
+    _train(root / "run", 64)
+    main(["train", "--run-dir", str(root / "run"), "--resume", "--steps", "128"])
+    _train(root / "straight", 192)
+    main(["data", "import", "bvh", str(CMU / "09_01.bvh"), "--out", str(root / "short"),
+          "--frames", "0:8"])  # fmt: skip
+    return root
+
+
+def _newest(run_dir: Path) -> dict:
+    return ckpt.load_checkpoint(ckpt.latest_checkpoint(run_dir))
+
+
+def _same_run(a: Path, b: Path) -> None:
+    """Two runs' newest checkpoints are equal in every learner array, and their metrics rows."""
+    ca, cb = _newest(a), _newest(b)
+    assert ca["env_steps"] == cb["env_steps"]
+    jax.tree_util.tree_map(np.testing.assert_array_equal, ca["train_state"], cb["train_state"])
+    timing = {
+        "wall_s",
+        "steps_per_s",
+        "time/physics_frac",
+        "time/inference_frac",
+        "time/learn_frac",
+    }
+
+    def rows(d: Path) -> list[list[str]]:
+        lines = [line.split(",") for line in (d / "metrics.csv").read_text().splitlines()]
+        keep = [i for i, c in enumerate(lines[0]) if c not in timing]
+        return [[r[i] for i in keep] for r in lines]
+
+    assert rows(a) == rows(b)
+
+
+def test_checkpoint_files_hold_plain_data_and_resume_exactly(runs, tmp_path, capsys):
+    """The run stopped at 64 and resumed equals the straight run; so does one moved elsewhere
+    and resumed from there (its stale temporary files cleaned), and one whose newest checkpoint
+    is truncated (it resumes from the previous one, saying so)."""
+    run = runs / "run"
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == [CK64, CK128]
+    assert ckpt.read_checkpoint_file(run / "checkpoints" / CK128)["env_steps"] == 128
+    moved = tmp_path / "elsewhere" / "moved"
+    shutil.copytree(run, moved)
+    (moved / "checkpoints" / f"{CK128}.tmp").write_bytes(b"partial")
+    (moved / "metrics.csv.tmp").write_bytes(b"partial")
+    main(["train", "--run-dir", str(moved), "--resume", "--steps", "192"])
+    assert not list(moved.rglob("*.tmp"))
+    _same_run(moved, runs / "straight")
+
+    broken = tmp_path / "broken"
+    shutil.copytree(run, broken)
+    newest = broken / "checkpoints" / CK128
+    newest.write_bytes(newest.read_bytes()[:1000])
+    capsys.readouterr()
+    main(["train", "--run-dir", str(broken), "--resume", "--steps", "192"])
+    err = capsys.readouterr().err
+    assert (
+        f"warning: {newest}: truncated or corrupt (1000 bytes; checksum mismatch); using the "
+        f"previous checkpoint {CK64}" in err
+    )
+    _same_run(broken, runs / "straight")
+
+
+def _old_pickle_writer(run_dir, payload, keep):
+    """The checkpoint writer of earlier comics: a pickle, the toy task pickled whole."""
+    d = Path(run_dir) / "checkpoints"
+    d.mkdir(parents=True, exist_ok=True)
+    task = payload["tasks"]["toy"]
+    payload = {**payload, "tasks": {"toy": ("pickle", pickle.dumps(_task_of(task)))}}
+    path = d / f"step_{payload['env_steps']:012d}.pkl"
+    path.write_bytes(pickle.dumps(jax.device_get(payload)))
+    return path
+
+
+def _task_of(snapshot):
+    from comic.tasks.toy import ToyTrackingTask
+
+    task = ToyTrackingTask(8)
+    task.set_state(snapshot[1])
+    return task
+
+
+def test_old_pickles_are_refused_and_convert_on_request(runs, tmp_path, capsys, monkeypatch):
+    old = tmp_path / "old"
+    with monkeypatch.context() as m:
+        m.setattr(tr, "save_checkpoint", _old_pickle_writer)
+        _train(old, 64)
+    assert [p.name for p in (old / "checkpoints").iterdir()] == ["step_000000000064.pkl"]
+    with pytest.raises(SystemExit):
+        main(["train", "--run-dir", str(old), "--resume", "--steps", "192"])
+    assert "comic checkpoint convert" in capsys.readouterr().err
+    main(["checkpoint", "convert", str(old), "--trust-pickle"])
+    assert f"converted {old}/checkpoints/step_000000000064.pkl" in capsys.readouterr().out
+    main(["train", "--run-dir", str(old), "--resume", "--steps", "192"])
+    _same_run(old, runs / "straight")
+
+
+def test_a_crafted_checkpoint_never_runs_its_code(runs, tmp_path, capsys):
+    """A pickle with a side effect, as an old checkpoint, renamed as a new one, or inside a new
+    one as an old-style pickled task: refused or ignored, and the side effect never happens."""
+    marker = tmp_path / "ran"
+    bait = pickle.dumps({"train_state": SideEffect(marker), "env_steps": 0})
+    pickle.loads(bait)
+    assert marker.exists()  # the bait works: unpickling it runs its code
+    marker.unlink()
+    for name, data in [("step_000000000064.pkl", bait), (CK64, bait)]:
+        run = tmp_path / name
+        (run / "checkpoints").mkdir(parents=True)
+        shutil.copy(runs / "run" / "config.json", run)
+        (run / "checkpoints" / name).write_bytes(data)
+        for argv in (["eval", str(run)], ["train", "--run-dir", str(run), "--resume"],
+                     ["train", *TOY, "--run-dir", str(tmp_path / "t"), "--low-level-from",
+                      str(run)]):  # fmt: skip
+            with pytest.raises(SystemExit) as e:
+                main(argv)
+            assert e.value.code == 1 and not marker.exists()
+            err = capsys.readouterr().err
+            assert err.startswith("error: ") and len(err.splitlines()) == 1, err
+    # a checkpoint of this format whose task snapshot is a pickle: the task is reset, not loaded
+    inside = tmp_path / "inside"
+    shutil.copytree(runs / "run", inside)
+    path = inside / "checkpoints" / CK128
+    tree = ckpt.read_checkpoint_file(path)
+    tree["tasks"] = {"toy": ["pickle", pickle.dumps(SideEffect(marker))]}
+    ckpt.write_checkpoint_file(path, tree)
+    with pytest.warns(UserWarning, match="restarts its episodes"):
+        main(["train", "--run-dir", str(inside), "--resume", "--steps", "192"])
+    assert not marker.exists()
+
+
+def _snapshot(root: Path) -> dict[str, str]:
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else "d"
+        for p in sorted(root.rglob("*"))
+    }
+
+
+PICKLE_HINT = (
+    "a pickle checkpoint of an earlier comic (loading it could run code in it); if you trust it, "
+    "convert the run's checkpoints with: comic checkpoint convert pickled --trust-pickle"
+)
+BAD_INPUTS = [
+    (["train", "--task", "toy", "--num-envs", "0"], "--num-envs 0: must be >= 1", 2),
+    (["train", "--task", "toy", "--latent-size", "0"], "--latent-size 0: must be >= 1", 2),
+    (["train", "--task", "toy", "--beta", "-1"], "--beta -1.0: must be >= 0", 2),
+    (["train", "--task", "toy", "--beta", "nan"], "--beta nan: must be a finite number", 2),
+    (["train", "--task", "toy", "--steps", "-5"], "--steps -5: must be >= 1", 2),
+    (["train", "--task", "toy", "--unroll-length", "0"], "--unroll-length 0: must be >= 1", 2),
+    (["train", "--task", "toy", "--seed", "-1"], "--seed -1: must be >= 0", 2),
+    (["train", "--task", "toy", "--checkpoint-minutes", "inf"],
+     "--checkpoint-minutes inf: must be a finite number", 2),
+    (["train", "--task", "toy", "--run-dir", "afile"], "--run-dir afile: a file, not a directory", 1),
+    (["train", "--task", "toy", "--run-dir", "run"],
+     "--run-dir run: already holds a run: continue it with --resume, or choose another --run-dir", 1),
+    (["train", "--resume", "--run-dir", "missing"],
+     "--resume missing: no run there to resume (no config.json)", 1),
+    (["train", "--resume", "--run-dir", "nockpt"], "--resume nockpt: the run saved no checkpoint "
+     "to resume from; start it again without --resume", 1),
+    (["train", "--resume", "--run-dir", "run", "--seed", "9"],
+     "--resume run: options differ from the run's config.json in ['seed']", 1),
+    (["train", "--resume", "--run-dir", "pickled"],
+     f"pickled/checkpoints/step_000000000064.pkl: {PICKLE_HINT}", 1),
+    (["train", "--task", "toy", "--run-dir", "new", "--low-level-from", "missing"],
+     "--low-level-from missing: no such run directory or checkpoint file", 1),
+    (["train", "--data", "short", "--num-envs", "2", "--run-dir", "new"], "--data short: no clip "
+     "has more than max(ref_steps) + min_steps = 10 frames: nowhere to start an episode", 1),
+    (["eval", "missing"], "run directory missing: does not exist", 1),
+    (["eval", "empty"], "run directory empty: holds no config.json (not a comic run directory)", 1),
+    (["eval", "afile"], "run directory afile: is a file", 1),
+    (["eval", "nockpt"], "run directory nockpt: holds no checkpoint (the run saved none)", 1),
+    (["eval", "trunc"], "trunc/checkpoints/step_000000000128.msgpack: truncated or corrupt "
+     "(100 bytes; checksum mismatch)", 1),
+    (["eval", "run", "--num-envs", "0"], "--num-envs 0: must be >= 1", 2),
+    (["eval", "run", "--checkpoint", "run/nope.msgpack"],
+     "run/nope.msgpack: no such checkpoint file", 1),
+    (["eval", "pickled"], f"pickled/checkpoints/step_000000000064.pkl: {PICKLE_HINT}", 1),
+    (["eval", "run", "--checkpoint", "run/config.json"],
+     "run/config.json: not a comic checkpoint (its first bytes are not the header)", 1),
+    (["checkpoint", "convert", "pickled"], "pickled: loading pickle checkpoints runs any code "
+     "they hold: pass --trust-pickle if you trust them", 1),
+    (["checkpoint", "convert", "run", "--trust-pickle"],
+     "run: no pickle checkpoints (step_*.pkl) to convert", 1),
+    (["data", "export", "--out", "empty"], "--out empty: is a directory, not a file", 1),
+    (["data", "export", "--out", "afile/x.h5"], "--out afile/x.h5: afile is a file, not a directory", 1),
+    (["data", "export", "--out", "/proc/x.h5"], "--out /proc/x.h5: cannot write in /proc (", 1),
+    (["data", "import", "bvh", str(CMU / "09_01.bvh"), "--out", "afile"],
+     "--out afile: is a file, not a directory", 1),
+    (["render", "--playback", "deepmimic_backflip", "--out", "empty"],
+     "--out empty: is a directory, not a file", 1),
+    (["render", "--run", "run", "--out", "afile"], "--out afile: is a file, not a directory", 1),
+]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def workspace(runs, tmp_path_factory) -> Path:
+    """A directory of good and bad inputs: run/ (a toy run), empty/, afile, nockpt/ (a config,
+    no checkpoint), trunc/ (its one checkpoint truncated), pickled/ (an old pickle checkpoint
+    with a side effect), short/ (clips too short to track)."""
+    ws = tmp_path_factory.mktemp("ws")
+    shutil.copytree(runs / "run", ws / "run")
+    shutil.copytree(runs / "short", ws / "short")
+    (ws / "empty").mkdir()
+    (ws / "afile").write_text("not a run\n")
+    (ws / "nockpt").mkdir()
+    shutil.copy(ws / "run" / "config.json", ws / "nockpt")
+    shutil.copytree(ws / "run", ws / "trunc")
+    (ws / "trunc" / "checkpoints" / CK64).unlink()
+    trunc = ws / "trunc" / "checkpoints" / CK128
+    trunc.write_bytes(trunc.read_bytes()[:100])
+    (ws / "pickled" / "checkpoints").mkdir(parents=True)
+    shutil.copy(ws / "run" / "config.json", ws / "pickled")
+    bait = pickle.dumps({"train_state": SideEffect(ws / "ran"), "env_steps": 64})
+    (ws / "pickled" / "checkpoints" / "step_000000000064.pkl").write_bytes(bait)
+    return ws
+
+
+@pytest.mark.parametrize("argv,line,status", BAD_INPUTS, ids=[" ".join(c[0]) for c in BAD_INPUTS])
+def test_a_bad_input_gets_one_error_line_and_nothing_changes(
+    workspace, argv, line, status, capsys, monkeypatch
+):
+    monkeypatch.chdir(workspace)
+    before = _snapshot(workspace)
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    err = capsys.readouterr().err
+    assert e.value.code == status, err
+    assert len(err.strip().splitlines()) == 1 and err.startswith(f"error: {line}"), err
+    if not line.endswith("("):
+        assert err == f"error: {line}\n"
+    assert _snapshot(workspace) == before  # nothing written, nothing lost, no code run
