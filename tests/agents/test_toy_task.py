@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from comic.tasks.toy import REWARD_WEIGHTS, ToyTaskConfig, ToyTrackingTask, position_reward
 
@@ -62,3 +63,21 @@ def test_large_error_terminates_without_truncation():
     assert not ts.terminated[1]
     assert ts.info["termination_error"][0] > 0.05
     assert position_reward(np.array([0.1]))[0] == np.exp(-1.0)
+
+
+def test_get_state_set_state_continues_exactly():
+    """A task given another's snapshot steps exactly as that one does (episodes restart included)."""
+    a, b = ToyTrackingTask(6), ToyTrackingTask(6)
+    a.reset(3)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        a.step(rng.uniform(-1, 1, (6, 2)))
+    b.set_state(a.get_state())
+    for _ in range(40):  # long enough for episodes to end and restart from the generator
+        action = rng.uniform(-1, 1, (6, 2))
+        ta, tb = a.step(action), b.step(action)
+        for g in ta.obs:
+            np.testing.assert_array_equal(ta.obs[g], tb.obs[g])
+        np.testing.assert_array_equal(ta.reward, tb.reward)
+    with pytest.raises(ValueError, match="snapshot's _pos"):
+        ToyTrackingTask(3).set_state(a.get_state())

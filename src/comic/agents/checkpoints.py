@@ -32,8 +32,8 @@ import numpy as np
 from flax import serialization
 from tyro.conf import Positional
 
-from comic.agents.config import TrainConfig, config_from_dict
-from comic.errors import CheckpointError, UserError
+from comic.agents.config import TrainConfig, config_from_dict, config_to_dict
+from comic.errors import CheckpointError, RunError, RunExistsError, UserError
 from comic.tasks.types import BatchedTask
 
 MAGIC = b"comic checkpoint 1\n"
@@ -42,6 +42,17 @@ SUFFIX = ".msgpack"
 OLD_SUFFIX = ".pkl"
 CONVERT_HINT = "if you trust it, convert the run's checkpoints with: comic checkpoint convert {run} --trust-pickle"
 INT64 = 2**63
+
+
+RUN_CONTROL_FIELDS = (
+    "total_steps",
+    "progress",
+    "checkpoint_minutes",
+    "keep_checkpoints",
+    "run_dir",
+)
+"""Config fields a resumed run may change (the run directory may have moved); any other
+difference is an error."""
 
 
 def atomic_write(path: Path, data: bytes) -> None:
@@ -289,6 +300,38 @@ def load_run(
     config = run_config(run_dir)
     ck = load_checkpoint(checkpoint) if checkpoint is not None else load_newest(run_dir)[1]
     return config, ck
+
+
+def check_run_dir(run_dir: Path, config: TrainConfig, resume: bool) -> None:
+    """Refuse a run directory that would lose work or mix two runs: a fresh start where a run
+    saved checkpoints, a resume with nothing to resume or with other options."""
+    if run_dir.exists() and not run_dir.is_dir():
+        raise RunError(f"--run-dir {run_dir}", "a file, not a directory")
+    has_config = (run_dir / "config.json").exists()
+    if resume:
+        if not has_config:
+            raise RunError(f"--resume {run_dir}", "no run there to resume (no config.json)")
+        a, b = config_to_dict(run_config(run_dir)), config_to_dict(config)
+        diff = sorted(k for k in a if k not in RUN_CONTROL_FIELDS and a[k] != b[k])
+        if diff:
+            raise RunError(
+                f"--resume {run_dir}", f"options differ from the run's config.json in {diff}"
+            )
+        if not has_checkpoints(run_dir):
+            raise RunError(
+                f"--resume {run_dir}",
+                "the run saved no checkpoint to resume from; start it again without --resume",
+            )
+    elif has_checkpoints(run_dir):
+        raise RunExistsError(
+            f"--run-dir {run_dir}",
+            "already holds a run: continue it with --resume, or choose another --run-dir",
+        )
+    elif has_config:
+        print(
+            f"note: {run_dir} holds a run that saved no checkpoint: starting afresh",
+            file=sys.stderr,
+        )
 
 
 def json_safe(d: dict[str, Any]) -> dict[str, Any]:

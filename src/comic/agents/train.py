@@ -5,13 +5,13 @@ one V-MPO step on it, and so on, with evaluations, metrics and checkpoints. A ru
     metrics.csv        one row per `log_every_updates` updates and per evaluation (train, learner
                        and eval columns; eval columns empty on rows without an evaluation)
     tb/                the same scalars for TensorBoard
-    checkpoints/       step_<env steps>.pkl, written atomically every `checkpoint_minutes`, at the
+    checkpoints/       step_<env steps>.msgpack, written atomically every `checkpoint_minutes`, at the
                        end, and when the run is stopped (Ctrl-C or SIGTERM)
     final_eval.json    the evaluation at the end of the last `train` call
 
-`resume=True` restarts from the newest checkpoint (`comic.agents.checkpoints`): the resumed run is
-the uninterrupted run, update for update. A task that can be neither saved nor pickled is reset on
-resume (with a warning), and the run is then not identical.
+`resume=True` restarts from the newest readable checkpoint (`comic.agents.checkpoints`): the
+resumed run is the uninterrupted run, update for update. A task without get_state/set_state is
+reset on resume (with a warning), and the run is then not identical.
 """
 
 from __future__ import annotations
@@ -38,8 +38,8 @@ from flax import serialization
 from comic.agents.actor import Actor, ActorState, AgentFunctions, UnrollStats, agent_functions
 from comic.agents.checkpoints import (
     atomic_write,
+    check_run_dir,
     clean_tmp,
-    has_checkpoints,
     json_safe,
     load_checkpoint,
     load_newest,
@@ -56,19 +56,9 @@ from comic.agents.learner import init_train_state
 from comic.agents.networks import Params, param_counts
 from comic.agents.spec import AgentSpec, ObsStats, init_obs_stats, spec_from_tasks, stats_key
 from comic.agents.vmpo import Diagnostics, TrainState
-from comic.errors import CheckpointError, RunError, RunExistsError
+from comic.errors import CheckpointError, RunError
 from comic.tasks import registry
 from comic.tasks.types import LOW, BatchedTask
-
-RUN_CONTROL_FIELDS = (
-    "total_steps",
-    "progress",
-    "checkpoint_minutes",
-    "keep_checkpoints",
-    "run_dir",
-)
-"""Config fields a resumed run may change (the run directory may have moved); any other
-difference is an error."""
 
 
 class Interrupted(KeyboardInterrupt):
@@ -94,38 +84,6 @@ class Progress:
     wall_s: float = 0.0
     next_eval: float = math.inf
     window: dict[str, Any] | None = None
-
-
-def _check_run_dir(run_dir: Path, config: TrainConfig, resume: bool) -> None:
-    """Refuse a run directory that would lose work or mix two runs: a fresh start where a run
-    saved checkpoints, a resume with nothing to resume or with other options."""
-    if run_dir.exists() and not run_dir.is_dir():
-        raise RunError(f"--run-dir {run_dir}", "a file, not a directory")
-    has_config = (run_dir / "config.json").exists()
-    if resume:
-        if not has_config:
-            raise RunError(f"--resume {run_dir}", "no run there to resume (no config.json)")
-        a, b = config_to_dict(run_config(run_dir)), config_to_dict(config)
-        diff = sorted(k for k in a if k not in RUN_CONTROL_FIELDS and a[k] != b[k])
-        if diff:
-            raise RunError(
-                f"--resume {run_dir}", f"options differ from the run's config.json in {diff}"
-            )
-        if not has_checkpoints(run_dir):
-            raise RunError(
-                f"--resume {run_dir}",
-                "the run saved no checkpoint to resume from; start it again without --resume",
-            )
-    elif has_checkpoints(run_dir):
-        raise RunExistsError(
-            f"--run-dir {run_dir}",
-            "already holds a run: continue it with --resume, or choose another --run-dir",
-        )
-    elif has_config:
-        print(
-            f"note: {run_dir} holds a run that saved no checkpoint: starting afresh",
-            file=sys.stderr,
-        )
 
 
 def _tasks(config: TrainConfig, learner_groups: bool, num_envs: int) -> dict[str, BatchedTask]:
@@ -277,7 +235,7 @@ def train(
     `tasks`/`eval_tasks` give several tasks that share one batch and one low level (their
     `num_envs` summing to `config.num_envs`), each with its own high level and value."""
     run_dir = Path(config.run_dir)
-    _check_run_dir(run_dir, config, resume)
+    check_run_dir(run_dir, config, resume)
     imitate = config.vmpo.imitation_weight > 0
     name = config.task_name
     if tasks is None:
