@@ -5,6 +5,7 @@ exactly; and one error line, with nothing written or lost, for each bad input of
 from __future__ import annotations
 
 import hashlib
+import json
 import pickle
 import shutil
 from pathlib import Path
@@ -215,6 +216,8 @@ BAD_INPUTS = [
     (["eval", "trunc"], "trunc/checkpoints/step_000000000128.msgpack: truncated or corrupt "
      "(100 bytes; checksum mismatch)", 1),
     (["eval", "run", "--num-envs", "0"], "--num-envs 0: must be >= 1", 2),
+    (["eval", "wide"], "wide/checkpoints/step_000000000128.msgpack: ['high_level']['toy']"
+     "['Dense_0']['kernel'] is (16, 8) float32, this run expects (32, 8) float32", 1),
     (["eval", "run", "--checkpoint", "run/nope.msgpack"],
      "run/nope.msgpack: no such checkpoint file", 1),
     (["eval", "pickled"], f"pickled/checkpoints/step_000000000064.pkl: {PICKLE_HINT}", 1),
@@ -238,7 +241,8 @@ BAD_INPUTS = [
 @pytest.fixture(scope="module")
 def workspace(runs, tmp_path_factory) -> Path:
     """A directory of good and bad inputs: run/ (a toy run), empty/, afile, nockpt/ (a config,
-    no checkpoint), trunc/ (its one checkpoint truncated), pickled/ (an old pickle checkpoint
+    no checkpoint), trunc/ (its one checkpoint truncated), wide/ (a config of wider networks than
+    its checkpoints'), pickled/ (an old pickle checkpoint
     with a side effect), short/ (clips too short to track)."""
     ws = tmp_path_factory.mktemp("ws")
     shutil.copytree(runs / "run", ws / "run")
@@ -251,6 +255,10 @@ def workspace(runs, tmp_path_factory) -> Path:
     (ws / "trunc" / "checkpoints" / CK64).unlink()
     trunc = ws / "trunc" / "checkpoints" / CK128
     trunc.write_bytes(trunc.read_bytes()[:100])
+    shutil.copytree(ws / "run", ws / "wide")  # its config says other networks than its checkpoint's
+    cfg = json.loads((ws / "wide" / "config.json").read_text())
+    cfg["network"]["width"] = 32
+    (ws / "wide" / "config.json").write_text(json.dumps(cfg))
     (ws / "pickled" / "checkpoints").mkdir(parents=True)
     shutil.copy(ws / "run" / "config.json", ws / "pickled")
     bait = pickle.dumps({"train_state": SideEffect(ws / "ran"), "env_steps": 64})

@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import msgpack
 import numpy as np
 from flax import serialization
@@ -124,11 +125,11 @@ def restore_tree(template: Any, state: Any, what: str, check_dtype: bool = True)
         if ok and check_dtype:
             ok = np.asarray(got).dtype == want.dtype
         if not ok:
-            found = (np.shape(got), getattr(got, "dtype", type(got).__name__))
+            found = f"{np.shape(got)} {getattr(got, 'dtype', type(got).__name__)}"
             raise CheckpointError(
                 what,
                 f"{jax.tree_util.keystr(path)} is {found}, this run expects "
-                f"{(np.shape(want), want.dtype)}",
+                f"{np.shape(want)} {want.dtype}",
             )
         return np.array(got)  # a writable copy
 
@@ -250,9 +251,25 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         ts = ck["train_state"]
         ck["train_state"] = TrainState(**{**ts, "obs_stats": ObsStats(**ts["obs_stats"])})
         ck["tasks"] = {n: tuple(s) for n, s in ck.get("tasks", {}).items()}
+        ck["path"] = str(path)
     except (TypeError, KeyError, AttributeError) as e:
         raise CheckpointError(path, f"holds no learner state of this comic ({e!r})") from None
     return ck
+
+
+def policy_of(ck: dict[str, Any], networks: Any) -> tuple[Any, Any]:
+    """(params, obs_stats) of checkpoint `ck` as jax arrays, checked against the structure and
+    shapes `networks` (built from the run's config) give them: what acting with its policy needs."""
+    from comic.agents.spec import init_obs_stats
+
+    where = ck.get("path", "checkpoint")
+    ts = ck["train_state"]
+    template = jax.eval_shape(networks.init, jax.random.key(0))
+    params = restore_tree(template, ts.params, where)
+    stats = restore_tree(
+        init_obs_stats(networks.spec), serialization.to_state_dict(ts.obs_stats), where, False
+    )
+    return jax.tree_util.tree_map(jnp.asarray, (params, stats))
 
 
 def run_config(run_dir: str | Path) -> TrainConfig:

@@ -11,7 +11,6 @@ from pathlib import Path
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from comic.agents.actor import AgentFunctions, agent_functions, policy_groups
@@ -233,7 +232,7 @@ def evaluate(
 ) -> dict[str, float]:
     """Evaluate the mean policy of a run's newest (or the given) checkpoint on its task and the
     task's fixed evaluations (`evaluate_task`; `per_clip` adds them environment by environment)."""
-    from comic.agents.checkpoints import load_run
+    from comic.agents.checkpoints import load_run, policy_of
 
     config, ck = load_run(run_dir, checkpoint)
     entry = registry.entry_of(config.task)
@@ -241,6 +240,6 @@ def evaluate(
         task if task is not None else entry.build(config.task, num_envs or config.eval_envs, False)
     )
     fns = agent_functions(config.network, spec_from_task(task, entry.name), None)
-    ts = jax.tree_util.tree_map(jnp.asarray, ck["train_state"])
-    out = evaluate_task(fns, ts.params, ts.obs_stats, task, entry.evaluations(task), seed, per_clip)
+    params, obs_stats = policy_of(ck, fns.networks)
+    out = evaluate_task(fns, params, obs_stats, task, entry.evaluations(task), seed, per_clip)
     return {"env_steps": float(ck["env_steps"]), **out}

@@ -8,11 +8,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
-
 from comic.agents.actor import agent_functions
-from comic.agents.checkpoints import load_run
+from comic.agents.checkpoints import load_run, policy_of
 from comic.agents.config import TrainConfig
 from comic.agents.evaluation import mean_policy
 from comic.agents.spec import spec_from_task
@@ -48,13 +45,13 @@ def rollout_clips(
     if short:
         raise ValueError(f"clips {short} are too short to start an episode in")
     fns = agent_functions(config.network, spec_from_task(task, config.task_name), None)
-    ts = jax.tree_util.tree_map(jnp.asarray, ck["train_state"])
+    params, obs_stats = policy_of(ck, fns.networks)
     step = fns.act_mean_by_task[config.task_name]
     return [
         tracking.rollout_clip(
             task,
             names.index(name),
-            mean_policy(fns.networks, ts.params, ts.obs_stats, task.num_envs, 0, step),
+            mean_policy(fns.networks, params, obs_stats, task.num_envs, 0, step),
         )
         for name in (clips or tuple(names[c] for c in task.usable_clips))
     ]
