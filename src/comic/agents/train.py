@@ -111,10 +111,8 @@ def load_low_level(
     where = f"--low-level-from {source}"
     if source.is_dir():
         saved, ck = load_run(source)
-    elif source.is_file():
-        saved, ck = run_config(source.parent.parent), load_checkpoint(source)
     else:
-        raise RunError(where, "no such run directory or checkpoint file")
+        saved, ck = run_config(source.parent.parent), load_checkpoint(source)
     if saved.network != config.network:
         a, b = dataclasses.asdict(saved.network), dataclasses.asdict(config.network)
         diff = {k: (a[k], b[k]) for k in a if a[k] != b[k]}
@@ -236,6 +234,9 @@ def train(
     `num_envs` summing to `config.num_envs`), each with its own high level and value."""
     run_dir = Path(config.run_dir)
     check_run_dir(run_dir, config, resume)
+    if config.low_level_from is not None and not Path(config.low_level_from).exists():
+        where = f"--low-level-from {config.low_level_from}"
+        raise RunError(where, "no such run directory or checkpoint file")
     imitate = config.vmpo.imitation_weight > 0
     name = config.task_name
     if tasks is None:
