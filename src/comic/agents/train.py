@@ -252,8 +252,9 @@ def train(
     fns = agent_functions(config.network, spec, config.vmpo, config.train_low_level)
     actor = Actor(fns.networks, tasks)
     evaluations = _evaluations(config, eval_tasks)
-    if resume:
+    if run_dir.is_dir():
         clean_tmp(run_dir)
+    if resume:
         ckpt_path, ck = load_newest(run_dir)
         state, actor_state, progress = _resume(ck, actor, config, fns, ckpt_path)
     else:
