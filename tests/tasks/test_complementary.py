@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from comic.agents.config import TrainConfig
+from comic.errors import OptionError
 from comic.tasks.catch import CatchConfig, CatchTask, throw_velocity
 from comic.tasks.get_up import GetUpConfig, GetUpTask, drop_states, stand_reward, standing_frames
 from comic.tasks.walker import WalkerConfig
@@ -141,10 +142,10 @@ def test_joint_rows_follow_the_fractions_and_bad_entries_are_refused():
     assert TrainConfig(joint=("get_up=0.001",)).task_rows(64)["get_up"] == 1
     for bad, match in (
         (("get_up",), "not NAME=FRACTION"),
-        (("nope=0.1",), "unknown task 'nope'"),
+        (("nope=0.1",), "unknown task; tasks: tracking, toy"),
         (("get_up=1.5",), r"fraction in \(0, 1\)"),
         (("tracking=0.1",), "not the main task"),
-        (("get_up=0.6", "catch=0.5"), "leave no environment"),
+        (("get_up=0.6", "catch=0.5"), "leaves no environment"),
     ):
-        with pytest.raises(ValueError, match=match):
+        with pytest.raises(OptionError, match=match):
             TrainConfig(joint=bad)

@@ -120,16 +120,18 @@ class TrainConfig(Generic[T]):
             try:
                 fraction = float(value)
             except ValueError:
-                raise ValueError(f"joint: {item!r} is not NAME=FRACTION") from None
-            registry.get(name)  # a registered task, or an error naming the known ones
+                raise OptionError("joint", item, "is not NAME=FRACTION") from None
+            if registry.find(name) is None:
+                known = ", ".join(registry.names())
+                raise OptionError("joint", item, f"names an unknown task; tasks: {known}")
             if not 0.0 < fraction < 1.0 or name in out or name == self.task_name:
-                raise ValueError(
-                    f"joint: {item!r}: each task once, not the main task, a fraction in (0, 1)"
+                raise OptionError(
+                    "joint", item, "each task once, not the main task, a fraction in (0, 1)"
                 )
             out[name] = fraction
         if sum(out.values()) >= 1.0:
-            raise ValueError(
-                f"joint: the fractions {self.joint} leave no environment to the main task"
+            raise OptionError(
+                "joint", " ".join(self.joint), "leaves no environment to the main task"
             )
         return out
 
@@ -139,7 +141,7 @@ class TrainConfig(Generic[T]):
         rows = {n: max(1, round(f * num_envs)) for n, f in self.joint_fractions().items()}
         main = num_envs - sum(rows.values())
         if main < 1:
-            raise ValueError(f"{num_envs} environments are too few for the tasks {self.joint}")
+            raise OptionError("num_envs", num_envs, f"is too few for the tasks {self.joint}")
         return {self.task_name: main, **rows}
 
     @property
