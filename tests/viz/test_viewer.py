@@ -117,7 +117,7 @@ def test_live_rerolls_on_a_newer_checkpoint(tiny_run, tmp_path):
         watcher.start()
         halt.wait(0.2)
         assert len(calls) == 1  # nothing new: no re-roll
-        shutil.copy(shown, run / "checkpoints" / "step_999999999999.pkl")
+        shutil.copy(shown, run / "checkpoints" / f"step_999999999999{shown.suffix}")
         for _ in range(600):
             if "step_999999999999" in viewer.info.content:
                 break

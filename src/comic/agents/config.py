@@ -21,6 +21,7 @@ from tyro.conf import arg
 
 from comic.agents.networks import NetworkConfig
 from comic.agents.vmpo import VMPOConfig
+from comic.errors import OptionError, require_finite
 from comic.tasks import registry
 
 T = TypeVar("T")
@@ -85,6 +86,7 @@ class TrainConfig(Generic[T]):
     level with the main task, which keeps the rest."""
 
     def __post_init__(self) -> None:
+        require_finite(self)
         for name in (
             "num_envs",
             "unroll_length",
@@ -94,13 +96,13 @@ class TrainConfig(Generic[T]):
             "keep_checkpoints",
         ):
             if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+                raise OptionError(name, getattr(self, name), "must be >= 1")
         if self.seed < 0:
-            raise ValueError(f"seed must be >= 0, got {self.seed}")
+            raise OptionError("seed", self.seed, "must be >= 0")
         if self.eval_every_steps < 0:
-            raise ValueError(f"eval_every_steps must be >= 0, got {self.eval_every_steps}")
+            raise OptionError("eval_every_steps", self.eval_every_steps, "must be >= 0")
         if not (self.checkpoint_minutes > 0 and math.isfinite(self.checkpoint_minutes)):
-            raise ValueError(f"checkpoint_minutes must be > 0, got {self.checkpoint_minutes}")
+            raise OptionError("checkpoint_minutes", self.checkpoint_minutes, "must be > 0")
         if self.vmpo.top_k_fraction * self.num_envs * self.unroll_length < 1:
             raise ValueError(
                 "top_k_fraction * num_envs * unroll_length must keep at least one sample"
@@ -118,16 +120,18 @@ class TrainConfig(Generic[T]):
             try:
                 fraction = float(value)
             except ValueError:
-                raise ValueError(f"joint: {item!r} is not NAME=FRACTION") from None
-            registry.get(name)  # a registered task, or an error naming the known ones
+                raise OptionError("joint", item, "is not NAME=FRACTION") from None
+            if registry.find(name) is None:
+                known = ", ".join(registry.names())
+                raise OptionError("joint", item, f"names an unknown task; tasks: {known}")
             if not 0.0 < fraction < 1.0 or name in out or name == self.task_name:
-                raise ValueError(
-                    f"joint: {item!r}: each task once, not the main task, a fraction in (0, 1)"
+                raise OptionError(
+                    "joint", item, "each task once, not the main task, a fraction in (0, 1)"
                 )
             out[name] = fraction
         if sum(out.values()) >= 1.0:
-            raise ValueError(
-                f"joint: the fractions {self.joint} leave no environment to the main task"
+            raise OptionError(
+                "joint", " ".join(self.joint), "leaves no environment to the main task"
             )
         return out
 
@@ -137,7 +141,7 @@ class TrainConfig(Generic[T]):
         rows = {n: max(1, round(f * num_envs)) for n, f in self.joint_fractions().items()}
         main = num_envs - sum(rows.values())
         if main < 1:
-            raise ValueError(f"{num_envs} environments are too few for the tasks {self.joint}")
+            raise OptionError("num_envs", num_envs, f"is too few for the tasks {self.joint}")
         return {self.task_name: main, **rows}
 
     @property
