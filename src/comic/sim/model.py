@@ -62,6 +62,9 @@ class Arena:
 
     boxes: tuple[Box, ...] = ()
     ball: Ball | None = None
+    ground_contacts: bool = False
+    """Add sensors counting the walker's contacts with the world body's geoms (the floor, boxes):
+    all of them and those of each foot's subtree, for termination on non-foot contact."""
 
 
 FLOOR = Arena()
@@ -113,7 +116,9 @@ def build_model(
       appendages_ego [5, 3]: end effectors and head relative to the root, in the root frame;
       end_effectors_ego [4, 3], gyro [3], velocimeter [3], accelerometer [3], touch [nt],
       torque [ntq]: the walker's own sensors, in its order;
-      with a ball: ball_pos_world [3], ball_vel_world [3].
+      with a ball: ball_pos_world [3], ball_vel_world [3];
+      with `ground_contacts`: ground_contacts [3] (all, left foot, right foot; see
+      `GROUND_CONTACT_SUBTREES`).
     """
     from dm_control import mjcf
 
@@ -139,9 +144,12 @@ def build_model(
     arena_mjcf.mjcf_model.sensor.add("subtreecom", name="track_com", body=frame)
     _add_arena(arena_mjcf.mjcf_model, arena)
 
-    model = mujoco.MjModel.from_xml_string(
+    spec = mujoco.MjSpec.from_string(
         arena_mjcf.mjcf_model.to_xml_string(), arena_mjcf.mjcf_model.get_assets()
     )
+    if arena.ground_contacts:
+        _add_ground_contact_sensors(spec)
+    model = spec.compile()
     model.opt.timestep = timestep
     _check_walker_first(model, body)
     sensors = _sensor_groups(model, body)
@@ -151,6 +159,28 @@ def build_model(
         ball_q = slice(int(model.jnt_qposadr[j]), int(model.jnt_qposadr[j]) + 7)
         ball_v = slice(int(model.jnt_dofadr[j]), int(model.jnt_dofadr[j]) + 6)
     return WalkerModel(body, model, sensors, arena, ball_q, ball_v)
+
+
+GROUND_CONTACT_SUBTREES = {"all": "root", "lfoot": "lfoot", "rfoot": "rfoot"}
+"""Ground-contact sensor name -> the walker subtree whose contacts with the world body it counts."""
+
+
+def _add_ground_contact_sensors(spec: mujoco.MjSpec) -> None:
+    """Contact sensors ('found': the number of contacts) between walker subtrees and the world
+    body's geoms; `all - lfoot - rfoot` counts the non-foot ones (dm_control's foot geoms are those
+    of the foot bodies' subtrees, toes included)."""
+    for name, subtree in GROUND_CONTACT_SUBTREES.items():
+        s = spec.add_sensor(
+            name=f"ground_contacts_{name}",
+            type=mujoco.mjtSensor.mjSENS_CONTACT,
+            objtype=mujoco.mjtObj.mjOBJ_XBODY,  # a subtree
+            objname=PREFIX + subtree,
+            reftype=mujoco.mjtObj.mjOBJ_BODY,
+            refname="world",
+        )
+        s.intprm[0] = 1  # data: 'found'
+        s.intprm[1] = 0  # no reduction
+        s.intprm[2] = 1
 
 
 def _check_walker_first(model: mujoco.MjModel, body: Body) -> None:
@@ -206,6 +236,9 @@ def _sensor_groups(model: mujoco.MjModel, body: Body) -> dict[str, SensorGroup]:
         "touch": SensorGroup(idx(touch), (len(touch),)),
         "torque": SensorGroup(idx(torque), (3 * len(torque),)),
     }
+    if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, "ground_contacts_all") >= 0:
+        names = [f"ground_contacts_{n}" for n in GROUND_CONTACT_SUBTREES]
+        groups["ground_contacts"] = SensorGroup(idx(names), (len(names),))
     if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, "ball_pos") >= 0:
         groups["ball_pos_world"] = SensorGroup(idx(["ball_pos"]), (3,))
         groups["ball_vel_world"] = SensorGroup(idx(["ball_vel"]), (3,))

@@ -17,6 +17,7 @@ from comic.tasks.types import BatchedTask
 MODULES: dict[str, str] = {
     "tracking": "comic.tasks.tracking",
     "toy": "comic.tasks.toy",
+    "go_to_target": "comic.tasks.go_to_target",
 }
 """Built-in task name → the module that registers it (imported when the task is first asked for)."""
 DEFAULT_TASK = "tracking"
