@@ -83,6 +83,7 @@ def render(
 
 COMMANDS = {
     "train": None,
+    "transfer": None,
     "eval": None,
     "render": None,
     "data": ("list", "import", "show", "export"),
@@ -129,11 +130,12 @@ def main(argv: list[str] | None = None) -> None:
             sys.exit(0 if len(argv) > 1 else 2)
         run_benchmark(argv[1], argv[2:])
         return
-    if argv[0] == "train":
+    if argv[0] in ("train", "transfer"):
         from comic.agents.commands import train_cli
+        from comic.agents.transfer import transfer_cli
 
         try:
-            train_cli(argv[1:])
+            (train_cli if argv[0] == "train" else transfer_cli)(argv[1:])
         except ClipError as e:
             print(f"error: {e}", file=sys.stderr)
             sys.exit(1)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
+from typing import Any
 
 from tyro.conf import OmitArgPrefixes, Positional
 
@@ -50,8 +51,11 @@ def _peek(argv: list[str], option: str) -> str | None:
     return _pop(list(argv), option, True)  # type: ignore[return-value]
 
 
-def parse_train_args(argv: list[str]) -> tuple[TrainConfig, bool]:
-    """The config and the resume flag of `comic train ARGV`."""
+def parse_train_args(
+    argv: list[str], overrides: dict[str, Any] | None = None
+) -> tuple[TrainConfig, bool]:
+    """The config and the resume flag of `comic train ARGV`; `overrides` replace TrainConfig's
+    defaults for a new run (`comic transfer`: the skills' network and low level)."""
     import tyro
 
     argv = list(argv)
@@ -66,7 +70,7 @@ def parse_train_args(argv: list[str]) -> tuple[TrainConfig, bool]:
             )
     else:
         entry = registry.get(str(name or registry.DEFAULT_TASK))
-        default = TrainConfig(task=entry.config_type())
+        default = TrainConfig(task=entry.config_type(), **(overrides or {}))
     entry = registry.entry_of(default.task)
     description = DESCRIPTION.format(
         tasks=", ".join(registry.names()), default=registry.DEFAULT_TASK
@@ -86,12 +90,17 @@ def parse_train_args(argv: list[str]) -> tuple[TrainConfig, bool]:
     return config, resume
 
 
-def train_cli(argv: list[str]) -> None:
-    """`comic train ARGV`: train, print the final evaluation as JSON; on Ctrl-C, say how to resume."""
+def train_cli(
+    argv: list[str],
+    config: tuple[TrainConfig, bool] | None = None,
+    prog: str = "comic train",
+) -> None:
+    """`comic train ARGV`: train, print the final evaluation as JSON; on Ctrl-C, say how to resume.
+    `config` (config, resume) replaces what ARGV gives (`comic transfer` parses its own)."""
     from comic.agents.train import Interrupted, train
 
-    config, resume = parse_train_args(argv)
-    resume_cmd = f"comic train --run-dir {config.run_dir} --resume"
+    config, resume = parse_train_args(argv) if config is None else config
+    resume_cmd = f"{prog} --run-dir {config.run_dir} --resume"
     try:
         summary = train(config, resume=resume)
     except Interrupted as e:

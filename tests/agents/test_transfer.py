@@ -1,0 +1,105 @@
+"""`comic transfer`: a fresh go-to-target high level over a tracking run's frozen low level, and the
+two baselines (scratch: the whole policy trained on the task; untrained: a frozen random low
+level); resume; `comic eval` on the run; one-line errors."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from comic.agents import checkpoints as ckpt
+from comic.agents import train as tr
+from comic.agents.config import TrainConfig
+from comic.agents.evaluation import evaluate
+from comic.agents.networks import NetworkConfig, make_networks
+from comic.agents.spec import spec_from_tasks
+from comic.agents.transfer import UNTRAINED_DIR
+from comic.cli import main
+from comic.tasks.go_to_target import GoToTargetConfig, GoToTargetTask
+from comic.tasks.tracking import TrackingConfig, TrackingTask, TrackingTaskConfig
+
+NETWORK = NetworkConfig(width=16, latent_size=8)
+SMALL = ["--num-envs", "4", "--unroll-length", "8", "--eval-every-steps", "0", "--eval-envs", "2"]
+SMALL += ["--no-progress", "--nthread", "1"]
+
+
+@pytest.fixture(scope="module")
+def skills(lib2020, tmp_path_factory):
+    """A tracking run (two updates) whose low level is reused."""
+    run = tmp_path_factory.mktemp("skills") / "tracking"
+    task = TrackingTask(lib2020, TrackingConfig(num_envs=4, nthread=1))
+    eval_task = TrackingTask(lib2020, TrackingConfig(num_envs=2, nthread=1))
+    config = TrainConfig(
+        task=TrackingTaskConfig(), network=NETWORK, num_envs=4, unroll_length=8, total_steps=64,
+        run_dir=str(run), eval_every_steps=0, eval_envs=2, progress=False,
+    )  # fmt: skip
+    tr.train(config, task=task, eval_task=eval_task)
+    return run
+
+
+def _state(run):
+    return ckpt.load_checkpoint(ckpt.latest_checkpoint(run))["train_state"]
+
+
+def _equal(a, b) -> bool:
+    same = jax.tree_util.tree_map(lambda x, y: np.array_equal(x, y), a, b)
+    return all(jax.tree_util.tree_leaves(same))
+
+
+def test_transfer_over_skills_freezes_them_and_resumes(skills, tmp_path, capsys):
+    run = tmp_path / "g2t"
+    main(["transfer", "--task", "go_to_target", "--skills", str(skills), "--run-dir", str(run),
+          "--steps", "64", *SMALL])  # fmt: skip
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["updates"] == 2 and np.isfinite(summary["eval/reward_per_step"])
+    config = ckpt.run_config(run)
+    assert config.network == NETWORK and config.low_level_from == str(skills)
+    assert not config.train_low_level and isinstance(config.task, GoToTargetConfig)
+    ours, theirs = _state(run), _state(skills)
+    assert _equal(ours.params["low_level"], theirs.params["low_level"])
+    main(["transfer", "--run-dir", str(run), "--resume", "--steps", "128"])
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["updates"] == 4
+    resumed = _state(run)
+    assert _equal(resumed.params["low_level"], theirs.params["low_level"])
+    assert not _equal(resumed.params["high_level"], ours.params["high_level"])
+    out = evaluate(run, num_envs=2)
+    assert out["env_steps"] == 128 and np.isfinite(out["reward_per_step"])
+
+
+def test_untrained_baseline_freezes_a_random_low_level(skills, tmp_path):
+    run = tmp_path / "untrained"
+    main(["transfer", "--task", "go_to_target", "--skills", str(skills), "--baseline",
+          "untrained", "--run-dir", str(run), "--steps", "32", *SMALL])  # fmt: skip
+    config = ckpt.run_config(run)
+    assert config.low_level_from == str(run / UNTRAINED_DIR) and not config.train_low_level
+    low = _state(run).params["low_level"]
+    assert _equal(low, _state(run / UNTRAINED_DIR).params["low_level"])
+    nets = make_networks(NETWORK, spec_from_tasks({"go_to_target": GoToTargetTask()}))
+    fresh = nets.init(jax.random.key(config.seed + 1))["low_level"]
+    gap = jax.tree_util.tree_map(lambda a, b: float(np.abs(a - b).max()), low, fresh)
+    assert max(jax.tree_util.tree_leaves(gap)) < 1e-6  # its random initialisation
+
+
+def test_scratch_baseline_trains_the_whole_policy_of_the_skills_size(skills, tmp_path):
+    run = tmp_path / "scratch"
+    main(["transfer", "--task", "go_to_target", "--skills", str(skills), "--baseline", "scratch",
+          "--run-dir", str(run), "--steps", "32", *SMALL])  # fmt: skip
+    config = ckpt.run_config(run)
+    assert config.low_level_from is None and config.train_low_level and config.network == NETWORK
+
+
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["--task", "go_to_target"], "needs --skills"),
+        (["--skills", "x"], "needs --task"),
+        (["--task", "go_to_target", "--skills", "nowhere"], "not a run of comic train"),
+        (["--task", "go_to_target", "--baseline", "best"], "--baseline must be one of"),
+    ],
+)
+def test_bad_transfer_arguments_are_one_line_errors(args, message, tmp_path):
+    with pytest.raises(SystemExit, match=message):
+        main(["transfer", *args, "--run-dir", str(tmp_path / "r")])
