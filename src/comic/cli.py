@@ -13,7 +13,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from comic.mocap.data import DEFAULT_DATA  # noqa: E402
 
-BENCHMARKS = ("data", "env", "train", "learning", "teacher", "planner")
+BENCHMARKS = ("data", "env", "train", "learning", "teacher", "planner", "transfer")
 """Modules `benchmarks/<name>.py` of the repository, each with a `main()` whose last line is JSON."""
 
 
@@ -48,7 +48,9 @@ def render(
 
     Args:
         playback: Clip to play back: a name in --data (see `comic data list`) or a clip file (.npz).
-        run: A tracking run directory: render its mean policy on each clip of --clip (default: all).
+        run: A run directory: a tracking run's mean policy on each clip of --clip (default: all);
+            another walker task's run (e.g. comic transfer's go_to_target), one episode, the
+            target drawn as a sphere.
         clip: With --run, the clips to render.
         out: Output MP4 path (--playback; default playback.mp4), or output directory (--run; default
             RUN/videos).
@@ -73,12 +75,28 @@ def render(
 
         play(playback, Path(out or "playback.mp4"), data=data, width=width, height=height)
         return
-    from comic.viz.render import policy_videos
+    from comic.viz.render import policy_videos, task_video
 
     try:
+        if not _is_tracking_run(run):  # type: ignore[arg-type]
+            if clip or ghost_offset != (0.0, 0.0):
+                raise ValueError("--clip and --ghost-offset go with tracking runs")
+            task_video(run, out, checkpoint, width, height)  # type: ignore[arg-type]
+            return
         policy_videos(run, clip, out, checkpoint, width, height, ghost_offset)  # type: ignore[arg-type]
     except (FileNotFoundError, ValueError) as e:
         raise SystemExit(f"error: {e}") from None
+
+
+def _is_tracking_run(run: str) -> bool:
+    """Whether `run` is a tracking run (an unreadable one counts as tracking: its error follows)."""
+    from comic.agents.checkpoints import run_config
+    from comic.tasks.tracking import TrackingTaskConfig
+
+    try:
+        return isinstance(run_config(run).task, TrackingTaskConfig)
+    except (FileNotFoundError, ValueError):
+        return True
 
 
 COMMANDS = {

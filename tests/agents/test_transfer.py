@@ -67,6 +67,8 @@ def test_transfer_over_skills_freezes_them_and_resumes(skills, tmp_path, capsys)
     assert not _equal(resumed.params["high_level"], ours.params["high_level"])
     out = evaluate(run, num_envs=2)
     assert out["env_steps"] == 128 and np.isfinite(out["reward_per_step"])
+    main(["render", "--run", str(run), "--width", "64", "--height", "48"])
+    assert (run / "videos" / "episode.mp4").stat().st_size > 0
 
 
 def test_untrained_baseline_freezes_a_random_low_level(skills, tmp_path):

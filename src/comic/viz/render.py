@@ -59,11 +59,13 @@ def render_poses(
     strip: str | Path | None = None,
     strip_frames: int = 6,
     ghost_offset: tuple[float, float] = (0.0, 0.0),
+    markers: np.ndarray | None = None,
 ) -> Path:
     """Write an MP4 of the poses `qpos` [T, nq] of `body`, one frame each, with `ghost_qpos`
     [T, nq] (e.g. the reference being tracked) drawn over them in `GHOST_RGBA`, moved by
     `ghost_offset` (x, y metres; (0, 0): overlaid, where the gap is the tracking error); returns
-    the path. `strip`: also a PNG of `strip_frames` evenly spaced frames side by side."""
+    the path. `strip`: also a PNG of `strip_frames` evenly spaced frames side by side. `markers`
+    [T, 3]: a sphere drawn at each frame's point (e.g. go-to-target's target)."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     import imageio.v2 as imageio
 
@@ -98,6 +100,8 @@ def render_poses(
                     pose = ghost_qpos[t].copy()
                     pose[:2] += ghost_offset
                     _add_ghost(model, ghost, pose, option, perturb, renderer.scene)
+                if markers is not None:
+                    _add_marker(renderer.scene, markers[t])
                 image = renderer.render()
                 writer.append_data(image)
                 if strip is not None and t in keep:
@@ -124,6 +128,46 @@ def _add_ghost(
     mujoco.mjv_addGeoms(model, ghost, option, perturb, int(mujoco.mjtCatBit.mjCAT_DYNAMIC), scene)
     for i in range(n0, scene.ngeom):
         scene.geoms[i].rgba[:] = GHOST_RGBA
+
+
+MARKER_RGBA = np.array([0.9, 0.6, 0.6, 1.0], np.float32)
+"""Colour of a marker (dm_control's go-to-target sphere)."""
+
+
+def _add_marker(scene: mujoco.MjvScene, pos: np.ndarray, radius: float = 0.1) -> None:
+    """Append a sphere at `pos` [3] to `scene` (if it has room)."""
+    if scene.ngeom >= scene.maxgeom:
+        return
+    mujoco.mjv_initGeom(
+        scene.geoms[scene.ngeom], int(mujoco.mjtGeom.mjGEOM_SPHERE), np.full(3, radius),
+        np.asarray(pos, np.float64), np.eye(3).ravel(), MARKER_RGBA,
+    )  # fmt: skip
+    scene.ngeom += 1
+
+
+def task_video(
+    run: str | Path,
+    out: str | Path | None = None,
+    checkpoint: str | Path | None = None,
+    width: int = 640,
+    height: int = 480,
+    seed: int = 0,
+) -> Path:
+    """Render one episode of the mean policy of a (non-tracking) walker task run to
+    OUT/episode.mp4 (default OUT: RUN/videos), the task's target as a marker where it has one."""
+    from comic.viz.rollouts import rollout_episode
+
+    r = rollout_episode(run, checkpoint, seed)
+    out = Path(out) if out is not None else Path(run) / "videos"
+    path = render_poses(
+        r.body, r.qpos, r.fps, out / "episode.mp4", width=width, height=height,
+        strip=out / "episode.png", markers=r.markers,
+    )  # fmt: skip
+    print(
+        f"{len(r.reward)} steps, return {r.reward.sum():.2f}; wrote {path}",
+        flush=True,
+    )
+    return path
 
 
 def _with_framebuffer(body: Body, width: int, height: int) -> mujoco.MjModel:

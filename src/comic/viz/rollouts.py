@@ -6,10 +6,12 @@ Each clip is tracked from its first frame, as the whole-clip evaluation does
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from comic.agents.actor import agent_functions
 from comic.agents.checkpoints import load_run
@@ -58,3 +60,55 @@ def rollout_clips(
         )
         for name in (clips or tuple(names[c] for c in task.usable_clips))
     ]
+
+
+@dataclass(frozen=True)
+class EpisodeRollout:
+    """One episode of a walker task: poses [T, nq] (the start and after each step but the last),
+    rewards [T], the task's target [T, 3] at each pose where it has one, frames per second."""
+
+    body: object
+    qpos: np.ndarray
+    reward: np.ndarray
+    markers: np.ndarray | None
+    fps: float
+
+
+def rollout_episode(
+    run_dir: str | Path, checkpoint: str | Path | None = None, seed: int = 0
+) -> EpisodeRollout:
+    """The mean policy of a run's checkpoint for one episode of its task (one environment)."""
+    from comic.agents.spec import flatten_obs
+    from comic.tasks import registry
+    from comic.tasks.types import obs_shapes
+
+    config, ck = load_run(run_dir, checkpoint)
+    task = registry.build_task(config.task, 1)
+    if not hasattr(task, "sim"):
+        raise ValueError(f"{run_dir}: its task {config.task_name!r} is not a walker task")
+    fns = agent_functions(config.network, spec_from_task(task, config.task_name), None)
+    ts = jax.tree_util.tree_map(jnp.asarray, ck["train_state"])
+    act = mean_policy(
+        fns.networks, ts.params, ts.obs_stats, 1, 0, fns.act_mean_by_task[config.task_name]
+    )
+    step = task.reset(seed)
+    target = getattr(task, "target", None)
+    qpos, reward, markers = [], [], []
+    first = np.ones(1, bool)
+    while True:
+        qpos.append(task.sim.qpos[0].copy())
+        if target is not None:
+            markers.append(target[0].copy())
+        action = act(flatten_obs(step.obs, obs_shapes(task)), first)
+        step = task.step(np.clip(action, -1.0, 1.0))
+        reward.append(float(step.reward[0]))
+        first[:] = False
+        if step.terminated[0] or step.truncated[0]:
+            break
+    return EpisodeRollout(
+        task.body,
+        np.asarray(qpos),
+        np.asarray(reward),
+        np.asarray(markers) if markers else None,
+        1.0 / task.control_timestep,
+    )
