@@ -211,6 +211,8 @@ VARIANTS = {
 def _curve(run: Path) -> list[tuple[float, float, float]]:
     """(wall_s, eval return per episode, eval episode length) of each evaluation row."""
     out = []
+    if not (run / "metrics.csv").exists():
+        return out
     with open(run / "metrics.csv") as f:
         for row in csv.DictReader(f):
             if row.get("eval/reward_per_step"):
@@ -219,33 +221,58 @@ def _curve(run: Path) -> list[tuple[float, float, float]]:
     return out
 
 
+def _command(run: Path, args, extra: list[str], seed: int) -> list[str]:
+    if (run / "config.json").exists():
+        return [sys.executable, "-m", "comic.cli", "transfer", "--run-dir", str(run), "--resume"]
+    return [sys.executable, "-m", "comic.cli", "transfer", "--task", "go_to_target",
+            "--skills", args.skills, *extra, "--run-dir", str(run), "--steps", "100000000",
+            "--eval-every-steps", str(args.eval_every), "--eval-envs", "16", "--seed", str(seed),
+            "--nthread", str(args.nthread), "--no-progress", "--checkpoint-minutes", "5"]  # fmt: skip
+
+
+def _run_for(cmds: list[list[str]], logs: list[Path], minutes: float) -> None:
+    """Run the commands side by side for `minutes` of wall clock, then Ctrl-C them."""
+    procs = []
+    for cmd, log in zip(cmds, logs, strict=True):
+        print(" ".join(cmd[2:]), flush=True)
+        procs.append(subprocess.Popen(cmd, stdout=open(log, "a"), stderr=subprocess.STDOUT))
+    deadline = time.monotonic() + 60 * minutes
+    for proc in procs:
+        try:
+            proc.wait(timeout=max(deadline - time.monotonic(), 0.1))
+        except subprocess.TimeoutExpired:
+            pass
+    for proc in procs:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)  # a checkpoint, then it stops
+    for proc in procs:
+        proc.wait()
+
+
+def _at(curve: list[tuple[float, float, float]], wall: float) -> float:
+    """The return of the last evaluation at or before `wall` seconds (nan if none)."""
+    before = [c[1] for c in curve if c[0] <= wall]
+    return before[-1] if before else float("nan")
+
+
 def run_learning(args) -> dict[str, float]:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     figures: dict[str, float] = {}
-    curves = {}
+    curves: dict[str, list] = {}
     for name, extra in VARIANTS.items():
-        run = out / f"{name}_seed{args.seed}"
-        cmd = [sys.executable, "-m", "comic.cli", "transfer", "--task", "go_to_target",
-               "--skills", args.skills, *extra, "--run-dir", str(run), "--steps", "100000000",
-               "--eval-every-steps", str(args.eval_every), "--eval-envs", "16",
-               "--seed", str(args.seed), "--no-progress", "--checkpoint-minutes", "5"]  # fmt: skip
-        if (run / "config.json").exists():
-            cmd = [sys.executable, "-m", "comic.cli", "transfer", "--run-dir", str(run), "--resume"]
-        print(" ".join(cmd[2:]), flush=True)
-        with open(out / f"{name}.log", "a") as log:
-            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
-            try:
-                proc.wait(timeout=60 * args.minutes)
-            except subprocess.TimeoutExpired:
-                proc.send_signal(signal.SIGINT)  # a checkpoint, then it stops
-                proc.wait()
-        curves[name] = _curve(run)
-        last = curves[name][-1] if curves[name] else (0.0, float("nan"), float("nan"))
-        print(f"{name:10s} {len(curves[name])} evaluations, last at {last[0]:.0f} s: "
-              f"return {last[1]:.2f}, episode length {last[2]:.0f}", flush=True)  # fmt: skip
-        figures |= {f"{name}_eval_return": last[1], f"{name}_eval_episode_length": last[2]}
-        figures[f"{name}_wall_s"] = last[0]
+        runs = [out / f"{name}_seed{s}" for s in args.seeds]
+        cmds = [_command(r, args, extra, s) for r, s in zip(runs, args.seeds, strict=True)]
+        _run_for(cmds, [out / f"{r.name}.log" for r in runs], args.minutes)
+        curves[name] = [_curve(r) for r in runs]
+        wall = min((c[-1][0] for c in curves[name] if c), default=0.0)
+        finals = np.array([_at(c, wall) for c in curves[name]])
+        mean = float(np.nanmean(finals)) if np.isfinite(finals).any() else float("nan")
+        se = float(np.nanstd(finals, ddof=1) / np.sqrt(len(finals))) if len(finals) > 1 else 0.0
+        print(f"{name:10s} return at {wall:.0f} s: {mean:.3f} +- {se:.3f} "
+              f"(seeds {list(args.seeds)}: {np.round(finals, 3).tolist()})", flush=True)  # fmt: skip
+        figures |= {f"{name}_eval_return": mean, f"{name}_eval_return_se": se}
+        figures[f"{name}_wall_s"] = wall
     _plot(curves, out / "transfer_learning.png", args.minutes)
     return figures
 
@@ -257,9 +284,11 @@ def _plot(curves: dict, path: Path, minutes: float) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    for name, c in curves.items():
-        if c:
-            ax.plot([x[0] / 60 for x in c], [x[1] for x in c], marker="o", label=name)
+    for name, runs in curves.items():
+        for k, c in enumerate(runs):
+            if c:
+                ax.plot([x[0] / 60 for x in c], [x[1] for x in c], marker="o", ms=3,
+                        color=f"C{list(curves).index(name)}", label=name if k == 0 else None)  # fmt: skip
     ax.set_xlabel("wall clock (min)")
     ax.set_ylabel("evaluation return per episode")
     ax.set_title(f"go-to-target, {minutes:g} min each")
@@ -279,7 +308,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--minutes", type=float, default=60.0, help="wall clock per learning run")
     p.add_argument("--eval-every", type=int, default=50_000, help="env steps between evaluations")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1], help="run side by side")
+    p.add_argument("--nthread", type=int, default=1, help="physics threads per learning run")
     p.add_argument("--out", default="bench_out/transfer")
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
     if args.part == "learning" and not args.skills:

@@ -97,8 +97,9 @@ class Body:
         return mujoco.MjData(self.model)
 
 
-def build_mjcf(version: str = "2020"):
-    """The dm_control arena (floor) with the position-controlled CMU walker attached, and the walker.
+def build_mjcf(version: str = "2020", arena=None):
+    """The dm_control arena (`arena`, default its floor) with the position-controlled CMU walker
+    attached, and the walker.
 
     Returns (arena, walker) as dm_control MJCF objects, for callers that add to the model (sensors,
     props, terrain) before compiling.
@@ -114,7 +115,7 @@ def build_mjcf(version: str = "2020"):
         walker = cmu_humanoid.CMUHumanoidPositionControlledV2020(name="walker")
     else:
         walker = cmu_humanoid.CMUHumanoidPositionControlled(name="walker")
-    arena = arenas.Floor()
+    arena = arenas.Floor() if arena is None else arena
     walker.create_root_joints(arena.attach(walker))
     return arena, walker
 

@@ -27,8 +27,10 @@ def test_bad_options_are_one_line_errors(field, value):
 
 
 def test_nonfoot_contacts_are_all_minus_feet():
-    counts = np.array([[5, 2, 3], [6, 2, 3], [0, 0, 0]])
+    counts = np.array([[[5, 2, 3]], [[6, 2, 3]], [[0, 0, 0]]])
     np.testing.assert_array_equal(nonfoot_ground_contacts(counts), [0, 1, 0])
+    two_sets = np.array([[[5, 2, 3], [1, 0, 0]]])
+    np.testing.assert_array_equal(nonfoot_ground_contacts(two_sets), [1])
 
 
 def test_snapshot_continues_exactly():

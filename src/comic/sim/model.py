@@ -56,15 +56,38 @@ class Ball:
     rgba: tuple[float, float, float, float] = (0.9, 0.9, 0.9, 1.0)
 
 
+CORRIDOR_KINDS = ("gaps", "walls")
+
+
+@dataclass(frozen=True)
+class Corridor:
+    """dm_control's corridor arenas (`arenas.corridors.GapsCorridor` / `WallsCorridor`): the ground
+    plane and side planes of `EmptyCorridor` for a corridor `width` x `length` m, and `slots` boxes
+    that each environment places itself (platforms of gaps in body 'ground', walls in body
+    'walls'); `comic.tasks.corridors` draws them. Boxes move per environment, so the model turns
+    the collision midphase off (its bounding-volume trees are compiled for one layout)."""
+
+    kind: str
+    width: float = 10.0
+    length: float = 100.0
+    slots: int = 120
+
+    def __post_init__(self) -> None:
+        if self.kind not in CORRIDOR_KINDS:
+            raise ValueError(f"corridor kind must be one of {CORRIDOR_KINDS}, got {self.kind!r}")
+
+
 @dataclass(frozen=True)
 class Arena:
-    """What surrounds the walker: the flat floor, and optional boxes and a ball."""
+    """What surrounds the walker: the flat floor (or a corridor), and optional boxes and a ball."""
 
     boxes: tuple[Box, ...] = ()
     ball: Ball | None = None
     ground_contacts: bool = False
-    """Add sensors counting the walker's contacts with the world body's geoms (the floor, boxes):
-    all of them and those of each foot's subtree, for termination on non-foot contact."""
+    """Add sensors counting the walker's contacts with the ground geoms (the floor; a corridor's
+    ground plane and platforms): all of them and those of each foot's subtree, for termination on
+    non-foot contact."""
+    corridor: Corridor | None = None
 
 
 FLOOR = Arena()
@@ -86,6 +109,8 @@ class WalkerModel:
     """Where the ball's free joint lies in qpos (7) ... """
     ball_qvel: slice | None = None
     """... and in qvel (6), when the arena has a ball."""
+    slot_geoms: np.ndarray | None = None
+    """[slots] geom ids of a corridor's boxes."""
 
 
 def _add_arena(arena_mjcf, arena: Arena) -> None:
@@ -117,13 +142,15 @@ def build_model(
       end_effectors_ego [4, 3], gyro [3], velocimeter [3], accelerometer [3], touch [nt],
       torque [ntq]: the walker's own sensors, in its order;
       with a ball: ball_pos_world [3], ball_vel_world [3];
-      with `ground_contacts`: ground_contacts [3] (all, left foot, right foot; see
-      `GROUND_CONTACT_SUBTREES`).
+      with `ground_contacts`: ground_contacts [sets, 3] (per ground set: all, left foot, right
+      foot; see `GROUND_CONTACT_SUBTREES`); in a corridor: com_vel_world [3] (the walker's
+      centre-of-mass velocity, dm_control's `subtree_linvel` of its root).
     """
     from dm_control import mjcf
 
     body = load_body(version)
-    arena_mjcf, walker = build_mjcf(version)
+    corridor = None if arena.corridor is None else _corridor_mjcf(arena.corridor)
+    arena_mjcf, walker = build_mjcf(version, corridor)
     sens = walker.mjcf_model.sensor
     root = walker.mjcf_model.find("body", "root")
     tracked = [walker.mjcf_model.find("body", n) for n in body.body_names]
@@ -140,6 +167,8 @@ def build_model(
             "framepos", name=f"track_app_{n}", objtype="xbody", objname=b, reftype="xbody",
             refname=root,
         )  # fmt: skip
+    if arena.corridor is not None:
+        sens.add("subtreelinvel", name="track_com_vel", body=root)
     frame = mjcf.get_attachment_frame(walker.mjcf_model)
     arena_mjcf.mjcf_model.sensor.add("subtreecom", name="track_com", body=frame)
     _add_arena(arena_mjcf.mjcf_model, arena)
@@ -148,9 +177,16 @@ def build_model(
         arena_mjcf.mjcf_model.to_xml_string(), arena_mjcf.mjcf_model.get_assets()
     )
     if arena.ground_contacts:
-        _add_ground_contact_sensors(spec)
+        _add_ground_contact_sensors(spec, _ground_sets(arena.corridor))
     model = spec.compile()
     model.opt.timestep = timestep
+    slots = None
+    if arena.corridor is not None:
+        model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_MIDPHASE)
+        slots = np.array(
+            [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, f"slot_{i}")
+             for i in range(arena.corridor.slots)]
+        )  # fmt: skip
     _check_walker_first(model, body)
     sensors = _sensor_groups(model, body)
     ball_q = ball_v = None
@@ -158,29 +194,67 @@ def build_model(
         j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "ball_root")
         ball_q = slice(int(model.jnt_qposadr[j]), int(model.jnt_qposadr[j]) + 7)
         ball_v = slice(int(model.jnt_dofadr[j]), int(model.jnt_dofadr[j]) + 6)
-    return WalkerModel(body, model, sensors, arena, ball_q, ball_v)
+    return WalkerModel(body, model, sensors, arena, ball_q, ball_v, slots)
 
 
 GROUND_CONTACT_SUBTREES = {"all": "root", "lfoot": "lfoot", "rfoot": "rfoot"}
-"""Ground-contact sensor name -> the walker subtree whose contacts with the world body it counts."""
+"""Ground-contact sensor name -> the walker subtree whose contacts with the ground it counts."""
 
 
-def _add_ground_contact_sensors(spec: mujoco.MjSpec) -> None:
-    """Contact sensors ('found': the number of contacts) between walker subtrees and the world
-    body's geoms; `all - lfoot - rfoot` counts the non-foot ones (dm_control's foot geoms are those
-    of the foot bodies' subtrees, toes included)."""
-    for name, subtree in GROUND_CONTACT_SUBTREES.items():
-        s = spec.add_sensor(
-            name=f"ground_contacts_{name}",
-            type=mujoco.mjtSensor.mjSENS_CONTACT,
-            objtype=mujoco.mjtObj.mjOBJ_XBODY,  # a subtree
-            objname=PREFIX + subtree,
-            reftype=mujoco.mjtObj.mjOBJ_BODY,
-            refname="world",
-        )
-        s.intprm[0] = 1  # data: 'found'
-        s.intprm[1] = 0  # no reduction
-        s.intprm[2] = 1
+def _corridor_mjcf(c: Corridor):
+    """dm_control's corridor arena of kind `c.kind`, its planes laid out (`regenerate`), its own
+    boxes replaced by `c.slots` boxes parked far below, named 'slot_i'."""
+    import numpy.random as npr
+    from dm_control.locomotion.arenas import corridors
+
+    if c.kind == "gaps":
+        arena = corridors.GapsCorridor(corridor_width=c.width, corridor_length=c.length)
+    else:
+        arena = corridors.WallsCorridor(corridor_width=c.width, corridor_length=c.length)
+    arena.regenerate(npr.RandomState(0))
+    arena._ground_plane.name = "ground_plane"
+    holder = arena.mjcf_model.find("body", "ground" if c.kind == "gaps" else "walls")
+    for g in list(holder.geom):
+        g.remove()
+    for i in range(c.slots):
+        holder.add("geom", type="box", name=f"slot_{i}", pos=PARKED, size=(0.01, 0.01, 0.01))
+    return arena
+
+
+PARKED = (0.0, 0.0, -100.0)
+"""Where a corridor's unused boxes wait (nothing reaches them)."""
+
+
+def _ground_sets(corridor: Corridor | None) -> list[tuple[mujoco.mjtObj, str]]:
+    """The ground contact sets of an arena (dm_control's `ground_geoms`): the floor's world body;
+    a corridor's ground plane, and for gaps its platforms' body."""
+    if corridor is None:
+        return [(mujoco.mjtObj.mjOBJ_BODY, "world")]
+    sets = [(mujoco.mjtObj.mjOBJ_GEOM, "ground_plane")]
+    if corridor.kind == "gaps":
+        sets.append((mujoco.mjtObj.mjOBJ_BODY, "ground"))
+    return sets
+
+
+def _add_ground_contact_sensors(
+    spec: mujoco.MjSpec, ground: list[tuple[mujoco.mjtObj, str]]
+) -> None:
+    """Contact sensors ('found': the number of contacts) between walker subtrees and each ground
+    set; summed over the sets, `all - lfoot - rfoot` counts the non-foot contacts (dm_control's
+    foot geoms are those of the foot bodies' subtrees, toes included)."""
+    for k, (reftype, refname) in enumerate(ground):
+        for name, subtree in GROUND_CONTACT_SUBTREES.items():
+            s = spec.add_sensor(
+                name=f"ground_contacts_{name}_{k}",
+                type=mujoco.mjtSensor.mjSENS_CONTACT,
+                objtype=mujoco.mjtObj.mjOBJ_XBODY,  # a subtree
+                objname=PREFIX + subtree,
+                reftype=reftype,
+                refname=refname,
+            )
+            s.intprm[0] = 1  # data: 'found'
+            s.intprm[1] = 0  # no reduction
+            s.intprm[2] = 1
 
 
 def _check_walker_first(model: mujoco.MjModel, body: Body) -> None:
@@ -236,9 +310,15 @@ def _sensor_groups(model: mujoco.MjModel, body: Body) -> dict[str, SensorGroup]:
         "touch": SensorGroup(idx(touch), (len(touch),)),
         "torque": SensorGroup(idx(torque), (3 * len(torque),)),
     }
-    if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, "ground_contacts_all") >= 0:
-        names = [f"ground_contacts_{n}" for n in GROUND_CONTACT_SUBTREES]
-        groups["ground_contacts"] = SensorGroup(idx(names), (len(names),))
+    if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, "ground_contacts_all_0") >= 0:
+        sets = sum(
+            mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, f"ground_contacts_all_{k}") >= 0
+            for k in range(2)
+        )
+        names = [f"ground_contacts_{n}_{k}" for k in range(sets) for n in GROUND_CONTACT_SUBTREES]
+        groups["ground_contacts"] = SensorGroup(idx(names), (sets, len(GROUND_CONTACT_SUBTREES)))
+    if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, p + "track_com_vel") >= 0:
+        groups["com_vel_world"] = SensorGroup(idx([p + "track_com_vel"]), (3,))
     if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, "ball_pos") >= 0:
         groups["ball_pos_world"] = SensorGroup(idx(["ball_pos"]), (3,))
         groups["ball_vel_world"] = SensorGroup(idx(["ball_vel"]), (3,))

@@ -70,9 +70,9 @@ def upright_qpos(qpos0: np.ndarray, xy: np.ndarray) -> np.ndarray:
 
 
 def nonfoot_ground_contacts(counts: np.ndarray) -> np.ndarray:
-    """[B] contacts of non-foot geoms with the ground from the 'ground_contacts' sensors [B, 3]
-    (all, left foot subtree, right foot subtree)."""
-    return counts[:, 0] - counts[:, 1] - counts[:, 2]
+    """[B] contacts of non-foot geoms with the ground from the 'ground_contacts' sensors
+    [B, sets, 3] (per ground set: all, left foot subtree, right foot subtree)."""
+    return (counts[..., 0] - counts[..., 1] - counts[..., 2]).sum(axis=-1)
 
 
 class GoToTargetTask(WalkerTask):

@@ -18,6 +18,8 @@ MODULES: dict[str, str] = {
     "tracking": "comic.tasks.tracking",
     "toy": "comic.tasks.toy",
     "go_to_target": "comic.tasks.go_to_target",
+    "gaps": "comic.tasks.corridors",
+    "walls": "comic.tasks.corridors",
 }
 """Built-in task name → the module that registers it (imported when the task is first asked for)."""
 DEFAULT_TASK = "tracking"

@@ -1,0 +1,210 @@
+"""Run through a corridor of gaps or walls (paper section 5, transfer): reward
+`max(0, 1 - |v_x - 3| / 3)` on the walker's centre-of-mass velocity along the corridor.
+
+Equal to dm_control's `locomotion.tasks.corridors.RunThroughCorridor` over
+`arenas.corridors.GapsCorridor` / `WallsCorridor` with the settings of dm_control's
+`examples/basic_cmu_2019.py` (walker CMU humanoid 2020, position controlled):
+
+- gaps: a 6 m start platform, then platforms of length U(0.3, 2.5) m separated by gaps of
+  U(0.5, 1.25) m up to 100 m, 10 m wide; the ground plane lies 10 m below;
+- walls: walls 0.16 m thick, of width U(1, 7) m and height 3 m, every 4 m from x = 2 m, on
+  alternating sides of the 10 m wide corridor;
+- the walker starts upright at rest at (0.5, 0); an episode fails when a non-foot geom touches the
+  ground (the ground plane, and the platforms of gaps) or an end effector falls below -0.5 m, and
+  ends at 30 s. Each environment draws its own corridor at every episode start.
+
+Control step 0.03 s, physics step 0.005 s. tests/tasks/test_corridors_oracle.py compares it with
+dm_control's on the same states. First-person observations are not built yet: the task observes
+proprioception only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from comic.sim.model import PARKED, Arena, Corridor
+from comic.tasks import registry
+from comic.tasks.go_to_target import nonfoot_ground_contacts, upright_qpos
+from comic.tasks.types import HIGH, LOW, VALUE, ObsGroup
+from comic.tasks.walker import Transition, WalkerConfig, WalkerFeatures, WalkerTask
+
+X_PADDING = 2.0
+"""dm_control's `_CORRIDOR_X_PADDING` (m)."""
+WALL_THICKNESS = 0.16
+"""dm_control's `_WALL_THICKNESS` (m): platforms' half height, walls' thickness."""
+END_EFFECTORS = ("rradius", "lradius", "rfoot", "lfoot")
+"""dm_control's `CMUHumanoid.end_effectors`, whose height ends an episode."""
+
+
+def gaps_layout(rng: np.random.Generator, width: float, length: float) -> np.ndarray:
+    """[n, 6] platforms (centre xyz, half sizes) of a gaps corridor, as `GapsCorridor.regenerate`
+    lays them: a 3 * X_PADDING start platform, then U(0.3, 2.5) m platforms after U(0.5, 1.25) m
+    gaps while x < length."""
+    start = 3.0 * X_PADDING
+    boxes = [(start / 2, 0.0, -WALL_THICKNESS, start / 2, width / 2, WALL_THICKNESS)]
+    x = start
+    while x < length:
+        size = rng.uniform(0.3, 2.5)
+        boxes.append((x + size / 2, 0.0, -WALL_THICKNESS, size / 2, width / 2, WALL_THICKNESS))
+        x += size + rng.uniform(0.5, 1.25)
+    return np.asarray(boxes)
+
+
+def walls_layout(rng: np.random.Generator, width: float, length: float) -> np.ndarray:
+    """[n, 6] walls (centre xyz, half sizes) of a walls corridor, as `WallsCorridor.regenerate`
+    lays them with dm_control's example settings: every 4 m from x = 4 - X_PADDING, width
+    U(1, 7) m, height 3 m, sides alternating (the first on +y)."""
+    boxes = []
+    x, side, height = 4.0 - X_PADDING, 0, 3.0
+    while x < length:
+        w = rng.uniform(1.0, 7.0)
+        side = 1 - side
+        y = (2 * side - 1) * (width - w) / 2
+        boxes.append((x, y, height / 2, WALL_THICKNESS / 2, w / 2, height / 2))
+        x += 4.0
+    return np.asarray(boxes)
+
+
+LAYOUTS = {"gaps": gaps_layout, "walls": walls_layout}
+
+
+@dataclass(frozen=True)
+class CorridorConfig(WalkerConfig):
+    """Options of a corridor task (dm_control's example settings)."""
+
+    corridor_width: float = 10.0
+    """Width of the corridor (m)."""
+    corridor_length: float = 100.0
+    """Length of the corridor (m)."""
+    target_velocity: float = 3.0
+    """The rewarded speed along the corridor (m/s)."""
+    terminate_at_height: float = -0.5
+    """An end effector below this height (m) ends the episode."""
+    control_timestep: float = 0.03
+    """Seconds per control step."""
+    time_limit: float = 30.0
+    """Episodes end (truncated) once the physics time reaches this (s)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not (self.corridor_width > 0 and self.corridor_length > 0):
+            raise ValueError(
+                f"corridor_width and corridor_length must be > 0, got {self.corridor_width}, "
+                f"{self.corridor_length}"
+            )
+        if not self.target_velocity > 0:
+            raise ValueError(f"target_velocity must be > 0, got {self.target_velocity}")
+        if not self.time_limit > 0:
+            raise ValueError(f"time_limit must be > 0, got {self.time_limit}")
+
+
+@dataclass(frozen=True)
+class GapsConfig(CorridorConfig):
+    """Options of the gaps corridor."""
+
+
+@dataclass(frozen=True)
+class WallsConfig(CorridorConfig):
+    """Options of the walls corridor."""
+
+
+def velocity_reward(vx: np.ndarray, target: float) -> np.ndarray:
+    """[B] dm_control's `tolerance(vx, (target, target), margin=target, sigmoid='linear')`."""
+    return np.maximum(0.0, 1.0 - np.abs(vx - target) / target)
+
+
+def slot_count(kind: str, length: float) -> int:
+    """Boxes a corridor of `kind` and `length` needs at most."""
+    if kind == "gaps":
+        return 1 + int(np.ceil((length - 3 * X_PADDING) / 0.8)) + 1
+    return int(np.ceil(length / 4.0)) + 1
+
+
+class CorridorTask(WalkerTask):
+    """B environments of a corridor of `kind` ('gaps' or 'walls'), each with its own layout."""
+
+    reward_terms = ("velocity",)
+    _state_arrays = ("boxes",)
+
+    def __init__(self, kind: str, config: CorridorConfig):
+        slots = slot_count(kind, config.corridor_length)
+        corridor = Corridor(kind, config.corridor_width, config.corridor_length, slots)
+        arena = Arena(ground_contacts=True, corridor=corridor)
+        super().__init__(config, config.control_timestep, arena=arena)
+        self.name, self.kind, self.options = kind, kind, config
+        b = self.sim.batch
+        self._geom = {f: b.expand(f) for f in ("geom_pos", "geom_size", "geom_aabb", "geom_rbound")}
+        assert self.tm.slot_geoms is not None
+        self._slots = self.tm.slot_geoms
+        self.boxes = np.zeros((config.num_envs, slots, 6))
+        """[B, slots, 6] each environment's boxes (centre xyz, half sizes); unused ones parked."""
+        self._qpos0 = self.tm.model.qpos0[: self.body.nq].copy()
+        self._end_effectors = [self.body.body_names.index(n) for n in END_EFFECTORS]
+        self.obs_spec = {
+            "proprio": ObsGroup((self.proprio_size,), (HIGH, LOW, VALUE), normalize=True)
+        }
+
+    def set_layout(self, envs: np.ndarray, boxes: list[np.ndarray]) -> None:
+        """Give environments `envs` [n] the boxes boxes[i] [k_i, 6] (the rest parked)."""
+        for e, bx in zip(envs, boxes, strict=True):
+            if len(bx) > len(self._slots):
+                raise ValueError(f"{len(bx)} boxes do not fit the {len(self._slots)} slots")
+            self.boxes[e] = np.array([*PARKED, 0.01, 0.01, 0.01])
+            self.boxes[e, : len(bx)] = bx
+        self._write_geometry(envs)
+
+    def _write_geometry(self, envs: np.ndarray) -> None:
+        g, slots = self._geom, self._slots
+        for e in envs:
+            pos, size = self.boxes[e, :, :3], self.boxes[e, :, 3:]
+            g["geom_pos"][e, slots] = pos
+            g["geom_size"][e, slots] = size
+            g["geom_aabb"][e, slots] = np.concatenate([np.zeros_like(size), size], axis=1)
+            g["geom_rbound"][e, slots] = np.linalg.norm(size, axis=1)
+
+    def _start(self, envs: np.ndarray) -> None:
+        o = self.options
+        layout = LAYOUTS[self.kind]
+        self.set_layout(
+            envs, [layout(self._rng, o.corridor_width, o.corridor_length) for _ in envs]
+        )
+        n = envs.size
+        xy = np.repeat([[0.5, 0.0]], n, axis=0)
+        self._place(envs, upright_qpos(self._qpos0, xy), np.zeros((n, self.body.nv)))
+
+    def start_at(self, envs: np.ndarray, qpos: np.ndarray, qvel: np.ndarray) -> None:
+        """Start environments `envs` [n] at qpos [n, nq], qvel [n, nv] in their current layout."""
+        self._place(envs, qpos, qvel)
+
+    def set_state(self, state: dict) -> None:
+        super().set_state(state)
+        self._write_geometry(np.arange(self.num_envs))
+        self.sim.batch.forward()
+
+    def _transition(self, f: WalkerFeatures, faults: np.ndarray) -> Transition:
+        o = self.options
+        sd = self.sim.sensordata
+        counts = self.tm.sensors["ground_contacts"].take(sd)
+        low = f.body_pos_world[:, self._end_effectors, 2].min(axis=1) < o.terminate_at_height
+        terminated = (nonfoot_ground_contacts(counts) > 0) | low
+        vx = self.tm.sensors["com_vel_world"].take(sd)[:, 0]
+        truncated = (self.sim.time >= o.time_limit) & ~terminated
+        terms = {"velocity": velocity_reward(vx, o.target_velocity)}
+        return Transition(terms, terminated, truncated, {"velocity_x": vx})
+
+    def _observe(self, f: WalkerFeatures, rows: np.ndarray | None) -> dict[str, np.ndarray]:
+        return {"proprio": self.proprioception(f, rows)}
+
+
+def _builder(kind: str):
+    def build(options: CorridorConfig, num_envs: int, learner_groups: bool = False) -> CorridorTask:
+        return CorridorTask(kind, dataclasses.replace(options, num_envs=num_envs))
+
+    return build
+
+
+registry.register(registry.TaskEntry("gaps", GapsConfig, _builder("gaps")))
+registry.register(registry.TaskEntry("walls", WallsConfig, _builder("walls")))
