@@ -97,6 +97,13 @@ def near_time_limit(env, kind):
     env.physics.data.time = 30.0 - 3 * 0.03
 
 
+def _wall_contacts(physics) -> int:
+    """dm_control's contacts with a geom of its 'walls' body (none in a gaps corridor)."""
+    m, d = physics.model, physics.data
+    body = m.name2id("walls", "body")
+    return int(sum(body in (m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]) for c in d.contact))
+
+
 def run_episode(env, dtask, ours, row, rng, errs, endings, kind, start=None, noise=None):
     ts = env.reset()
     p = env.physics
@@ -120,6 +127,7 @@ def run_episode(env, dtask, ours, row, rng, errs, endings, kind, start=None, noi
         ts = env.step(action)
         ots = ours.step(batch)
         t += 1
+        endings["wall_contacts"] = endings.get("wall_contacts", 0) + _wall_contacts(p)
         assert not ots.info["faults"][row], f"step {t}"
         compare_walker_obs(ots.final_obs["proprio"][row], ts.observation, layout, errs, IMAGE)
         record(errs, "reward", abs(ots.reward[row] - ts.reward))
@@ -134,6 +142,7 @@ def run_episode(env, dtask, ours, row, rng, errs, endings, kind, start=None, noi
         record(errs, "qvel", np.abs(ours.sim.qvel[row] - p.data.qvel).max())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["gaps", "walls"])
 def test_corridor_equals_dm_control(kind):
     rng = np.random.default_rng(2)
@@ -150,6 +159,7 @@ def test_corridor_equals_dm_control(kind):
         assert qpos[2] < 0.5, "the walker should have fallen into the gap"
     else:
         run_episode(env, dtask, ours, 1, rng, errs, endings, kind, into_wall, noise=0.05)
+        assert endings["wall_contacts"] > 0, "the walker should have run into the wall"
     print(endings)
     assert_close(errs)
     assert endings["terminated"] > 0 and endings["truncated"] > 0 and endings["reward"] > 0

@@ -182,6 +182,7 @@ def build_model(
     model.opt.timestep = timestep
     slots = None
     if arena.corridor is not None:
+        _stat_without_slots(spec, model)
         model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_MIDPHASE)
         slots = np.array(
             [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, f"slot_{i}")
@@ -213,16 +214,34 @@ def _corridor_mjcf(c: Corridor):
         arena = corridors.WallsCorridor(corridor_width=c.width, corridor_length=c.length)
     arena.regenerate(npr.RandomState(0))
     arena._ground_plane.name = "ground_plane"
+    # as RunThroughCorridor.initialize_episode_mjcf sets them (the egocentric camera's clipping)
+    arena.mjcf_model.visual.map.znear = 0.00025
+    arena.mjcf_model.visual.map.zfar = 4.0
+    rgba = (0.5, 0.5, 0.5, 1.0) if c.kind == "gaps" else (1.0, 1.0, 1.0, 1.0)
     holder = arena.mjcf_model.find("body", "ground" if c.kind == "gaps" else "walls")
     for g in list(holder.geom):
         g.remove()
     for i in range(c.slots):
-        holder.add("geom", type="box", name=f"slot_{i}", pos=PARKED, size=(0.01, 0.01, 0.01))
+        holder.add(
+            "geom", type="box", name=f"slot_{i}", pos=PARKED, size=(0.01, 0.01, 0.01), rgba=rgba
+        )
     return arena
 
 
-PARKED = (0.0, 0.0, -100.0)
-"""Where a corridor's unused boxes wait (nothing reaches them)."""
+def _stat_without_slots(spec: mujoco.MjSpec, model: mujoco.MjModel) -> None:
+    """Give `model` the centre and extent of its arena without the parked boxes, as dm_control's
+    model of a corridor has (they scale the camera's clipping planes and the shadows)."""
+    for geom in [g for g in spec.geoms if g.name.startswith("slot_")]:
+        spec.delete(geom)
+    bare = spec.compile()
+    model.stat.center[:] = bare.stat.center
+    model.stat.extent = bare.stat.extent
+
+
+PARKED = (0.0, 0.0, -11.0)
+"""Where a corridor's unused boxes wait: below the ground plane (at 0, or -10 in gaps), where
+nothing reaches them, and inside the arena's bounds, so the model's extent (which scales the
+camera's clipping planes and shadows) stays dm_control's."""
 
 
 def _ground_sets(corridor: Corridor | None) -> list[tuple[mujoco.mjtObj, str]]:

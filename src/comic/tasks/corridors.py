@@ -14,8 +14,9 @@ Equal to dm_control's `locomotion.tasks.corridors.RunThroughCorridor` over
   ends at 30 s. Each environment draws its own corridor at every episode start.
 
 Control step 0.03 s, physics step 0.005 s. tests/tasks/test_corridors_oracle.py compares it with
-dm_control's on the same states. First-person observations are not built yet: the task observes
-proprioception only.
+dm_control's on the same states. The high level also sees a first-person view (`vision`): a
+ray-cast depth image (default) or dm_control's 64 x 64 RGB egocentric camera image
+(`comic.sim.vision`).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from comic.sim.model import PARKED, Arena, Corridor
+from comic.sim.vision import CameraRenderer, bind_camera, ray_depth
 from comic.tasks import registry
 from comic.tasks.go_to_target import nonfoot_ground_contacts, upright_qpos
 from comic.tasks.types import HIGH, LOW, VALUE, ObsGroup
@@ -69,6 +71,9 @@ def walls_layout(rng: np.random.Generator, width: float, length: float) -> np.nd
 
 
 LAYOUTS = {"gaps": gaps_layout, "walls": walls_layout}
+VISION = ("none", "depth", "rgb")
+RGB_SIZE = 64
+"""Side of dm_control's egocentric camera image (pixels)."""
 
 
 @dataclass(frozen=True)
@@ -87,9 +92,24 @@ class CorridorConfig(WalkerConfig):
     """Seconds per control step."""
     time_limit: float = 30.0
     """Episodes end (truncated) once the physics time reaches this (s)."""
+    vision: str = "depth"
+    """First-person observation of the high level: 'none', 'depth' (ray-cast z-depth on a
+    `depth_size` x `depth_size` grid over the egocentric camera's 80 degrees, group 'depth') or
+    'rgb' (the 64 x 64 egocentric camera rendered offscreen, dm_control's, group 'rgb' in [0, 1])."""
+    depth_size: int = 16
+    """Rays per side of the depth image."""
+    max_depth: float = 10.0
+    """Depth reported for misses and anything farther (m)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.vision not in VISION:
+            raise ValueError(f"vision must be one of {VISION}, got {self.vision!r}")
+        if self.depth_size < 1 or not self.max_depth > 0:
+            raise ValueError(
+                f"depth_size must be >= 1 and max_depth > 0, got {self.depth_size}, "
+                f"{self.max_depth}"
+            )
         if not (self.corridor_width > 0 and self.corridor_length > 0):
             raise ValueError(
                 f"corridor_width and corridor_length must be > 0, got {self.corridor_width}, "
@@ -136,6 +156,7 @@ class CorridorTask(WalkerTask):
         super().__init__(config, config.control_timestep, arena=arena)
         self.name, self.kind, self.options = kind, kind, config
         b = self.sim.batch
+        bind_camera(b)
         self._geom = {f: b.expand(f) for f in ("geom_pos", "geom_size", "geom_aabb", "geom_rbound")}
         assert self.tm.slot_geoms is not None
         self._slots = self.tm.slot_geoms
@@ -146,6 +167,13 @@ class CorridorTask(WalkerTask):
         self.obs_spec = {
             "proprio": ObsGroup((self.proprio_size,), (HIGH, LOW, VALUE), normalize=True)
         }
+        self._renderer: CameraRenderer | None = None
+        if config.vision == "depth":
+            k = config.depth_size
+            self.obs_spec["depth"] = ObsGroup((k, k, 1), (HIGH,), normalize=True)
+        elif config.vision == "rgb":
+            self._renderer = CameraRenderer(self.tm.model, RGB_SIZE, RGB_SIZE)
+            self.obs_spec["rgb"] = ObsGroup((RGB_SIZE, RGB_SIZE, 3), (HIGH,))
 
     def set_layout(self, envs: np.ndarray, boxes: list[np.ndarray]) -> None:
         """Give environments `envs` [n] the boxes boxes[i] [k_i, 6] (the rest parked)."""
@@ -196,7 +224,19 @@ class CorridorTask(WalkerTask):
         return Transition(terms, terminated, truncated, {"velocity_x": vx})
 
     def _observe(self, f: WalkerFeatures, rows: np.ndarray | None) -> dict[str, np.ndarray]:
-        return {"proprio": self.proprioception(f, rows)}
+        out = {"proprio": self.proprioception(f, rows)}
+        o = self.options
+        if o.vision == "depth":
+            k = o.depth_size
+            depth = ray_depth(self.sim.batch, self.tm.model, k, k, o.max_depth, ids=rows)
+            out["depth"] = depth[..., None].astype(self.obs_dtype)
+        elif self._renderer is not None:
+            envs = np.arange(self.num_envs) if rows is None else rows
+            images = [
+                self._renderer.render(self.sim.qpos[e], self._slots, self.boxes[e]) for e in envs
+            ]
+            out["rgb"] = (np.asarray(images) / 255.0).astype(self.obs_dtype)
+        return out
 
 
 def _builder(kind: str):
