@@ -105,3 +105,17 @@ def test_scratch_baseline_trains_the_whole_policy_of_the_skills_size(skills, tmp
 def test_bad_transfer_arguments_are_one_line_errors(args, message, tmp_path):
     with pytest.raises(SystemExit, match=message):
         main(["transfer", *args, "--run-dir", str(tmp_path / "r")])
+
+
+@pytest.mark.slow
+def test_transfer_to_gaps_with_depth_vision(skills, tmp_path, capsys):
+    """The corridor with its first-person depth image: the high level (with its conv torso) over
+    the frozen skills, one update."""
+    run = tmp_path / "gaps"
+    main(["transfer", "--task", "gaps", "--skills", str(skills), "--run-dir", str(run),
+          "--steps", "32", *SMALL])  # fmt: skip
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["updates"] == 1 and np.isfinite(summary["eval/reward_per_step"])
+    params = _state(run).params
+    assert "ConvTorso_0" in params["high_level"]["gaps"]
+    assert _equal(params["low_level"], _state(skills).params["low_level"])

@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from comic.agents.distributions import Distribution, Gaussian, Mixture, product_of_gaussians
-from comic.agents.spec import AgentSpec, Obs
+from comic.agents.spec import AgentSpec, Obs, TaskSpec
 from comic.tasks.types import HIGH, VALUE
 
 Architecture = Literal["mlp", "lstm", "mixture", "product"]
@@ -170,17 +170,38 @@ class GaussianHead(nn.Module):
         return Gaussian(jnp.tanh(mean_raw), jax.nn.softplus(std_raw + offset) + self.min_std)
 
 
+class ConvTorso(nn.Module):
+    """An image [..., H, W, C] -> features [..., width]: two stride-2 3x3 convolutions (16, 32
+    channels, ELU), then a dense layer."""
+
+    width: int
+
+    @nn.compact
+    def __call__(self, x: chex.Array) -> chex.Array:
+        lead = x.shape[:-3]
+        h = jnp.reshape(x, (-1, *x.shape[-3:]))
+        for channels in (16, 32):
+            h = nn.elu(nn.Conv(channels, (3, 3), strides=(2, 2))(h))
+        h = nn.elu(nn.Dense(self.width)(jnp.reshape(h, (h.shape[0], -1))))
+        return jnp.reshape(h, (*lead, self.width))
+
+
 class HighLevel(nn.Module):
     """pi_HL(z | o): an MLP over the task's high-level groups, concatenated, -> Gaussian over z
-    [..., D]. For tracking, o = (proprio, reference): the reference encoder of section 3."""
+    [..., D]. For tracking, o = (proprio, reference): the reference encoder of section 3. Image
+    groups (`images`: their (offset, shape) in the concatenated input) go through a `ConvTorso`
+    each first (the corridors' first-person view)."""
 
     widths: Sequence[int]
     latent_size: int
     init_std: float
     min_std: float
+    images: tuple[tuple[int, tuple[int, int, int]], ...] = ()
 
     @nn.compact
     def __call__(self, x: chex.Array) -> Gaussian:
+        if self.images:
+            x = self._with_conv_features(x)
         h = MLP(self.widths)(x)
         out = nn.Dense(
             2 * self.latent_size,
@@ -189,6 +210,31 @@ class HighLevel(nn.Module):
         mean, std_raw = jnp.split(out, 2, axis=-1)
         offset = _softplus_inverse(self.init_std - self.min_std)
         return Gaussian(mean, jax.nn.softplus(std_raw + offset) + self.min_std)
+
+    def _with_conv_features(self, x: chex.Array) -> chex.Array:
+        """x [..., size] with each image slice replaced by its conv features."""
+        parts, at = [], 0
+        for offset, shape in self.images:
+            parts.append(x[..., at:offset])
+            image = jnp.reshape(
+                x[..., offset : offset + int(np.prod(shape))], (*x.shape[:-1], *shape)
+            )
+            parts.append(ConvTorso(self.widths[0])(image))
+            at = offset + int(np.prod(shape))
+        parts.append(x[..., at:])
+        return jnp.concatenate(parts, axis=-1)
+
+
+def image_layout(task: TaskSpec) -> tuple[tuple[int, tuple[int, int, int]], ...]:
+    """(offset, shape) in the high level's input of each image group (3-d shape) of `task`."""
+    out, at = [], 0
+    for _, gs in task.groups:
+        if HIGH not in gs.roles:
+            continue
+        if len(gs.shape) == 3 and not gs.onehot:
+            out.append((at, tuple(int(n) for n in gs.shape)))
+        at += gs.size
+    return tuple(out)  # type: ignore[return-value]
 
 
 class LowLevelMLP(nn.Module):
@@ -356,7 +402,7 @@ class Networks:
         low = jnp.zeros((1, spec.low_size))
         return {
             "high_level": {
-                t.name: self.high_level.init(k, jnp.zeros((1, t.size(HIGH))))["params"]
+                t.name: self.high(t.name).init(k, jnp.zeros((1, t.size(HIGH))))["params"]
                 for t, k in zip(spec.tasks, k_high, strict=True)
             },
             "low_level": self.low_level.init(k2, low, jnp.zeros((1, d)), self.initial_carry(1))[
@@ -367,6 +413,11 @@ class Networks:
                 for t, k in zip(spec.tasks, k_value, strict=True)
             },
         }
+
+    def high(self, task: str) -> HighLevel:
+        """The high-level module of `task` (with conv torsos where it observes images)."""
+        images = image_layout(self.spec.task(task))
+        return self.high_level.clone(images=images) if images else self.high_level
 
     def initial_carry(self, batch: int) -> Carry:
         """Zero recurrent state for `batch` environments: ((c, h) [B, H]) for the LSTM, else ()."""
@@ -395,7 +446,7 @@ class Networks:
 
     def encode(self, params: Params, task: str, obs: Obs) -> Gaussian:
         """pi_HL(z | o) of `task` for obs [..., *] -> Gaussian [..., D]."""
-        return self.high_level.apply(  # type: ignore[return-value]
+        return self.high(task).apply(  # type: ignore[return-value]
             {"params": params["high_level"][task]}, self.inputs(task, HIGH, obs)
         )
 
