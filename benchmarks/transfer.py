@@ -1,7 +1,8 @@
 """`comic bench transfer`: the transfer tasks' speed, the exploration check, learning curves.
 
-- `speed`: env steps/s of each transfer task (and tracking, side by side) with 64 environments on
-  every core, actions holding the start pose plus noise; beside each, the same task's physics alone:
+- `speed`: env steps/s of each transfer task (go-to-target; gaps and walls with no vision, ray-cast
+  depth 16 x 16 and the rendered 64 x 64 RGB camera) and of tracking, side by side, with 64
+  environments on every core, actions holding the start pose plus noise; beside each, the physics alone:
   the time its batched `mj_step`s take within the run (so the ratio is the share of the step that
   is physics, the rest being features, rewards, observations and resets);
 - `explore --skills RUN`: z ~ N(0, I) drawn afresh every step through RUN's low level (its mode
@@ -81,11 +82,16 @@ def speed(task, steps: int, seed: int = 0) -> dict[str, float]:
 def _speed_tasks(num_envs: int) -> dict:
     from benchmarks.env import bench_library
     from comic.tasks import registry
+    from comic.tasks.corridors import CorridorConfig, CorridorTask
     from comic.tasks.tracking import TrackingConfig, TrackingTask
 
     tasks = {
         "go_to_target": registry.build_task(registry.get("go_to_target").config_type(), num_envs)
     }
+    for kind in ("gaps", "walls"):
+        for vision in ("none", "depth", "rgb"):
+            config = CorridorConfig(num_envs=num_envs, vision=vision)
+            tasks[f"{kind}_{vision}"] = CorridorTask(kind, config)
     tasks["tracking"] = TrackingTask(bench_library(), TrackingConfig(num_envs=num_envs))
     return tasks
 
@@ -93,7 +99,8 @@ def _speed_tasks(num_envs: int) -> dict:
 def run_speed(args) -> dict[str, float]:
     figures: dict[str, float] = {}
     for name, task in _speed_tasks(args.num_envs).items():
-        rounds = [speed(task, args.steps, seed=k) for k in range(args.repeats)]
+        steps = max(args.steps // 8, 4) if name.endswith("rgb") else args.steps  # slow renders
+        rounds = [speed(task, steps, seed=k) for k in range(args.repeats)]
         s = statistics.median(r["steps_per_s"] for r in rounds)
         p = statistics.median(r["physics_steps_per_s"] for r in rounds)
         print(f"{name:14s} {s:8.0f} env steps/s, physics alone {p:8.0f}, ratio {s / p:.2f}")

@@ -60,8 +60,15 @@ def test_rendered_image_is_dm_controls(wall_ahead):
     renderer = CameraRenderer(task.tm.model, 64, 64)
     ours = renderer.render(env.physics.data.qpos, task._slots, task.boxes[1])
     renderer.close()
+    fast = CameraRenderer(task.tm.model, 64, 64, shadows=False)
+    unshaded = fast.render(env.physics.data.qpos, task._slots, task.boxes[1])
+    fast.close()
     diff = np.abs(ours.astype(int) - theirs.astype(int))
     print("mean |diff|", diff.mean(), "max", diff.max())
     assert theirs.shape == ours.shape == (64, 64, 3)
     assert diff.max() <= 2  # measured: 0 (the same renderer on the same scene)
     assert theirs.std() > 10  # a real image: walls, floor and sky
+    # without shadows (the task's fast default) only the shadows differ
+    off = np.abs(unshaded.astype(int) - theirs.astype(int)).max(axis=2)
+    print("without shadows: mean", off.mean(), "pixels off by > 8:", (off > 8).mean())
+    assert off.mean() < 8

@@ -90,8 +90,15 @@ class CameraRenderer:
     can be written into it (`geom_pos`, `geom_size` of the given geoms) before each image."""
 
     def __init__(
-        self, model: mujoco.MjModel, width: int = 64, height: int = 64, camera: str = EGOCENTRIC
+        self,
+        model: mujoco.MjModel,
+        width: int = 64,
+        height: int = 64,
+        camera: str = EGOCENTRIC,
+        shadows: bool = True,
     ):
+        """`shadows`: as dm_control draws them (its 4096 x 4096 shadow map is ~98% of the time of a
+        64 x 64 image on a software renderer: ~300 ms against ~7 ms without, here)."""
         os.environ.setdefault("MUJOCO_GL", "egl")
         self.model = copy.deepcopy(model)
         self.data = mujoco.MjData(self.model)
@@ -99,6 +106,7 @@ class CameraRenderer:
         self.option = mujoco.MjvOption()
         self.option.geomgroup[WALKER_INVISIBLE_GROUP] = 0
         self.renderer = mujoco.Renderer(self.model, height, width)
+        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = int(shadows)
 
     def render(
         self,

@@ -96,6 +96,9 @@ class CorridorConfig(WalkerConfig):
     """First-person observation of the high level: 'none', 'depth' (ray-cast z-depth on a
     `depth_size` x `depth_size` grid over the egocentric camera's 80 degrees, group 'depth') or
     'rgb' (the 64 x 64 egocentric camera rendered offscreen, dm_control's, group 'rgb' in [0, 1])."""
+    rgb_shadows: bool = False
+    """With 'rgb': draw shadows, as dm_control does (then pixel-identical to its images, but ~40x
+    slower on a software renderer)."""
     depth_size: int = 16
     """Rays per side of the depth image."""
     max_depth: float = 10.0
@@ -172,7 +175,9 @@ class CorridorTask(WalkerTask):
             k = config.depth_size
             self.obs_spec["depth"] = ObsGroup((k, k, 1), (HIGH,), normalize=True)
         elif config.vision == "rgb":
-            self._renderer = CameraRenderer(self.tm.model, RGB_SIZE, RGB_SIZE)
+            self._renderer = CameraRenderer(
+                self.tm.model, RGB_SIZE, RGB_SIZE, shadows=config.rgb_shadows
+            )
             self.obs_spec["rgb"] = ObsGroup((RGB_SIZE, RGB_SIZE, 3), (HIGH,))
 
     def set_layout(self, envs: np.ndarray, boxes: list[np.ndarray]) -> None:
