@@ -92,14 +92,14 @@ def parse_train_args(
 
 def train_cli(
     argv: list[str],
-    config: tuple[TrainConfig, bool] | None = None,
+    parsed: tuple[TrainConfig, bool] | None = None,
     prog: str = "comic train",
 ) -> None:
     """`comic train ARGV`: train, print the final evaluation as JSON; on Ctrl-C, say how to resume.
-    `config` (config, resume) replaces what ARGV gives (`comic transfer` parses its own)."""
+    `parsed` (config, resume) replaces what ARGV gives (`comic transfer` parses its own)."""
     from comic.agents.train import Interrupted, train
 
-    config, resume = parse_train_args(argv) if config is None else config
+    config, resume = parse_train_args(argv) if parsed is None else parsed
     resume_cmd = f"{prog} --run-dir {config.run_dir} --resume"
     try:
         summary = train(config, resume=resume)

@@ -227,14 +227,16 @@ class HighLevel(nn.Module):
 
 def image_layout(task: TaskSpec) -> tuple[tuple[int, tuple[int, int, int]], ...]:
     """(offset, shape) in the high level's input of each image group (3-d shape) of `task`."""
-    out, at = [], 0
+    out: list[tuple[int, tuple[int, int, int]]] = []
+    at = 0
     for _, gs in task.groups:
         if HIGH not in gs.roles:
             continue
         if len(gs.shape) == 3 and not gs.onehot:
-            out.append((at, tuple(int(n) for n in gs.shape)))
+            h, w, c = (int(n) for n in gs.shape)
+            out.append((at, (h, w, c)))
         at += gs.size
-    return tuple(out)  # type: ignore[return-value]
+    return tuple(out)
 
 
 class LowLevelMLP(nn.Module):

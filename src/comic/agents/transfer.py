@@ -106,4 +106,4 @@ def transfer_cli(argv: list[str]) -> None:
     if baseline == "untrained":
         skills = make_untrained_skills(config)
         config = dataclasses.replace(config, low_level_from=str(skills), freeze_low_level=True)
-    train_cli(argv, config=(config, resume), prog="comic transfer")
+    train_cli(argv, parsed=(config, resume), prog="comic transfer")

@@ -150,4 +150,4 @@ def build(options: GoToTargetConfig, num_envs: int, learner_groups: bool = False
     return GoToTargetTask(dataclasses.replace(options, num_envs=num_envs))
 
 
-registry.register(registry.TaskEntry("go_to_target", GoToTargetConfig, build))
+registry.register(registry.TaskEntry("go_to_target", GoToTargetConfig, build))  # type: ignore[arg-type]

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -18,6 +19,7 @@ from comic.agents.checkpoints import load_run
 from comic.agents.config import TrainConfig
 from comic.agents.evaluation import mean_policy
 from comic.agents.spec import spec_from_task
+from comic.body import Body
 from comic.tasks import tracking
 from comic.tasks.tracking import ClipRollout, TrackingTask, TrackingTaskConfig
 
@@ -67,7 +69,7 @@ class EpisodeRollout:
     """One episode of a walker task: poses [T, nq] (the start and after each step but the last),
     rewards [T], the task's target [T, 3] at each pose where it has one, frames per second."""
 
-    body: object
+    body: Body
     qpos: np.ndarray
     reward: np.ndarray
     markers: np.ndarray | None
@@ -83,7 +85,7 @@ def rollout_episode(
     from comic.tasks.types import obs_shapes
 
     config, ck = load_run(run_dir, checkpoint)
-    task = registry.build_task(config.task, 1)
+    task: Any = registry.build_task(config.task, 1)
     if not hasattr(task, "sim"):
         raise ValueError(f"{run_dir}: its task {config.task_name!r} is not a walker task")
     fns = agent_functions(config.network, spec_from_task(task, config.task_name), None)
