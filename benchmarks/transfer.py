@@ -133,7 +133,9 @@ def _latent_policy(skills: str, task, mode: bool):
 
     @jax.jit
     def act(obs, carry, key):
-        obs = normalize_obs({"go_to_target": obs}, stats, nets.spec)["go_to_target"]
+        # the low level's input only: the skills run holds the statistics of no task group
+        obs = normalize_obs({"go_to_target": {"proprio": obs["proprio"]}}, stats, nets.spec)
+        obs = obs["go_to_target"]
         k_z, k_a = jax.random.split(key)
         z = jax.random.normal(k_z, (obs["proprio"].shape[0], d))
         dist, carry = nets.low_level_step(params, nets.inputs("go_to_target", LOW, obs), z, carry)
