@@ -6,7 +6,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from comic.agents.networks import NetworkConfig, image_layout, make_networks
+from comic.agents.conv import image_layout
+from comic.agents.networks import NetworkConfig, make_networks
 from comic.agents.spec import spec_from_tasks
 from comic.tasks.types import HIGH, LOW, VALUE, ObsGroup
 

@@ -35,8 +35,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from comic.agents.conv import ConvTorso, image_layout
 from comic.agents.distributions import Distribution, Gaussian, Mixture, product_of_gaussians
-from comic.agents.spec import AgentSpec, Obs, TaskSpec
+from comic.agents.spec import AgentSpec, Obs
 from comic.tasks.types import HIGH, VALUE
 
 Architecture = Literal["mlp", "lstm", "mixture", "product"]
@@ -170,22 +171,6 @@ class GaussianHead(nn.Module):
         return Gaussian(jnp.tanh(mean_raw), jax.nn.softplus(std_raw + offset) + self.min_std)
 
 
-class ConvTorso(nn.Module):
-    """An image [..., H, W, C] -> features [..., width]: two stride-2 3x3 convolutions (16, 32
-    channels, ELU), then a dense layer."""
-
-    width: int
-
-    @nn.compact
-    def __call__(self, x: chex.Array) -> chex.Array:
-        lead = x.shape[:-3]
-        h = jnp.reshape(x, (-1, *x.shape[-3:]))
-        for channels in (16, 32):
-            h = nn.elu(nn.Conv(channels, (3, 3), strides=(2, 2))(h))
-        h = nn.elu(nn.Dense(self.width)(jnp.reshape(h, (h.shape[0], -1))))
-        return jnp.reshape(h, (*lead, self.width))
-
-
 class HighLevel(nn.Module):
     """pi_HL(z | o): an MLP over the task's high-level groups, concatenated, -> Gaussian over z
     [..., D]. For tracking, o = (proprio, reference): the reference encoder of section 3. Image
@@ -223,20 +208,6 @@ class HighLevel(nn.Module):
             at = offset + int(np.prod(shape))
         parts.append(x[..., at:])
         return jnp.concatenate(parts, axis=-1)
-
-
-def image_layout(task: TaskSpec) -> tuple[tuple[int, tuple[int, int, int]], ...]:
-    """(offset, shape) in the high level's input of each image group (3-d shape) of `task`."""
-    out: list[tuple[int, tuple[int, int, int]]] = []
-    at = 0
-    for _, gs in task.groups:
-        if HIGH not in gs.roles:
-            continue
-        if len(gs.shape) == 3 and not gs.onehot:
-            h, w, c = (int(n) for n in gs.shape)
-            out.append((at, (h, w, c)))
-        at += gs.size
-    return tuple(out)
 
 
 class LowLevelMLP(nn.Module):
