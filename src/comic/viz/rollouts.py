@@ -88,6 +88,11 @@ def rollout_episode(
     task: Any = registry.build_task(config.task, 1)
     if not hasattr(task, "sim"):
         raise ValueError(f"{run_dir}: its task {config.task_name!r} is not a walker task")
+    if hasattr(task, "boxes"):
+        raise ValueError(
+            f"{run_dir}: rendering a corridor ({config.task_name!r}) is not built yet: the video "
+            "would show the body on a flat floor"
+        )
     fns = agent_functions(config.network, spec_from_task(task, config.task_name), None)
     ts = jax.tree_util.tree_map(jnp.asarray, ck["train_state"])
     act = mean_policy(
