@@ -13,7 +13,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from comic.mocap.data import DEFAULT_DATA  # noqa: E402
 
-BENCHMARKS = ("data", "env", "train", "learning", "teacher", "planner", "transfer")
+BENCHMARKS = ("data", "env", "train", "learning", "teacher", "planner", "joint", "transfer")
 """Modules `benchmarks/<name>.py` of the repository, each with a `main()` whose last line is JSON."""
 
 
@@ -64,6 +64,8 @@ def render(
     """
     from pathlib import Path
 
+    from comic.errors import check_output_dir, check_output_file
+
     if (playback is None) == (run is None):
         raise SystemExit("error: comic render takes one of --playback CLIP or --run RUN")
     if playback is not None:
@@ -73,30 +75,16 @@ def render(
             raise SystemExit("error: --ghost-offset goes with --run, not --playback")
         from comic.viz.render import playback as play
 
+        check_output_file(out or "playback.mp4", "--out")
         play(playback, Path(out or "playback.mp4"), data=data, width=width, height=height)
         return
-    from comic.viz.render import policy_videos, task_video
+    from comic.viz.render import policy_videos
 
+    check_output_dir(out or Path(str(run)) / "videos", "--out")
     try:
-        if not _is_tracking_run(run):  # type: ignore[arg-type]
-            if clip or ghost_offset != (0.0, 0.0):
-                raise ValueError("--clip and --ghost-offset go with tracking runs")
-            task_video(run, out, checkpoint, width, height)  # type: ignore[arg-type]
-            return
         policy_videos(run, clip, out, checkpoint, width, height, ghost_offset)  # type: ignore[arg-type]
     except (FileNotFoundError, ValueError) as e:
         raise SystemExit(f"error: {e}") from None
-
-
-def _is_tracking_run(run: str) -> bool:
-    """Whether `run` is a tracking run (an unreadable one counts as tracking: its error follows)."""
-    from comic.agents.checkpoints import run_config
-    from comic.tasks.tracking import TrackingTaskConfig
-
-    try:
-        return isinstance(run_config(run).task, TrackingTaskConfig)
-    except (FileNotFoundError, ValueError):
-        return True
 
 
 COMMANDS = {
@@ -105,6 +93,7 @@ COMMANDS = {
     "eval": None,
     "render": None,
     "data": ("list", "import", "show", "export"),
+    "checkpoint": ("convert",),
     "bench": BENCHMARKS,
 }
 """Command names (and subcommand names of groups), known without importing anything heavy."""
@@ -119,6 +108,10 @@ def _command(name: str) -> object:
         return eval_cli
     if name == "render":
         return render
+    if name == "checkpoint":
+        from comic.agents.checkpoints import convert_checkpoints
+
+        return {"convert": convert_checkpoints}
     if name == "data":
         from comic import data_commands as data
 
@@ -132,11 +125,19 @@ def _command(name: str) -> object:
 
 
 def main(argv: list[str] | None = None) -> None:
+    """`comic ARGV`: a user's mistake (`comic.errors.UserError`) prints one line and exits 1 or 2."""
+    from comic.errors import UserError, error_line
+
+    try:
+        _main(sys.argv[1:] if argv is None else argv)
+    except UserError as e:
+        print(error_line(e), file=sys.stderr)
+        sys.exit(e.status)
+
+
+def _main(argv: list[str]) -> None:
     import tyro
 
-    from comic.errors import ClipError
-
-    argv = sys.argv[1:] if argv is None else argv
     if not argv or argv[0] not in COMMANDS:
         print("usage: comic {" + ",".join(COMMANDS) + "} ...\n")
         for g, subs in COMMANDS.items():
@@ -152,22 +153,14 @@ def main(argv: list[str] | None = None) -> None:
         from comic.agents.commands import train_cli
         from comic.agents.transfer import transfer_cli
 
-        try:
-            (train_cli if argv[0] == "train" else transfer_cli)(argv[1:])
-        except ClipError as e:
-            print(f"error: {e}", file=sys.stderr)
-            sys.exit(1)
+        (train_cli if argv[0] == "train" else transfer_cli)(argv[1:])
         return
     command = _command(argv[0])
     prog = f"comic {argv[0]}"
-    try:
-        if isinstance(command, dict):
-            tyro.extras.subcommand_cli_from_dict(command, args=argv[1:], prog=prog)
-        else:
-            tyro.cli(command, args=argv[1:], prog=prog)  # type: ignore[call-overload]
-    except ClipError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(1)
+    if isinstance(command, dict):
+        tyro.extras.subcommand_cli_from_dict(command, args=argv[1:], prog=prog)
+    else:
+        tyro.cli(command, args=argv[1:], prog=prog)  # type: ignore[call-overload]
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ from tyro.conf import arg
 
 from comic.agents.networks import NetworkConfig
 from comic.agents.vmpo import VMPOConfig
+from comic.errors import OptionError, require_finite
 from comic.tasks import registry
 
 T = TypeVar("T")
@@ -78,8 +79,14 @@ class TrainConfig(Generic[T]):
     freeze_low_level: bool = True
     """With `low_level_from`: keep the loaded low level fixed (transfer: V-MPO then improves the
     high level, whose action is z); False fine-tunes it."""
+    joint: tuple[str, ...] = ()
+    """Joint training (section 3): complementary tasks as NAME=FRACTION (e.g. get_up=0.1
+    catch=0.2), each taking that fraction of the environments, with its own high level and value
+    heads and its default options (and the run's --data where it takes clips), all sharing the low
+    level with the main task, which keeps the rest."""
 
     def __post_init__(self) -> None:
+        require_finite(self)
         for name in (
             "num_envs",
             "unroll_length",
@@ -89,13 +96,13 @@ class TrainConfig(Generic[T]):
             "keep_checkpoints",
         ):
             if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+                raise OptionError(name, getattr(self, name), "must be >= 1")
         if self.seed < 0:
-            raise ValueError(f"seed must be >= 0, got {self.seed}")
+            raise OptionError("seed", self.seed, "must be >= 0")
         if self.eval_every_steps < 0:
-            raise ValueError(f"eval_every_steps must be >= 0, got {self.eval_every_steps}")
+            raise OptionError("eval_every_steps", self.eval_every_steps, "must be >= 0")
         if not (self.checkpoint_minutes > 0 and math.isfinite(self.checkpoint_minutes)):
-            raise ValueError(f"checkpoint_minutes must be > 0, got {self.checkpoint_minutes}")
+            raise OptionError("checkpoint_minutes", self.checkpoint_minutes, "must be > 0")
         if self.vmpo.top_k_fraction * self.num_envs * self.unroll_length < 1:
             raise ValueError(
                 "top_k_fraction * num_envs * unroll_length must keep at least one sample"
@@ -103,6 +110,39 @@ class TrainConfig(Generic[T]):
         if not self.run_dir:
             raise ValueError("run_dir must be set")
         registry.entry_of(self.task)  # an options type of a registered task
+        self.joint_fractions()  # validates the entries
+
+    def joint_fractions(self) -> dict[str, float]:
+        """The complementary tasks of `joint`: name -> fraction of the environments."""
+        out: dict[str, float] = {}
+        for item in self.joint:
+            name, _, value = item.partition("=")
+            try:
+                fraction = float(value)
+            except ValueError:
+                raise OptionError("joint", item, "is not NAME=FRACTION") from None
+            if registry.find(name) is None:
+                known = ", ".join(registry.names())
+                raise OptionError("joint", item, f"names an unknown task; tasks: {known}")
+            if not 0.0 < fraction < 1.0 or name in out or name == self.task_name:
+                raise OptionError(
+                    "joint", item, "each task once, not the main task, a fraction in (0, 1)"
+                )
+            out[name] = fraction
+        if sum(out.values()) >= 1.0:
+            raise OptionError(
+                "joint", " ".join(self.joint), "leaves no environment to the main task"
+            )
+        return out
+
+    def task_rows(self, num_envs: int) -> dict[str, int]:
+        """Environments of each task among `num_envs`: the complementary tasks' fractions (at least
+        one each), the main task the rest."""
+        rows = {n: max(1, round(f * num_envs)) for n, f in self.joint_fractions().items()}
+        main = num_envs - sum(rows.values())
+        if main < 1:
+            raise OptionError("num_envs", num_envs, f"is too few for the tasks {self.joint}")
+        return {self.task_name: main, **rows}
 
     @property
     def steps_per_update(self) -> int:

@@ -5,13 +5,13 @@ one V-MPO step on it, and so on, with evaluations, metrics and checkpoints. A ru
     metrics.csv        one row per `log_every_updates` updates and per evaluation (train, learner
                        and eval columns; eval columns empty on rows without an evaluation)
     tb/                the same scalars for TensorBoard
-    checkpoints/       step_<env steps>.pkl, written atomically every `checkpoint_minutes`, at the
+    checkpoints/       step_<env steps>.msgpack, written atomically every `checkpoint_minutes`, at the
                        end, and when the run is stopped (Ctrl-C or SIGTERM)
     final_eval.json    the evaluation at the end of the last `train` call
 
-`resume=True` restarts from the newest checkpoint (`comic.agents.checkpoints`): the resumed run is
-the uninterrupted run, update for update. A task that can be neither saved nor pickled is reset on
-resume (with a warning), and the run is then not identical.
+`resume=True` restarts from the newest readable checkpoint (`comic.agents.checkpoints`): the
+resumed run is the uninterrupted run, update for update. A task without get_state/set_state is
+reset on resume (with a warning), and the run is then not identical.
 """
 
 from __future__ import annotations
@@ -33,15 +33,19 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import serialization
 
 from comic.agents.actor import Actor, ActorState, AgentFunctions, UnrollStats, agent_functions
 from comic.agents.checkpoints import (
     atomic_write,
+    check_run_dir,
+    clean_tmp,
     json_safe,
-    latest_checkpoint,
     load_checkpoint,
+    load_newest,
     load_run,
     restore_task,
+    restore_tree,
     run_config,
     save_checkpoint,
     task_snapshot,
@@ -52,18 +56,9 @@ from comic.agents.learner import init_train_state
 from comic.agents.networks import Params, param_counts
 from comic.agents.spec import AgentSpec, ObsStats, init_obs_stats, spec_from_tasks, stats_key
 from comic.agents.vmpo import Diagnostics, TrainState
+from comic.errors import CheckpointError, RunError
 from comic.tasks import registry
 from comic.tasks.types import LOW, BatchedTask
-
-RUN_CONTROL_FIELDS = (
-    "total_steps",
-    "progress",
-    "checkpoint_minutes",
-    "keep_checkpoints",
-    "run_dir",
-)
-"""Config fields a resumed run may change (the run directory may have moved); any other
-difference is an error."""
 
 
 class Interrupted(KeyboardInterrupt):
@@ -91,18 +86,20 @@ class Progress:
     window: dict[str, Any] | None = None
 
 
-def _check_resume_config(saved: TrainConfig, config: TrainConfig) -> None:
-    a, b = config_to_dict(saved), config_to_dict(config)
-    diff = sorted(k for k in a if k not in RUN_CONTROL_FIELDS and a[k] != b[k])
-    if diff:
-        raise ValueError(
-            f"--resume with a config that differs from the run's config.json in {diff}"
-        )
-
-
-def _tasks(config: TrainConfig, learner_groups: bool, num_envs: int) -> dict[str, BatchedTask]:
-    entry = registry.entry_of(config.task)
-    return {entry.name: entry.build(config.task, num_envs, learner_groups)}
+def _tasks(
+    config: TrainConfig, learner_groups: bool, rows: dict[str, int]
+) -> dict[str, BatchedTask]:
+    """The run's tasks with rows[name] environments each: the main task's options as configured,
+    the complementary tasks' defaults (with the main task's `data` where both take clips)."""
+    out = {}
+    data = getattr(config.task, "data", None)
+    for name, n in rows.items():
+        entry = registry.get(name)
+        options = config.task if name == config.task_name else entry.config_type()
+        if name != config.task_name and data is not None and hasattr(options, "data"):
+            options = dataclasses.replace(options, data=data)
+        out[name] = entry.build(options, n, learner_groups)
+    return out
 
 
 def _evaluations(
@@ -122,6 +119,7 @@ def load_low_level(
     """`params` and `obs_stats` with the low level, and the statistics of its inputs, of
     `config.low_level_from` (a run directory or one of its checkpoint files)."""
     source = Path(config.low_level_from or "")
+    where = f"--low-level-from {source}"
     if source.is_dir():
         saved, ck = load_run(source)
     else:
@@ -129,24 +127,18 @@ def load_low_level(
     if saved.network != config.network:
         a, b = dataclasses.asdict(saved.network), dataclasses.asdict(config.network)
         diff = {k: (a[k], b[k]) for k in a if a[k] != b[k]}
-        raise ValueError(
-            f"--low-level-from {source}: its network options differ from this run's (theirs, "
-            f"ours): {diff}"
-        )
+        raise RunError(where, f"its network options differ from this run's (theirs, ours): {diff}")
     theirs: TrainState = ck["train_state"]
-    params = {
-        **params,
-        "low_level": jax.tree_util.tree_map(jnp.asarray, theirs.params["low_level"]),
-    }
+    their_stats = theirs.obs_stats
+    low = restore_tree(params["low_level"], theirs.params.get("low_level", {}), where)
+    params = {**params, "low_level": jax.tree_util.tree_map(jnp.asarray, low)}
     mean, m2, count = dict(obs_stats.mean), dict(obs_stats.m2), dict(obs_stats.counts)
     keys = {stats_key(t.name, g, gs) for t in spec.tasks for g, gs in t.groups if LOW in gs.roles}
     for key in sorted(keys & set(mean)):
-        if key not in theirs.obs_stats.mean or theirs.obs_stats.mean[key].shape != mean[key].shape:
-            raise ValueError(
-                f"--low-level-from {source}: its low level saw no '{key}' of this size"
-            )
-        mean[key], m2[key] = theirs.obs_stats.mean[key], theirs.obs_stats.m2[key]
-        count[key] = theirs.obs_stats.counts[key]
+        if key not in their_stats.mean or np.shape(their_stats.mean[key]) != mean[key].shape:
+            raise RunError(where, f"its low level saw no '{key}' of this size")
+        mean[key], m2[key] = their_stats.mean[key], their_stats.m2[key]
+        count[key] = their_stats.counts[key]
     stats = jax.tree_util.tree_map(jnp.asarray, ObsStats(mean, m2, count))
     return params, stats
 
@@ -166,25 +158,46 @@ def _fresh_state(config: TrainConfig, fns: AgentFunctions) -> TrainState:
 
 
 def _resume(
-    ck: dict[str, Any], actor: Actor, config: TrainConfig
+    ck: dict[str, Any], actor: Actor, config: TrainConfig, fns: AgentFunctions, where: Path
 ) -> tuple[TrainState, ActorState, Progress]:
-    """The learner, actor and counters of checkpoint `ck`; the actor's tasks restored."""
-    state: TrainState = jax.tree_util.tree_map(jnp.asarray, ck["train_state"])
-    snapshots = ck["tasks"]
-    actor.tasks = {n: restore_task(t, snapshots[n]) for n, t in actor.tasks.items()}
-    actor_state = ck["actor"]
-    if any(s[0] == "none" for s in snapshots.values()):
+    """The learner, actor and counters of checkpoint `ck`, each restored into the structure a
+    fresh run of `config` has (the file's own structure is not trusted); the tasks restored."""
+    what = str(where)
+    key = jax.random.key(config.seed)
+    template = init_train_state(fns.networks, config.vmpo, key, config.train_low_level)
+    state = restore_tree(template, serialization.to_state_dict(ck["train_state"]), what)
+    state = jax.tree_util.tree_map(jnp.asarray, state)
+    try:
+        fresh = actor.initial_state(config.seed + ck["updates"])
+        saved = restore_tree(vars(fresh), ck["actor"], what, check_dtype=False)
+        restored = [restore_task(t, ck["tasks"][n]) for n, t in actor.tasks.items()]
+        window = _window_from(ck["window"])
+        progress = Progress(
+            ck["env_steps"], ck["updates"], ck["csv_rows"], ck["wall_s"], ck["next_eval"], window
+        )
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(what, f"unreadable actor, task or counters ({e!r})") from None
+    if all(restored):
+        actor_state = ActorState(**saved)
+    else:
         warnings.warn(
-            "a task can be neither pickled nor saved (get_state/set_state): the resumed run "
-            "restarts its episodes and is not identical to an uninterrupted one",
+            "a task has no get_state/set_state: the resumed run restarts its episodes and is "
+            "not identical to an uninterrupted one",
             stacklevel=3,
         )
-        fresh = actor.initial_state(config.seed + ck["updates"])
-        actor_state = dataclasses.replace(fresh, key=actor_state.key)
-    progress = Progress(
-        ck["env_steps"], ck["updates"], ck["csv_rows"], ck["wall_s"], ck["next_eval"], ck["window"]
-    )
+        actor_state = dataclasses.replace(fresh, key=saved["key"])
     return state, actor_state, progress
+
+
+def _window_from(window: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The metrics window of a checkpoint (the updates since the last metrics row)."""
+    if window is None:
+        return None
+    return {
+        "stats": [UnrollStats(**s) for s in window["stats"]],
+        "diag": [Diagnostics(**d) for d in window["diag"]],
+        "learn_s": float(window["learn_s"]),
+    }
 
 
 # ---------------------------------------------------------------------------------------------
@@ -231,22 +244,22 @@ def train(
     `tasks`/`eval_tasks` give several tasks that share one batch and one low level (their
     `num_envs` summing to `config.num_envs`), each with its own high level and value."""
     run_dir = Path(config.run_dir)
-    cfg_path = run_dir / "config.json"
-    ckpt_path = latest_checkpoint(run_dir)
-    if cfg_path.exists():
-        saved = run_config(run_dir)
-        if not resume:
-            raise FileExistsError(
-                f"{run_dir} already holds a run: pass resume=True (--resume) or another run_dir"
-            )
-        _check_resume_config(saved, config)
+    check_run_dir(run_dir, config, resume)
+    if config.low_level_from is not None and not Path(config.low_level_from).exists():
+        where = f"--low-level-from {config.low_level_from}"
+        raise RunError(where, "no such run directory or checkpoint file")
     imitate = config.vmpo.imitation_weight > 0
     name = config.task_name
     if tasks is None:
-        tasks = {name: task} if task is not None else _tasks(config, imitate, config.num_envs)
+        rows = config.task_rows(config.num_envs)
+        tasks = {name: task} if task is not None else _tasks(config, imitate, rows)
     if eval_tasks is None:
         eval_tasks = (
-            {name: eval_task} if eval_task is not None else _tasks(config, False, config.eval_envs)
+            {name: eval_task}
+            if eval_task is not None
+            else _tasks(
+                config, False, dict.fromkeys(config.task_rows(config.num_envs), config.eval_envs)
+            )
         )
     total = sum(t.num_envs for t in tasks.values())
     if total != config.num_envs:
@@ -255,16 +268,19 @@ def train(
     fns = agent_functions(config.network, spec, config.vmpo, config.train_low_level)
     actor = Actor(fns.networks, tasks)
     evaluations = _evaluations(config, eval_tasks)
-    # Written once the tasks are built, so a run that failed to start leaves no run directory.
-    run_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write(cfg_path, json.dumps(config_to_dict(config), indent=2).encode())
-    if resume and ckpt_path is not None:
-        state, actor_state, progress = _resume(load_checkpoint(ckpt_path), actor, config)
+    if run_dir.is_dir():
+        clean_tmp(run_dir)
+    if resume:
+        ckpt_path, ck = load_newest(run_dir)
+        state, actor_state, progress = _resume(ck, actor, config, fns, ckpt_path)
     else:
         state = _fresh_state(config, fns)
         actor_state = actor.initial_state(config.seed)
         next_eval = config.eval_every_steps if config.eval_every_steps > 0 else math.inf
         progress = Progress(next_eval=next_eval)
+    # Written once the run can start, so a run that failed to start leaves no run directory.
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write(run_dir / "config.json", json.dumps(config_to_dict(config), indent=2).encode())
     print(
         f"comic train: {config.network.architecture} low level, D={config.network.latent_size}, "
         f"beta={config.vmpo.beta}, parameters {param_counts(state.params)}"

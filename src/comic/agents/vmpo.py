@@ -45,6 +45,7 @@ from comic.agents.spec import (
     concat_rows,
     split_rows,
 )
+from comic.errors import OptionError, require_finite
 from comic.tasks.types import LOW
 
 
@@ -115,12 +116,13 @@ class VMPOConfig:
     environment steps."""
 
     def __post_init__(self) -> None:
+        require_finite(self)
         if not 0.0 <= self.discount <= 1.0:
-            raise ValueError(f"discount must be in [0, 1], got {self.discount}")
+            raise OptionError("discount", self.discount, "must be in [0, 1]")
         if not 0.0 <= self.lambda_ <= 1.0:
-            raise ValueError(f"lambda_ must be in [0, 1], got {self.lambda_}")
+            raise OptionError("lambda_", self.lambda_, "must be in [0, 1]")
         if not 0.0 < self.top_k_fraction <= 1.0:
-            raise ValueError(f"top_k_fraction must be in (0, 1], got {self.top_k_fraction}")
+            raise OptionError("top_k_fraction", self.top_k_fraction, "must be in (0, 1]")
         for name in (
             "epsilon_temperature",
             "epsilon_mean",
@@ -133,15 +135,15 @@ class VMPOConfig:
             "max_grad_norm",
         ):
             if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+                raise OptionError(name, getattr(self, name), "must be > 0")
         for name in ("beta", "product_kl_weight", "value_loss_weight", "imitation_weight"):
             if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+                raise OptionError(name, getattr(self, name), "must be >= 0")
         for name in ("target_period", "epochs", "minibatches"):
             if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+                raise OptionError(name, getattr(self, name), "must be >= 1")
         if self.imitation_updates < 0:
-            raise ValueError(f"imitation_updates must be >= 0, got {self.imitation_updates}")
+            raise OptionError("imitation_updates", self.imitation_updates, "must be >= 0")
 
     def imitation_weight_at(self, step: chex.Array) -> chex.Array:
         """The imitation weight after `step` learner steps (linear decay, see `imitation_updates`)."""
@@ -357,19 +359,32 @@ def agent_loss(
     else:
         product_kl = jnp.zeros(())
     loss = loss + config.product_kl_weight * product_kl
-    imitation = jnp.full((), jnp.nan)
-    if train_low_level:
-        modes = split_rows(dists.mode(dist), rows, axis=1)
-        teach = [(m, traj.obs[n]["reference_action"]) for n, m in zip(names, modes, strict=True)
-                 if "reference_action" in traj.obs[n]]  # fmt: skip
-        if teach:
-            imitation = _mean([jnp.mean(jnp.sum((m - t) ** 2, axis=-1)) for m, t in teach])
-            loss = loss + imitation_weight * imitation
-    return loss, _diagnostics(loss, parts, policy, duals, kls, product_kl, imitation, entropy)
+    imitation = _imitation(dist, traj, names, rows) if train_low_level else None
+    if imitation is not None:
+        loss = loss + imitation_weight * imitation
+    else:
+        imitation = jnp.full((), jnp.nan)
+    return loss, _diagnostics(
+        loss, names, parts, policy, duals, kls, product_kl, imitation, entropy
+    )
+
+
+def _imitation(
+    dist: dists.Distribution, traj: Trajectory, names: tuple[str, ...], rows: list[int]
+) -> chex.Array | None:
+    """The squared distance (summed over actions) of the policy's mode to the teacher's action,
+    averaged over the rows of the tasks that observe one ('reference_action'); None without."""
+    modes = split_rows(dists.mode(dist), rows, axis=1)
+    teach = [(m, traj.obs[n]["reference_action"]) for n, m in zip(names, modes, strict=True)
+             if "reference_action" in traj.obs[n]]  # fmt: skip
+    if not teach:
+        return None
+    return _mean([jnp.mean(jnp.sum((m - t) ** 2, axis=-1)) for m, t in teach])
 
 
 def _diagnostics(
     loss: chex.Array,
+    names: tuple[str, ...],
     parts: list[_TaskLoss],
     policy: list[tuple[chex.Array, PolicyLossOutputs]],
     duals: dict[str, Duals],
@@ -387,7 +402,7 @@ def _diagnostics(
         ret, val = jnp.sum(parts[i].returns, axis=-1), jnp.sum(parts[i].values, axis=-1)
         return 1.0 - jnp.var(ret - val) / (jnp.var(ret) + 1e-8)
 
-    pos = [dual_values(d) for d in duals.values()]
+    pos = [dual_values(duals[n]) for n in names]
     out = [o for _, o in policy]
     return Diagnostics(
         loss=loss,

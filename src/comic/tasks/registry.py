@@ -20,6 +20,8 @@ MODULES: dict[str, str] = {
     "go_to_target": "comic.tasks.go_to_target",
     "gaps": "comic.tasks.corridors",
     "walls": "comic.tasks.corridors",
+    "get_up": "comic.tasks.get_up",
+    "catch": "comic.tasks.catch",
 }
 """Built-in task name → the module that registers it (imported when the task is first asked for)."""
 DEFAULT_TASK = "tracking"

@@ -8,20 +8,18 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
-import jax
-import jax.numpy as jnp
+import mujoco
 import numpy as np
 
 from comic.agents.actor import agent_functions
-from comic.agents.checkpoints import load_run
+from comic.agents.checkpoints import load_run, policy_of
 from comic.agents.config import TrainConfig
 from comic.agents.evaluation import mean_policy
 from comic.agents.spec import spec_from_task
-from comic.body import Body
-from comic.tasks import tracking
+from comic.tasks import registry, tracking
 from comic.tasks.tracking import ClipRollout, TrackingTask, TrackingTaskConfig
+from comic.tasks.walker import WalkerTask
 
 
 def run_tracking_task(config: TrainConfig) -> TrackingTask:
@@ -52,70 +50,78 @@ def rollout_clips(
     if short:
         raise ValueError(f"clips {short} are too short to start an episode in")
     fns = agent_functions(config.network, spec_from_task(task, config.task_name), None)
-    ts = jax.tree_util.tree_map(jnp.asarray, ck["train_state"])
+    params, obs_stats = policy_of(ck, fns.networks)
     step = fns.act_mean_by_task[config.task_name]
     return [
         tracking.rollout_clip(
             task,
             names.index(name),
-            mean_policy(fns.networks, ts.params, ts.obs_stats, task.num_envs, 0, step),
+            mean_policy(fns.networks, params, obs_stats, task.num_envs, 0, step),
         )
         for name in (clips or tuple(names[c] for c in task.usable_clips))
     ]
 
 
 @dataclass(frozen=True)
-class EpisodeRollout:
-    """One episode of a walker task: poses [T, nq] (the start and after each step but the last),
-    rewards [T], the task's target [T, 3] at each pose where it has one, frames per second."""
+class TaskRollout:
+    """The mean policy in one episode of a walker task, frame by frame."""
 
-    body: Body
+    task: str
+    model: mujoco.MjModel
+    """The task's model (the walker in its arena: a ball, boxes)."""
     qpos: np.ndarray
+    """[n, model.nq] the poses of the episode's first n frames (the arena's bodies included)."""
     reward: np.ndarray
-    markers: np.ndarray | None
+    """[n] the reward of each step."""
+    terminated: bool
     fps: float
+    markers: np.ndarray | None = None
+    """[n, 3] the task's target at each frame, where it has one (go-to-target)."""
 
 
-def rollout_episode(
-    run_dir: str | Path, checkpoint: str | Path | None = None, seed: int = 0
-) -> EpisodeRollout:
-    """The mean policy of a run's checkpoint for one episode of its task (one environment)."""
-    from comic.agents.spec import flatten_obs
-    from comic.tasks import registry
-    from comic.tasks.types import obs_shapes
+def run_task_names(config: TrainConfig) -> tuple[str, ...]:
+    """The walker tasks of a run that are not tracking: its main task and its joint ones."""
+    names = (config.task_name, *config.joint_fractions())
+    return tuple(n for n in names if n != "tracking")
 
+
+def rollout_task(
+    run_dir: str | Path, name: str, checkpoint: str | Path | None = None, seed: int = 0,
+    max_steps: int = 1000,
+) -> TaskRollout:  # fmt: skip
+    """The mean policy of task `name` of a run (its main or a joint task) for one episode from a
+    start of the task's own (seeded), at most `max_steps` steps."""
     config, ck = load_run(run_dir, checkpoint)
-    task: Any = registry.build_task(config.task, 1)
-    if not hasattr(task, "sim"):
-        raise ValueError(f"{run_dir}: its task {config.task_name!r} is not a walker task")
+    if name not in (config.task_name, *config.joint_fractions()):
+        raise ValueError(f"{config.run_dir} trains no task {name!r}")
+    entry = registry.get(name)
+    options = config.task if name == config.task_name else entry.config_type()
+    task = entry.build(options, 1, False)
+    if not isinstance(task, WalkerTask):
+        raise ValueError(f"task {name!r} is not a walker task: nothing to render")
     if hasattr(task, "boxes"):
         raise ValueError(
-            f"{run_dir}: rendering a corridor ({config.task_name!r}) is not built yet: the video "
-            "would show the body on a flat floor"
+            f"rendering a corridor ({name!r}) is not built yet: its boxes are per environment, "
+            "not in the model"
         )
-    fns = agent_functions(config.network, spec_from_task(task, config.task_name), None)
-    ts = jax.tree_util.tree_map(jnp.asarray, ck["train_state"])
-    act = mean_policy(
-        fns.networks, ts.params, ts.obs_stats, 1, 0, fns.act_mean_by_task[config.task_name]
-    )
-    step = task.reset(seed)
     target = getattr(task, "target", None)
-    qpos, reward, markers = [], [], []
-    first = np.ones(1, bool)
-    while True:
+    fns = agent_functions(config.network, spec_from_task(task, name), None)
+    params, obs_stats = policy_of(ck, fns.networks)
+    act = mean_policy(fns.networks, params, obs_stats, 1, seed, fns.act_mean_by_task[name])
+    step = task.reset(seed)
+    qpos, reward, first = [task.sim.qpos[0].copy()], [], np.ones(1, bool)
+    markers = [] if target is None else [target[0].copy()]
+    for _ in range(max_steps):
+        obs = {g: v.reshape(1, -1) for g, v in step.obs.items()}
+        step = task.step(np.clip(act(obs, first), -1.0, 1.0))
+        reward.append(float(step.reward[0]))
+        first = step.terminated | step.truncated
+        if first[0]:
+            break
         qpos.append(task.sim.qpos[0].copy())
         if target is not None:
             markers.append(target[0].copy())
-        action = act(flatten_obs(step.obs, obs_shapes(task)), first)
-        step = task.step(np.clip(action, -1.0, 1.0))
-        reward.append(float(step.reward[0]))
-        first[:] = False
-        if step.terminated[0] or step.truncated[0]:
-            break
-    return EpisodeRollout(
-        task.body,
-        np.asarray(qpos),
-        np.asarray(reward),
-        np.asarray(markers) if markers else None,
-        1.0 / task.control_timestep,
-    )
+    return TaskRollout(
+        name, task.tm.model, np.array(qpos), np.array(reward), bool(step.terminated[0]),
+        1.0 / task.control_timestep, np.array(markers) if markers else None,
+    )  # fmt: skip
