@@ -26,6 +26,7 @@ from pathlib import Path
 from comic.agents.checkpoints import run_config
 from comic.agents.commands import _pop, parse_train_args, train_cli
 from comic.agents.config import TrainConfig
+from comic.errors import UserError
 
 BASELINES = ("scratch", "untrained")
 """What `--baseline` may name (without it: the high level over the trained skills)."""
@@ -57,9 +58,11 @@ def parse_transfer_args(argv: list[str]) -> tuple[TrainConfig, bool, str | None]
     if skills is not None:
         source = Path(str(skills))
         try:
+            if not source.exists():
+                raise FileNotFoundError("no such file or directory")
             saved = run_config(source if source.is_dir() else source.parent.parent)
-        except FileNotFoundError:
-            raise SystemExit(f"error: --skills {skills}: not a run of comic train") from None
+        except (FileNotFoundError, UserError) as e:
+            raise SystemExit(f"error: --skills {skills}: not a run of comic train ({e})") from None
         overrides["network"] = saved.network
         if baseline is None:
             overrides |= {"low_level_from": str(skills), "freeze_low_level": True}
