@@ -13,7 +13,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from comic.mocap.data import DEFAULT_DATA  # noqa: E402
 
-BENCHMARKS = ("data", "env", "train", "learning", "teacher", "planner", "joint")
+BENCHMARKS = ("data", "env", "train", "learning", "teacher", "planner", "joint", "transfer")
 """Modules `benchmarks/<name>.py` of the repository, each with a `main()` whose last line is JSON."""
 
 
@@ -48,7 +48,9 @@ def render(
 
     Args:
         playback: Clip to play back: a name in --data (see `comic data list`) or a clip file (.npz).
-        run: A tracking run directory: render its mean policy on each clip of --clip (default: all).
+        run: A run directory: a tracking run's mean policy on each clip of --clip (default: all);
+            another walker task's run (e.g. comic transfer's go_to_target), one episode, the
+            target drawn as a sphere.
         clip: With --run, the clips to render.
         out: Output MP4 path (--playback; default playback.mp4), or output directory (--run; default
             RUN/videos).
@@ -117,6 +119,7 @@ def view(
 
 COMMANDS = {
     "train": None,
+    "transfer": None,
     "eval": None,
     "render": None,
     "view": None,
@@ -179,10 +182,11 @@ def _main(argv: list[str]) -> None:
             sys.exit(0 if len(argv) > 1 else 2)
         run_benchmark(argv[1], argv[2:])
         return
-    if argv[0] == "train":
+    if argv[0] in ("train", "transfer"):
         from comic.agents.commands import train_cli
+        from comic.agents.transfer import transfer_cli
 
-        train_cli(argv[1:])
+        (train_cli if argv[0] == "train" else transfer_cli)(argv[1:])
         return
     command = _command(argv[0])
     prog = f"comic {argv[0]}"

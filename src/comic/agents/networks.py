@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from comic.agents.conv import ConvTorso, image_layout
 from comic.agents.distributions import Distribution, Gaussian, Mixture, product_of_gaussians
 from comic.agents.spec import AgentSpec, Obs
 from comic.errors import OptionError, require_finite
@@ -172,15 +173,20 @@ class GaussianHead(nn.Module):
 
 class HighLevel(nn.Module):
     """pi_HL(z | o): an MLP over the task's high-level groups, concatenated, -> Gaussian over z
-    [..., D]. For tracking, o = (proprio, reference): the reference encoder of section 3."""
+    [..., D]. For tracking, o = (proprio, reference): the reference encoder of section 3. Image
+    groups (`images`: their (offset, shape) in the concatenated input) go through a `ConvTorso`
+    each first (the corridors' first-person view)."""
 
     widths: Sequence[int]
     latent_size: int
     init_std: float
     min_std: float
+    images: tuple[tuple[int, tuple[int, int, int]], ...] = ()
 
     @nn.compact
     def __call__(self, x: chex.Array) -> Gaussian:
+        if self.images:
+            x = self._with_conv_features(x)
         h = MLP(self.widths)(x)
         out = nn.Dense(
             2 * self.latent_size,
@@ -189,6 +195,19 @@ class HighLevel(nn.Module):
         mean, std_raw = jnp.split(out, 2, axis=-1)
         offset = _softplus_inverse(self.init_std - self.min_std)
         return Gaussian(mean, jax.nn.softplus(std_raw + offset) + self.min_std)
+
+    def _with_conv_features(self, x: chex.Array) -> chex.Array:
+        """x [..., size] with each image slice replaced by its conv features."""
+        parts, at = [], 0
+        for offset, shape in self.images:
+            parts.append(x[..., at:offset])
+            image = jnp.reshape(
+                x[..., offset : offset + int(np.prod(shape))], (*x.shape[:-1], *shape)
+            )
+            parts.append(ConvTorso(self.widths[0])(image))
+            at = offset + int(np.prod(shape))
+        parts.append(x[..., at:])
+        return jnp.concatenate(parts, axis=-1)
 
 
 class LowLevelMLP(nn.Module):
@@ -356,7 +375,7 @@ class Networks:
         low = jnp.zeros((1, spec.low_size))
         return {
             "high_level": {
-                t.name: self.high_level.init(k, jnp.zeros((1, t.size(HIGH))))["params"]
+                t.name: self.high(t.name).init(k, jnp.zeros((1, t.size(HIGH))))["params"]
                 for t, k in zip(spec.tasks, k_high, strict=True)
             },
             "low_level": self.low_level.init(k2, low, jnp.zeros((1, d)), self.initial_carry(1))[
@@ -367,6 +386,11 @@ class Networks:
                 for t, k in zip(spec.tasks, k_value, strict=True)
             },
         }
+
+    def high(self, task: str) -> HighLevel:
+        """The high-level module of `task` (with conv torsos where it observes images)."""
+        images = image_layout(self.spec.task(task))
+        return self.high_level.clone(images=images) if images else self.high_level
 
     def initial_carry(self, batch: int) -> Carry:
         """Zero recurrent state for `batch` environments: ((c, h) [B, H]) for the LSTM, else ()."""
@@ -395,7 +419,7 @@ class Networks:
 
     def encode(self, params: Params, task: str, obs: Obs) -> Gaussian:
         """pi_HL(z | o) of `task` for obs [..., *] -> Gaussian [..., D]."""
-        return self.high_level.apply(  # type: ignore[return-value]
+        return self.high(task).apply(  # type: ignore[return-value]
             {"params": params["high_level"][task]}, self.inputs(task, HIGH, obs)
         )
 

@@ -17,6 +17,9 @@ from comic.tasks.types import BatchedTask
 MODULES: dict[str, str] = {
     "tracking": "comic.tasks.tracking",
     "toy": "comic.tasks.toy",
+    "go_to_target": "comic.tasks.go_to_target",
+    "gaps": "comic.tasks.corridors",
+    "walls": "comic.tasks.corridors",
     "get_up": "comic.tasks.get_up",
     "catch": "comic.tasks.catch",
 }

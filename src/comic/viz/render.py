@@ -60,12 +60,14 @@ def render_poses(
     strip_frames: int = 6,
     ghost_offset: tuple[float, float] = (0.0, 0.0),
     model: mujoco.MjModel | None = None,
+    markers: np.ndarray | None = None,
 ) -> Path:
     """Write an MP4 of the poses `qpos` [T, nq] of `body`, one frame each, with `ghost_qpos`
     [T, nq] (e.g. the reference being tracked) drawn over them in `GHOST_RGBA`, moved by
     `ghost_offset` (x, y metres; (0, 0): overlaid, where the gap is the tracking error); returns
     the path. `strip`: also a PNG of `strip_frames` evenly spaced frames side by side. `model`:
-    a model holding the body and more (a task's arena: a ball, boxes), whose qpos `qpos` is."""
+    a model holding the body and more (a task's arena: a ball, boxes), whose qpos `qpos` is.
+    `markers` [T, 3]: a sphere drawn at each frame's point (go-to-target's target)."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     import imageio.v2 as imageio
 
@@ -105,6 +107,8 @@ def render_poses(
                     pose = ghost_qpos[t].copy()
                     pose[:2] += ghost_offset
                     _add_ghost(model, ghost, pose, option, perturb, renderer.scene)
+                if markers is not None:
+                    _add_marker(renderer.scene, markers[t])
                 image = renderer.render()
                 writer.append_data(image)
                 if strip is not None and t in keep:
@@ -131,6 +135,21 @@ def _add_ghost(
     mujoco.mjv_addGeoms(model, ghost, option, perturb, int(mujoco.mjtCatBit.mjCAT_DYNAMIC), scene)
     for i in range(n0, scene.ngeom):
         scene.geoms[i].rgba[:] = GHOST_RGBA
+
+
+MARKER_RGBA = np.array([0.9, 0.6, 0.6, 1.0], np.float32)
+"""Colour of a marker (dm_control's go-to-target sphere)."""
+
+
+def _add_marker(scene: mujoco.MjvScene, pos: np.ndarray, radius: float = 0.1) -> None:
+    """Append a sphere at `pos` [3] to `scene` (if it has room)."""
+    if scene.ngeom >= scene.maxgeom:
+        return
+    mujoco.mjv_initGeom(
+        scene.geoms[scene.ngeom], int(mujoco.mjtGeom.mjGEOM_SPHERE), np.full(3, radius),
+        np.asarray(pos, np.float64), np.eye(3).ravel(), MARKER_RGBA,
+    )  # fmt: skip
+    scene.ngeom += 1
 
 
 def _with_framebuffer(body: Body, width: int, height: int) -> mujoco.MjModel:
@@ -215,7 +234,7 @@ def task_video(
     r = rollout_task(run, name, checkpoint)
     path = render_poses(
         load_body(), r.qpos, r.fps, out / f"{name}.mp4", width=width, height=height,
-        strip=out / f"{name}.png", model=r.model,
+        strip=out / f"{name}.png", model=r.model, markers=r.markers,
     )  # fmt: skip
     end = "terminated" if r.terminated else "ran its time"
     print(

@@ -77,6 +77,8 @@ class TaskRollout:
     fps: float
     terms: dict[str, np.ndarray] = field(default_factory=dict)
     """Reward term name -> [n] its weighted share of each step's reward."""
+    markers: np.ndarray | None = None
+    """[n, 3] the task's target at each frame, where it has one (go-to-target)."""
 
 
 def run_task_names(config: TrainConfig) -> tuple[str, ...]:
@@ -99,12 +101,19 @@ def rollout_task(
     task = entry.build(options, 1, False)
     if not isinstance(task, WalkerTask):
         raise ValueError(f"task {name!r} is not a walker task: nothing to render")
+    if hasattr(task, "boxes"):
+        raise ValueError(
+            f"rendering a corridor ({name!r}) is not built yet: its boxes are per environment, "
+            "not in the model"
+        )
+    target = getattr(task, "target", None)
     fns = agent_functions(config.network, spec_from_task(task, name), None)
     params, obs_stats = policy_of(ck, fns.networks)
     act = mean_policy(fns.networks, params, obs_stats, 1, seed, fns.act_mean_by_task[name])
     step = task.reset(seed)
     qpos, reward, first = [task.sim.qpos[0].copy()], [], np.ones(1, bool)
     terms: dict[str, list[float]] = {}
+    markers = [] if target is None else [target[0].copy()]
     for _ in range(max_steps):
         obs = {g: v.reshape(1, -1) for g, v in step.obs.items()}
         step = task.step(np.clip(act(obs, first), -1.0, 1.0))
@@ -115,7 +124,10 @@ def rollout_task(
         if first[0]:
             break
         qpos.append(task.sim.qpos[0].copy())
+        if target is not None:
+            markers.append(target[0].copy())
     return TaskRollout(
         name, task.tm.model, np.array(qpos), np.array(reward), bool(step.terminated[0]),
         1.0 / task.control_timestep, {k: np.array(v) for k, v in terms.items()},
+        np.array(markers) if markers else None,
     )  # fmt: skip
