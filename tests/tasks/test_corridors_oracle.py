@@ -21,7 +21,13 @@ from comic.tasks.corridors import (
     velocity_reward,
     walls_layout,
 )
-from tests.tasks.walker_oracle import assert_close, compare_walker_obs, proprio_layout, record
+from tests.tasks.walker_oracle import (
+    assert_close,
+    compare_walker_obs,
+    oracle_actions,
+    proprio_layout,
+    record,
+)
 
 IMAGE = ("walker/egocentric_camera",)
 """dm_control's image observation (ours has none yet)."""
@@ -118,12 +124,7 @@ def run_episode(env, dtask, ours, row, rng, errs, endings, kind, start=None, noi
     hold = dtask._walker.cmu_pose_to_actuation(np.zeros(ours.action_size))
     t = 0
     while True:
-        if noise is None:
-            action = rng.uniform(-1, 1, ours.action_size)
-        else:
-            action = np.clip(hold + noise * rng.normal(size=ours.action_size), -1, 1)
-        batch = rng.uniform(-1, 1, (ours.num_envs, ours.action_size))
-        batch[row] = action
+        action, batch = oracle_actions(rng, hold, noise, ours.num_envs, row)
         ts = env.step(action)
         ots = ours.step(batch)
         t += 1

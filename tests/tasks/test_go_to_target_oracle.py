@@ -15,7 +15,13 @@ import numpy as np
 import pytest
 
 from comic.tasks.go_to_target import GoToTargetConfig, GoToTargetTask, upright_qpos
-from tests.tasks.walker_oracle import assert_close, compare_walker_obs, proprio_layout, record
+from tests.tasks.walker_oracle import (
+    assert_close,
+    compare_walker_obs,
+    oracle_actions,
+    proprio_layout,
+    record,
+)
 
 
 def dm_env(moving_target: bool, seed: int):
@@ -59,12 +65,7 @@ def run_episode(env, dtask, ours, row, rng, errs, endings, start=None, noise=Non
     _compare(ours.obs, row, ts, layout, errs)
     t = 0
     while True:
-        if noise is None:
-            action = rng.uniform(-1, 1, ours.action_size)
-        else:
-            action = np.clip(hold + noise * rng.normal(size=ours.action_size), -1, 1)
-        batch = rng.uniform(-1, 1, (ours.num_envs, ours.action_size))
-        batch[row] = action
+        action, batch = oracle_actions(rng, hold, noise, ours.num_envs, row)
         ts = env.step(action)
         new_target = np.array(dtask.target_position(p))
         ours._next_target_xy = lambda n, xy=new_target[:2]: np.repeat(xy[None], n, axis=0)

@@ -50,3 +50,19 @@ def assert_close(errs: dict) -> None:
     )
     bad = {k: v for k, v in errs.items() if not v <= TOL}
     assert not bad, f"differ from dm_control by more than {TOL}: {bad}"
+
+
+def oracle_actions(
+    rng: np.random.Generator, hold: np.ndarray, noise: float | None, num_envs: int, row: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(dm_control's action [A], our batch's actions [B, A]) of one oracle step: uniform in
+    [-1, 1], or with `noise` the action `hold` (the start pose) plus Gaussian noise of that scale;
+    our other rows act at random, row `row` as dm_control's."""
+    size = hold.shape[-1]
+    if noise is None:
+        action = rng.uniform(-1, 1, size)
+    else:
+        action = np.clip(hold + noise * rng.normal(size=size), -1, 1)
+    batch = rng.uniform(-1, 1, (num_envs, size))
+    batch[row] = action
+    return action, batch
