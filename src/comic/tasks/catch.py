@@ -28,7 +28,7 @@ import numpy as np
 from comic.mocap.data import DEFAULT_DATA, open_library
 from comic.sim.model import Arena, Ball
 from comic.tasks import registry
-from comic.tasks.get_up import head_heights, stand_reward, standing_frames, standing_mask
+from comic.tasks.get_up import stand_reward, standing_frames, standing_height
 from comic.tasks.types import HIGH, LOW, VALUE, ObsGroup
 from comic.tasks.walker import Transition, WalkerConfig, WalkerFeatures, WalkerTask, to_ego
 
@@ -99,7 +99,6 @@ class CatchTask(WalkerTask):
             "proprio": ObsGroup((self.proprio_size,), (HIGH, LOW, VALUE), normalize=True),
             "ball": ObsGroup((6,), (HIGH, VALUE), normalize=True),
         }
-        self.obs_shapes = {g: s.shape for g, s in self.obs_spec.items()}
 
     def _start(self, envs: np.ndarray) -> None:
         n, o, rng = envs.size, self.options, self._rng
@@ -161,8 +160,9 @@ def build(options: CatchConfig, num_envs: int, learner_groups: bool = False) -> 
 
     library = open_library(options.data)
     body = load_body(library.body_version)
-    stand = float(np.median(head_heights(library, body)[standing_mask(library, body)]))
-    return CatchTask(num_envs, options, standing_frames(library, body), stand)
+    return CatchTask(
+        num_envs, options, standing_frames(library, body), standing_height(library, body)
+    )
 
 
 registry.register(registry.TaskEntry("catch", CatchConfig, build))

@@ -83,6 +83,11 @@ def standing_frames(library: ClipLibrary, body: Body) -> np.ndarray:
     return np.concatenate([c.qpos for c in library.clips])[standing_mask(library, body)]
 
 
+def standing_height(library: ClipLibrary, body: Body) -> float:
+    """The median head height of the clips' standing frames (`standing_mask`), metres."""
+    return float(np.median(head_heights(library, body)[standing_mask(library, body)]))
+
+
 def lying_frames(library: ClipLibrary, body: Body) -> np.ndarray:
     """[n, nq] the clips' frames of a body lying on the ground (head below 0.3 m)."""
     qpos = np.concatenate([c.qpos for c in library.clips])
@@ -168,7 +173,6 @@ class GetUpTask(WalkerTask):
         self.obs_spec = {
             "proprio": ObsGroup((self.proprio_size,), (HIGH, LOW, VALUE), normalize=True)
         }
-        self.obs_shapes = {g: s.shape for g, s in self.obs_spec.items()}
 
     def _start(self, envs: np.ndarray) -> None:
         n = envs.size
@@ -209,13 +213,12 @@ def build(options: GetUpConfig, num_envs: int, learner_groups: bool = False) -> 
 
     library = open_library(options.data)
     body = load_body(library.body_version)
-    target = float(np.median(head_heights(library, body)[standing_mask(library, body)]))
     return GetUpTask(
         num_envs,
         options,
         standing_frames(library, body),
         lying_bank(library, body, options.bank_size),
-        target,
+        standing_height(library, body),
     )
 
 

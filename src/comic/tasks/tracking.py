@@ -259,7 +259,6 @@ class TrackingTask(WalkerTask):
         low level proprio, the value all four (section 5.2); the teacher is the learner's."""
         if config.reference_action:
             self.obs_spec["reference_action"] = ObsGroup((self.action_size,), (LEARNER,))
-        self.obs_shapes = {g: spec.shape for g, spec in self.obs_spec.items()}
 
     # ----------------------------------------------------------------------------------- episodes
 

@@ -397,6 +397,11 @@ class WalkerTask:
         )
 
     @property
+    def obs_shapes(self) -> dict[str, tuple[int, ...]]:
+        """Group -> per-environment shape, from the subclass's `obs_spec`."""
+        return {g: spec.shape for g, spec in self.obs_spec.items()}  # type: ignore[attr-defined]
+
+    @property
     def obs(self) -> dict[str, np.ndarray]:
         """The current observation groups [B, ...] (after the last reset or step)."""
         if self._obs is None:
