@@ -1,4 +1,5 @@
-"""The `comic` command: `comic train | transfer | eval | render | view | data | report | bench`.
+"""The `comic` command: `comic train | transfer | eval | render | view | data | checkpoint | skills |
+bench`.
 
 Each subcommand is a function whose typed, documented arguments tyro turns into options; the functions
 live beside the code they drive (`comic.mocap.commands`, ...), this module only lists them.
@@ -48,12 +49,13 @@ def render(
 
     Args:
         playback: Clip to play back: a name in --data (see `comic data list`) or a clip file (.npz).
-        run: A run directory: a tracking run's mean policy on each clip of --clip (default: all);
+        run: A run directory ('pretrained': the shipped skills): a tracking run's mean policy on
+            each clip of --clip (default: all);
             another walker task's run (e.g. comic transfer's go_to_target), one episode, the
             target drawn as a sphere.
         clip: With --run, the clips to render.
         out: Output MP4 path (--playback; default playback.mp4), or output directory (--run; default
-            RUN/videos).
+            RUN/videos, and videos/pretrained for the shipped skills).
         checkpoint: With --run, a checkpoint file of the run (default: the newest).
         data: Clip data the --playback clip is in (bundled set name, clip directory or file).
         width: Frame width in pixels.
@@ -78,9 +80,10 @@ def render(
         check_output_file(out or "playback.mp4", "--out")
         play(playback, Path(out or "playback.mp4"), data=data, width=width, height=height)
         return
+    from comic.skills import videos_dir
     from comic.viz.render import policy_videos
 
-    check_output_dir(out or Path(str(run)) / "videos", "--out")
+    check_output_dir(out or videos_dir(str(run)), "--out")
     try:
         policy_videos(run, clip, out, checkpoint, width, height, ghost_offset)  # type: ignore[arg-type]
     except (FileNotFoundError, ValueError) as e:
@@ -102,8 +105,8 @@ def view(
     shown track as one file that plays with no server.
 
     Args:
-        target: A clip name in --data, a clip file (.npz), or a run directory (default: the clips
-            of --data).
+        target: A clip name in --data, a clip file (.npz), or a run directory ('pretrained': the
+            shipped skills; default: the clips of --data).
         data: Clip data the clips are in (bundled set name, clip directory or file).
         show: What to show first: a clip name (or, for a run, a task such as get_up).
         checkpoint: With a run, a checkpoint file of it (default: the newest).
@@ -125,6 +128,7 @@ COMMANDS = {
     "view": None,
     "data": ("list", "import", "show", "export"),
     "checkpoint": ("convert",),
+    "skills": ("show", "export"),
     "bench": BENCHMARKS,
 }
 """Command names (and subcommand names of groups), known without importing anything heavy."""
@@ -145,6 +149,10 @@ def _command(name: str) -> object:
         from comic.agents.checkpoints import convert_checkpoints
 
         return {"convert": convert_checkpoints}
+    if name == "skills":
+        from comic.skills import commands
+
+        return {"show": commands.show, "export": commands.export}
     if name == "data":
         from comic import data_commands as data
 

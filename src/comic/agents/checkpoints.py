@@ -35,10 +35,15 @@ from tyro.conf import Positional
 
 from comic.agents.config import TrainConfig, config_from_dict, config_to_dict
 from comic.errors import CheckpointError, RunError, RunExistsError, UserError
+from comic.skills import resolve_run
 from comic.tasks.types import BatchedTask
 
-MAGIC = b"comic checkpoint 1\n"
-"""The first bytes of a checkpoint file (format 1), then 32 bytes of SHA-256, then the body."""
+FORMAT = 1
+"""The checkpoint format this comic writes and reads."""
+HEADER = b"comic checkpoint "
+MAGIC = HEADER + b"%d\n" % FORMAT
+"""The first bytes of a checkpoint file (its format's number), then 32 bytes of SHA-256, then
+the body."""
 SUFFIX = ".msgpack"
 OLD_SUFFIX = ".pkl"
 CONVERT_HINT = "if you trust it, convert the run's checkpoints with: comic checkpoint convert {run} --trust-pickle"
@@ -168,7 +173,7 @@ def read_checkpoint_file(path: str | Path) -> dict[str, Any]:
         data[len(MAGIC) + 32 :],
     )
     if head != MAGIC:
-        raise CheckpointError(path, "not a comic checkpoint (its first bytes are not the header)")
+        raise CheckpointError(path, _header_problem(data))
     if hashlib.sha256(body).digest() != digest:
         raise CheckpointError(path, f"truncated or corrupt ({len(data)} bytes; checksum mismatch)")
     try:
@@ -180,9 +185,20 @@ def read_checkpoint_file(path: str | Path) -> dict[str, Any]:
     return unplain(tree)
 
 
+def _header_problem(data: bytes) -> str:
+    """Why a file's first bytes are not this format's header."""
+    if not data.startswith(HEADER):
+        return "not a comic checkpoint (its first bytes are not the header)"
+    version = data[len(HEADER) : len(HEADER) + 12].split(b"\n")[0].decode(errors="replace")
+    return (
+        f"checkpoint format {version}, and this comic reads format {FORMAT} only "
+        "(written by another version of comic: use that version, or retrain)"
+    )
+
+
 def checkpoint_files(run_dir: str | Path, suffix: str = SUFFIX) -> list[Path]:
     """A run's checkpoint files, oldest first."""
-    return sorted((Path(run_dir) / "checkpoints").glob(f"step_*{suffix}"))
+    return sorted((resolve_run(run_dir) / "checkpoints").glob(f"step_*{suffix}"))
 
 
 def latest_checkpoint(run_dir: str | Path) -> Path | None:
@@ -249,6 +265,8 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     ck = read_checkpoint_file(path)
     try:
         ts = ck["train_state"]
+        if ck.get("kind") == "skills":  # comic.skills: parameters and statistics only
+            ts = {field: ts.get(field) for field in TrainState._fields}
         ck["train_state"] = TrainState(**{**ts, "obs_stats": ObsStats(**ts["obs_stats"])})
         ck["tasks"] = {n: tuple(s) for n, s in ck.get("tasks", {}).items()}
         ck["path"] = str(path)
@@ -273,8 +291,9 @@ def policy_of(ck: dict[str, Any], networks: Any) -> tuple[Any, Any]:
 
 
 def run_config(run_dir: str | Path) -> TrainConfig:
-    """The config saved in the run directory `run_dir` (its config.json)."""
-    run_dir = Path(run_dir)
+    """The config saved in the run directory `run_dir` (its config.json; 'pretrained': the shipped
+    skills)."""
+    run_dir = resolve_run(run_dir)
     where = f"run directory {run_dir}"
     if not run_dir.exists():
         raise UserError(where, "does not exist")
@@ -291,7 +310,7 @@ def run_config(run_dir: str | Path) -> TrainConfig:
 
 def load_newest(run_dir: str | Path) -> tuple[Path, dict[str, Any]]:
     """The newest readable checkpoint of a run; an unreadable newer one is passed over, saying so."""
-    run_dir = Path(run_dir)
+    run_dir = resolve_run(run_dir)
     found = checkpoint_files(run_dir)
     if not found:
         if checkpoint_files(run_dir, OLD_SUFFIX):

@@ -57,6 +57,7 @@ from comic.agents.networks import Params, param_counts
 from comic.agents.spec import AgentSpec, ObsStats, init_obs_stats, spec_from_tasks, stats_key
 from comic.agents.vmpo import Diagnostics, TrainState
 from comic.errors import CheckpointError, RunError
+from comic.skills import SKILLS_KIND, resolve_run
 from comic.tasks import registry
 from comic.tasks.types import LOW, BatchedTask
 
@@ -118,8 +119,8 @@ def load_low_level(
 ) -> tuple[Params, ObsStats]:
     """`params` and `obs_stats` with the low level, and the statistics of its inputs, of
     `config.low_level_from` (a run directory or one of its checkpoint files)."""
-    source = Path(config.low_level_from or "")
-    where = f"--low-level-from {source}"
+    source = resolve_run(config.low_level_from or "")
+    where = f"--low-level-from {config.low_level_from}"
     if source.is_dir():
         saved, ck = load_run(source)
     else:
@@ -163,6 +164,8 @@ def _resume(
     """The learner, actor and counters of checkpoint `ck`, each restored into the structure a
     fresh run of `config` has (the file's own structure is not trusted); the tasks restored."""
     what = str(where)
+    if ck.get("kind") == SKILLS_KIND:
+        raise RunError(what, "holds trained skills only (no optimiser state): it cannot be resumed")
     key = jax.random.key(config.seed)
     template = init_train_state(fns.networks, config.vmpo, key, config.train_low_level)
     state = restore_tree(template, serialization.to_state_dict(ck["train_state"]), what)

@@ -27,6 +27,7 @@ from comic.agents.checkpoints import run_config
 from comic.agents.commands import _pop, parse_train_args, train_cli
 from comic.agents.config import TrainConfig
 from comic.errors import UserError
+from comic.skills import resolve_run
 
 BASELINES = ("scratch", "untrained")
 """What `--baseline` may name (without it: the high level over the trained skills)."""
@@ -56,8 +57,8 @@ def parse_transfer_args(argv: list[str]) -> tuple[TrainConfig, bool, str | None]
         raise SystemExit("error: comic transfer needs --skills RUN (a run of comic train)")
     overrides: dict = {}
     if skills is not None:
-        source = Path(str(skills))
         try:
+            source = resolve_run(str(skills))
             if not source.exists():
                 raise FileNotFoundError("no such file or directory")
             saved = run_config(source if source.is_dir() else source.parent.parent)

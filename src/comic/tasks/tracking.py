@@ -552,8 +552,11 @@ Policy = Callable[[dict[str, np.ndarray], np.ndarray], np.ndarray]
 [B, size]) and first [B], the observation starts an episode."""
 
 
-def rollout_clip(task: TrackingTask, c: int, act: Policy) -> ClipRollout:
-    """`act` (a fresh policy) on clip `c` of `task` from its first frame; environment 0 counts."""
+def rollout_clip(
+    task: TrackingTask, c: int, act: Policy, max_steps: int | None = None
+) -> ClipRollout:
+    """`act` (a fresh policy) on clip `c` of `task` from its first frame, for at most `max_steps`
+    steps (default: to the episode's end); environment 0 counts."""
     task.reset(0)
     n = task.num_envs
     task.reset_to(np.arange(n), np.full(n, c), np.zeros(n, np.int64))
@@ -568,7 +571,7 @@ def rollout_clip(task: TrackingTask, c: int, act: Policy) -> ClipRollout:
         for k, v in step.reward_terms.items():
             terms.setdefault(k, []).append(float(v[0]))
         first = np.asarray(step.terminated) | np.asarray(step.truncated)
-        if first[0]:
+        if first[0] or len(reward) == max_steps:
             break
         qpos.append(task.sim.qpos[0].copy())
         ref_qpos.append(task.ref.qpos[ref_row + task.time_step[0]])

@@ -16,6 +16,7 @@ import numpy as np
 from comic.body import Body, load_body
 from comic.mocap.clip import Clip
 from comic.mocap.data import DEFAULT_DATA
+from comic.skills import videos_dir
 
 
 def follow_lookat(root_xy: np.ndarray, smoothing: float = 0.9) -> np.ndarray:
@@ -196,7 +197,7 @@ def policy_videos(
     from comic.viz.rollouts import rollout_clips, run_task_names, run_tracking_task
 
     config = run_config(run)
-    out = Path(out_dir) if out_dir is not None else Path(run) / "videos"
+    out = Path(out_dir) if out_dir is not None else videos_dir(run)
     paths = [
         task_video(run, name, out, checkpoint, width, height) for name in run_task_names(config)
     ]

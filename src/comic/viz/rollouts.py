@@ -34,10 +34,12 @@ def rollout_clips(
     clips: tuple[str, ...] = (),
     checkpoint: str | Path | None = None,
     task: TrackingTask | None = None,
+    max_steps: int | None = None,
 ) -> list[ClipRollout]:
     """Run the mean policy of a tracking run's checkpoint on each clip of `clips` (default: every
-    clip long enough) from its first frame, as the whole-clip evaluation does. `task`: a tracking
-    task of the run's clips to use (any number of environments; the first one counts)."""
+    clip long enough) from its first frame, as the whole-clip evaluation does (for at most
+    `max_steps` steps each). `task`: a tracking task of the run's clips to use (any number of
+    environments; the first one counts)."""
     config, ck = load_run(run_dir, checkpoint)
     task = task if task is not None else run_tracking_task(config)
     names = task.library.names
@@ -57,6 +59,7 @@ def rollout_clips(
             task,
             names.index(name),
             mean_policy(fns.networks, params, obs_stats, task.num_envs, 0, step),
+            max_steps,
         )
         for name in (clips or tuple(names[c] for c in task.usable_clips))
     ]

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from comic.viz.recording import Player, Track, aim
+from comic.skills import is_pretrained
 
 Loaders = dict[str, Callable[[], Track]]
 """Name shown in the picker -> a function making its track (called when first picked)."""
@@ -228,7 +229,7 @@ def open_viewer(
 ) -> tuple[Loaders, str, bool]:
     """What `comic view TARGET` shows: the loaders, the one to show first, and whether TARGET
     is a run directory (else clips)."""
-    is_run = target is not None and Path(target).is_dir()
+    is_run = target is not None and (is_pretrained(target) or Path(target).is_dir())
     if is_run:
         loaders, first = run_loaders(target, checkpoint)  # type: ignore[arg-type]
     elif checkpoint is not None:

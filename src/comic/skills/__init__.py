@@ -1,0 +1,199 @@
+"""Trained skills shipped in the package: the name `pretrained`, accepted wherever a run is.
+
+`comic/skills/pretrained/` is a run directory of its own kind: its config.json, one checkpoint
+holding the learned parameters and observation statistics only (no optimiser state: it can be
+evaluated, rendered, viewed and transferred from, not resumed), and skills.json, which records how
+it was made (command, commit, data, env steps, hours) and the figures it reached, among them a
+short check that the test suite recomputes on every commit (`check_figures`).
+
+`comic skills export RUN` makes such a directory from a run of `comic train`
+(`export_skills`); `comic skills show` prints skills.json.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import subprocess
+from pathlib import Path
+from typing import Any
+
+from comic.errors import RunError, UserError
+
+PRETRAINED = "pretrained"
+"""The name of the shipped skills: `comic eval pretrained`, `comic transfer --skills pretrained`.
+A directory of that name in the working directory is reached as ./pretrained."""
+
+SKILLS_DIR = Path(__file__).resolve().parent
+INFO = "skills.json"
+SKILLS_KIND = "skills"
+"""The 'kind' of a checkpoint that holds parameters and statistics only (`strip_checkpoint`)."""
+
+LOOPED_DATA = "deepmimic_loops"
+"""The bundled set with the looped walk and run; skills trained on it are also evaluated on the
+15 clips alone (`DEFAULT_DATA`)."""
+
+CHECK_CLIPS = ("deepmimic_walk", "deepmimic_run", "deepmimic_kick", "deepmimic_crawl")
+CHECK_STEPS = 40
+"""The check the test suite repeats: the mean policy on these clips from their first frame for at
+most this many control steps (about a second and a quarter)."""
+
+
+def resolve_run(run: str | Path) -> Path:
+    """The directory of run `run`: the shipped skills for 'pretrained', else the path itself."""
+    if str(run) != PRETRAINED:
+        return Path(run)
+    path = SKILLS_DIR / PRETRAINED
+    if not (path / "config.json").is_file():
+        raise UserError(PRETRAINED, "this installation of comic ships no trained skills")
+    return path
+
+
+def is_pretrained(run: str | Path) -> bool:
+    return str(run) == PRETRAINED
+
+
+def videos_dir(run: str | Path) -> Path:
+    """Where `comic render --run RUN` writes by default: RUN/videos (videos/pretrained for the
+    shipped skills, which live inside the package)."""
+    return Path("videos") / PRETRAINED if is_pretrained(run) else Path(run) / "videos"
+
+
+def info(run: str | Path = PRETRAINED) -> dict[str, Any]:
+    """skills.json of shipped skills (how they were made, what they reach)."""
+    path = resolve_run(run) / INFO
+    if not path.is_file():
+        raise UserError(path, "no skills.json: not a directory written by `comic skills export`")
+    return json.loads(path.read_text())
+
+
+# ---------------------------------------------------------------------------------------------
+# What a shipped checkpoint keeps.
+# ---------------------------------------------------------------------------------------------
+
+
+def strip_checkpoint(ck: dict[str, Any]) -> dict[str, Any]:
+    """The part of checkpoint `ck` (`load_checkpoint`'s dict) that acting needs: parameters,
+    observation statistics and counters; kind 'skills'."""
+    ts = ck["train_state"]
+    return {
+        "kind": SKILLS_KIND,
+        "env_steps": int(ck["env_steps"]),
+        "updates": int(ck.get("updates", 0)),
+        "train_state": {
+            "params": ts.params,
+            "obs_stats": ts.obs_stats._asdict(),
+            "step": ts.step,
+        },
+    }
+
+
+def check_figures(
+    run: str | Path, clips: tuple[str, ...] = CHECK_CLIPS, steps: int = CHECK_STEPS
+) -> dict[str, float]:
+    """The mean policy of `run` on `clips` from their first frames, at most `steps` steps each:
+    the mean of the steps survived over `steps`, the reward per step, and each clip's steps."""
+    import numpy as np
+
+    from comic.viz.rollouts import rollout_clips
+
+    rollouts = rollout_clips(run, clips, max_steps=steps)
+    survived = np.array([len(r.reward) for r in rollouts])
+    rewards = np.concatenate([r.reward for r in rollouts])
+    out = {"survived": float(survived.mean() / steps), "reward_per_step": float(rewards.mean())}
+    for r in rollouts:
+        out[f"{r.clip}/steps"] = float(len(r.reward))
+    return out
+
+
+def check_clips(run: str | Path) -> tuple[str, ...]:
+    """`CHECK_CLIPS` where the run's data holds them all, else its first four usable clips."""
+    from comic.agents.checkpoints import run_config
+    from comic.viz.rollouts import run_tracking_task
+
+    task = run_tracking_task(run_config(run))
+    names = tuple(task.library.names[c] for c in task.usable_clips)
+    return CHECK_CLIPS if set(CHECK_CLIPS) <= set(names) else names[:4]
+
+
+# ---------------------------------------------------------------------------------------------
+# Making a shipped directory.
+# ---------------------------------------------------------------------------------------------
+
+
+def _commit() -> str:
+    """The commit of this checkout (with '-dirty' if it has changes), or 'unknown'."""
+    root = Path(__file__).resolve().parents[3]
+    try:
+        head = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"],
+            capture_output=True, text=True, check=True,
+        ).stdout.strip()  # fmt: skip
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head
+
+
+def export_skills(
+    run: str | Path,
+    out: str | Path,
+    command: str,
+    checkpoint: str | Path | None = None,
+    overwrite: bool = False,
+) -> dict[str, Any]:
+    """Write shipped skills made from run `run` (its newest or the given checkpoint) to `out`:
+    config.json, checkpoints/step_N.msgpack (parameters and statistics only) and skills.json with
+    `command`, this checkout's commit, the data, the run's figures per clip and `check_figures`."""
+    from comic.agents.checkpoints import SUFFIX, load_run, write_checkpoint_file
+    from comic.agents.config import config_to_dict
+    from comic.agents.evaluation import evaluate
+    from comic.mocap.data import DEFAULT_DATA
+    from comic.tasks import tracking
+
+    config, ck = load_run(run, checkpoint)
+    if config.task_name != "tracking":
+        raise RunError(run, f"a {config.task_name} run: shipped skills come from a tracking run")
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise RunError(out, "exists: pass --overwrite to replace it")
+    shutil.rmtree(out, ignore_errors=True)
+    (out / "checkpoints").mkdir(parents=True)
+    saved = dataclasses.replace(config, run_dir=PRETRAINED)
+    (out / "config.json").write_text(json.dumps(config_to_dict(saved), indent=2) + "\n")
+    write_checkpoint_file(
+        out / "checkpoints" / f"step_{int(ck['env_steps']):012d}{SUFFIX}", strip_checkpoint(ck)
+    )
+    figures = evaluate(out, per_clip=True)
+    if config.task.data == LOOPED_DATA:  # also the 15 clips alone, which the goal is set on
+        alone = dataclasses.replace(config.task, data=DEFAULT_DATA)
+        clips_alone = evaluate(out, task=tracking.build(alone, config.eval_envs))
+        figures |= {f"{DEFAULT_DATA}/{k}": v for k, v in clips_alone.items() if k != "env_steps"}
+    wall = _run_hours(Path(run))
+    made = {
+        "command": command,
+        "commit": _commit(),
+        "data": config.task.data,
+        "env_steps": int(ck["env_steps"]),
+        "hours": wall,
+    }
+    clips = check_clips(out)
+    check = {"clips": list(clips), "steps": CHECK_STEPS, "figures": check_figures(out, clips)}
+    record = {"made_by": made, "figures": figures, "check": check}
+    (out / INFO).write_text(json.dumps(record, indent=2) + "\n")
+    return record
+
+
+def _run_hours(run: Path) -> float | None:
+    """Wall-clock hours of the run, from its metrics.csv's last wall_s (None if unknown)."""
+    import csv
+
+    path = run / "metrics.csv"
+    if not path.is_file():
+        return None
+    last = None
+    with open(path) as f:
+        for row in csv.DictReader(f):
+            if row.get("wall_s"):
+                last = row["wall_s"]
+    return None if last is None else round(float(last) / 3600, 2)

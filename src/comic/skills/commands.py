@@ -1,0 +1,58 @@
+"""`comic skills show | export`: the shipped skills, and making them from a run."""
+
+from __future__ import annotations
+
+import json
+
+from tyro.conf import Positional
+
+from comic.mocap.data import DEFAULT_DATA
+from comic.skills import PRETRAINED, SKILLS_DIR, export_skills, info
+
+
+def show(run: Positional[str] = PRETRAINED) -> None:
+    """Print how the shipped skills were made and what they reach (their skills.json).
+
+    Args:
+      run: 'pretrained' (the shipped skills) or a directory written by `comic skills export`.
+    """
+    record = info(run)
+    made, figures = record["made_by"], record["figures"]
+    print(f"made by: {made['command']}")
+    print(f"commit {made['commit']}, data {made['data']}, {made['env_steps']:,} env steps, "
+          f"{made['hours']} h")  # fmt: skip
+    for prefix in ("", f"{DEFAULT_DATA}/"):
+        if f"{prefix}clip/normalised_episode_length" in figures:
+            print(
+                f"whole clips{' of ' + DEFAULT_DATA if prefix else ''}: tracked "
+                f"{figures[f'{prefix}clip/normalised_episode_length']:.3f}, "
+                f"reward per step {figures[f'{prefix}clip/reward_per_step']:.3f}"
+            )
+    for key in sorted(figures):
+        if key.startswith("clip/") and key.endswith("/tracked"):
+            clip = key.split("/")[1]
+            reward = figures.get(f"clip/{clip}/reward_per_step", float("nan"))
+            print(f"  {clip:28s} tracked {figures[key]:.2f}  reward per step {reward:.3f}")
+    print(json.dumps(record))
+
+
+def export(
+    run: Positional[str],
+    command: str,
+    out: str = str(SKILLS_DIR / PRETRAINED),
+    checkpoint: str | None = None,
+    overwrite: bool = False,
+) -> None:
+    """Make shipped skills from a tracking run: its parameters and observation statistics (no
+    optimiser state), its config, and skills.json with the figures and how the run was made.
+
+    Args:
+      run: the run directory of `comic train`.
+      command: the command that made the run (recorded in skills.json).
+      out: the directory to write (default: the package's pretrained skills).
+      checkpoint: a checkpoint file of the run (default: the newest).
+      overwrite: replace `out` if it exists.
+    """
+    record = export_skills(run, out, command, checkpoint, overwrite)
+    print(json.dumps(record["made_by"]))
+    print(f"wrote {out}")

@@ -1,0 +1,157 @@
+"""The shipped skills: they load and reach the figures recorded when they were made; the name
+`pretrained` works where a run is taken; a checkpoint of another format is refused naming both."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from comic import skills
+from comic.agents import checkpoints as ckpt
+
+BAND = 0.05
+"""How far a figure of the check may move from the recorded one (other CPUs, other BLAS): a
+broken checkpoint, observation or task falls far outside it (an untrained low level survives
+about half the steps the shipped one does)."""
+
+
+def test_shipped_skills_reach_their_recorded_figures():
+    """The package's pretrained checkpoint loads, and its mean policy on the check clips survives
+    and scores as recorded (skills.json, written by `comic skills export`)."""
+    record = skills.info(skills.PRETRAINED)
+    check = record["check"]
+    figures = skills.check_figures(skills.PRETRAINED, tuple(check["clips"]), check["steps"])
+    for key in ("survived", "reward_per_step"):
+        assert figures[key] == pytest.approx(check["figures"][key], abs=BAND), key
+    made = record["made_by"]
+    assert made["env_steps"] > 0 and made["command"].startswith("comic train")
+    config = ckpt.run_config(skills.PRETRAINED)
+    assert config.task.data == made["data"]
+    # what it is shipped as: parameters and statistics only, a few MB
+    (path,) = ckpt.checkpoint_files(skills.PRETRAINED)
+    assert path.stat().st_size < 8e6
+    assert ckpt.load_checkpoint(path)["train_state"].opt_state is None
+
+
+def test_transfer_takes_pretrained_as_its_skills():
+    from comic.agents.transfer import parse_transfer_args
+
+    config, resume, baseline = parse_transfer_args(
+        ["--task", "go_to_target", "--skills", "pretrained", "--run-dir", "unused"]
+    )
+    assert (config.low_level_from, config.freeze_low_level, baseline) == ("pretrained", True, None)
+    assert config.network == ckpt.run_config(skills.PRETRAINED).network
+
+
+@pytest.fixture(scope="module")
+def exported(lib2020, tmp_path_factory) -> tuple[Path, Path]:
+    """(run, out): a tiny tracking run, and the skills exported from it."""
+    from comic.agents.config import TrainConfig
+    from comic.agents.networks import NetworkConfig
+    from comic.agents.train import train
+    from comic.tasks.tracking import TrackingTaskConfig
+
+    root = tmp_path_factory.mktemp("skills")
+    lib2020.save(root / "clips")
+    config = TrainConfig(
+        task=TrackingTaskConfig(data=str(root / "clips")),
+        network=NetworkConfig(width=16, latent_size=8),
+        num_envs=2,
+        unroll_length=8,
+        total_steps=32,
+        eval_every_steps=0,
+        eval_envs=2,
+        run_dir=str(root / "run"),
+        progress=False,
+    )
+    train(config)
+    skills.export_skills(root / "run", root / "out", "comic train --tiny")
+    return root / "run", root / "out"
+
+
+def test_exported_skills_act_as_the_run_does(exported):
+    """The exported directory evaluates as the run's newest checkpoint does, the low level loads
+    from it for transfer, it records what made it, and it cannot be resumed."""
+    from comic.agents.evaluation import evaluate
+    from comic.agents.learner import init_train_state
+    from comic.agents.train import load_low_level
+    from comic.errors import RunError
+
+    run, out = exported
+    assert evaluate(out) == evaluate(run)
+    record = skills.info(out)
+    assert record["made_by"]["command"] == "comic train --tiny"
+    assert record["made_by"]["env_steps"] == 32
+    assert record["check"]["figures"] == skills.check_figures(out, tuple(record["check"]["clips"]))
+    full = ckpt.load_checkpoint(ckpt.latest_checkpoint(run))
+    shipped = ckpt.load_checkpoint(ckpt.latest_checkpoint(out))
+    assert shipped["kind"] == skills.SKILLS_KIND
+    assert ckpt.latest_checkpoint(out).stat().st_size < ckpt.latest_checkpoint(run).stat().st_size
+    # a fresh run whose low level comes from the exported skills gets the run's low level
+    import dataclasses
+
+    import jax
+
+    from comic.agents.actor import agent_functions
+    from comic.agents.spec import init_obs_stats, spec_from_task
+    from comic.tasks import tracking
+
+    config = dataclasses.replace(ckpt.run_config(out), low_level_from=str(out))
+    task = tracking.build(config.task, 2)
+    fns = agent_functions(config.network, spec_from_task(task, "tracking"), config.vmpo)
+    fresh = init_train_state(fns.networks, config.vmpo, jax.random.key(1), True)
+    params, _ = load_low_level(
+        config, fns.networks.spec, fresh.params, init_obs_stats(fns.networks.spec)
+    )
+    jax.tree_util.tree_map(
+        np.testing.assert_array_equal, params["low_level"], full["train_state"].params["low_level"]
+    )
+    with pytest.raises(RunError, match="cannot be resumed"):
+        from comic.agents.train import train
+
+        train(dataclasses.replace(config, run_dir=str(out), low_level_from=None), resume=True)
+    with pytest.raises(RunError, match="exists: pass --overwrite"):
+        skills.export_skills(run, out, "again")
+
+
+def test_a_checkpoint_of_another_format_names_both_formats(exported, tmp_path):
+    from comic.errors import CheckpointError
+
+    run, _ = exported
+    path = ckpt.latest_checkpoint(run)
+    data = path.read_bytes()
+    newer = tmp_path / "step_000000000032.msgpack"
+    newer.write_bytes(data.replace(ckpt.MAGIC, b"comic checkpoint 7\n", 1))
+    with pytest.raises(CheckpointError, match="checkpoint format 7, and this comic reads format 1"):
+        ckpt.load_checkpoint(newer)
+    other = tmp_path / "other.msgpack"
+    other.write_bytes(b"PK\x03\x04" + data[20:])
+    with pytest.raises(CheckpointError, match="not a comic checkpoint"):
+        ckpt.load_checkpoint(other)
+
+
+def test_comic_skills_show_prints_the_record(exported, capsys):
+    from comic.cli import main
+
+    _, out = exported
+    main(["skills", "show", str(out)])
+    printed = capsys.readouterr().out
+    assert "made by: comic train --tiny" in printed
+    assert json.loads(printed.strip().splitlines()[-1]) == skills.info(out)
+
+
+def test_pretrained_names_the_package_directory(monkeypatch, tmp_path):
+    """'pretrained' is the package's skills even where ./pretrained exists (reach that one as
+    ./pretrained); without shipped skills the name fails in one line."""
+    from comic.errors import UserError
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "pretrained").mkdir()
+    assert skills.resolve_run("pretrained") == skills.SKILLS_DIR / "pretrained"
+    assert skills.resolve_run("./pretrained") == Path("./pretrained")
+    monkeypatch.setattr(skills, "SKILLS_DIR", tmp_path / "nothing")
+    with pytest.raises(UserError, match="ships no trained skills"):
+        ckpt.run_config("pretrained")
