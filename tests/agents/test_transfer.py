@@ -120,5 +120,5 @@ def test_transfer_to_gaps_with_depth_vision(skills, tmp_path, capsys):
     assert "ConvTorso_0" in params["high_level"]["gaps"]
     assert _equal(params["low_level"], _state(skills).params["low_level"])
     assert np.isfinite(evaluate(run, num_envs=2)["reward_per_step"])
-    with pytest.raises(SystemExit, match="not built yet"):  # no flat-floor video of a corridor
-        main(["render", "--run", str(run)])
+    main(["render", "--run", str(run), "--width", "64", "--height", "48"])
+    assert (run / "videos" / "gaps.png").stat().st_size > 0

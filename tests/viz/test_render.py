@@ -124,3 +124,32 @@ def test_comic_render_run_of_a_joint_run_shows_each_task(lib2020, tmp_path, caps
     for name in ("get_up", "catch", *lib2020.names):
         assert iio.imread(run / "videos" / f"{name}.mp4").shape[1:] == (64, 96, 3)
     assert "get_up: 300 steps (ran its time)" in printed
+
+
+def test_a_corridor_video_shows_its_course_and_the_camera_view(tmp_path):
+    """`comic render --run` of a walls run: the episode's course is in the model rendered (the
+    boxes where the task put environment 0's), and the egocentric camera's 64 x 64 view, scaled to
+    the frame's height, is drawn beside the body."""
+    import imageio.v3 as iio
+
+    from comic.cli import main
+    from comic.tasks.corridors import WallsConfig, _builder
+    from comic.viz.rollouts import rollout_task
+
+    run = tmp_path / "walls"
+    main(["train", "--task", "walls", "--vision", "none", "--num-envs", "2", "--unroll-length",
+          "8", "--steps", "16", "--eval-every-steps", "0", "--eval-envs", "1", "--width", "16",
+          "--latent-size", "4", "--no-progress", "--nthread", "1", "--run-dir", str(run)])  # fmt: skip
+    main(["render", "--run", str(run), "--width", "64", "--height", "48"])
+    frames = iio.imread(run / "videos" / "walls.mp4")
+    rollout = rollout_task(run, "walls")
+    assert frames.shape == (len(rollout.reward), 48, 64 + 48, 3)
+    view = frames[:, :, 64:].astype(float)
+    assert view.std() > 5 and np.abs(view[0] - frames[0, :, :48]).mean() > 5
+    task = _builder("walls")(WallsConfig(vision="none"), 1)
+    task.reset(0)
+    slots = task.tm.slot_geoms
+    np.testing.assert_array_equal(rollout.model.geom_pos[slots], task.boxes[0, :, :3])
+    np.testing.assert_array_equal(rollout.model.geom_size[slots], task.boxes[0, :, 3:])
+    assert not np.array_equal(task.tm.model.geom_pos[slots], task.boxes[0, :, :3])
+    assert rollout.camera == "walker/egocentric"

@@ -21,9 +21,11 @@ ray-cast depth image (default) or dm_control's 64 x 64 RGB egocentric camera ima
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from dataclasses import dataclass
 
+import mujoco
 import numpy as np
 
 from comic.sim.model import PARKED, Arena, Corridor
@@ -189,14 +191,27 @@ class CorridorTask(WalkerTask):
             self.boxes[e, : len(bx)] = bx
         self._write_geometry(envs)
 
+    def _box_geometry(self, env: int) -> dict[str, np.ndarray]:
+        """The slot geoms' fields for environment `env`'s boxes."""
+        pos, size = self.boxes[env, :, :3], self.boxes[env, :, 3:]
+        return {
+            "geom_pos": pos,
+            "geom_size": size,
+            "geom_aabb": np.concatenate([np.zeros_like(size), size], axis=1),
+            "geom_rbound": np.linalg.norm(size, axis=1),
+        }
+
     def _write_geometry(self, envs: np.ndarray) -> None:
-        g, slots = self._geom, self._slots
         for e in envs:
-            pos, size = self.boxes[e, :, :3], self.boxes[e, :, 3:]
-            g["geom_pos"][e, slots] = pos
-            g["geom_size"][e, slots] = size
-            g["geom_aabb"][e, slots] = np.concatenate([np.zeros_like(size), size], axis=1)
-            g["geom_rbound"][e, slots] = np.linalg.norm(size, axis=1)
+            for field, value in self._box_geometry(e).items():
+                self._geom[field][e, self._slots] = value
+
+    def course_model(self, env: int) -> mujoco.MjModel:
+        """A copy of the model with environment `env`'s course in it (for rendering)."""
+        model = copy.deepcopy(self.tm.model)
+        for field, value in self._box_geometry(env).items():
+            getattr(model, field)[self._slots] = value
+        return model
 
     def _start(self, envs: np.ndarray) -> None:
         o = self.options

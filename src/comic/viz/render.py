@@ -16,6 +16,7 @@ import numpy as np
 from comic.body import Body, load_body
 from comic.mocap.clip import Clip
 from comic.mocap.data import DEFAULT_DATA
+from comic.sim.vision import CameraRenderer
 from comic.skills import videos_dir
 
 
@@ -62,13 +63,17 @@ def render_poses(
     ghost_offset: tuple[float, float] = (0.0, 0.0),
     model: mujoco.MjModel | None = None,
     markers: np.ndarray | None = None,
+    side_camera: str | None = None,
+    side_pixels: int = 64,
 ) -> Path:
     """Write an MP4 of the poses `qpos` [T, nq] of `body`, one frame each, with `ghost_qpos`
     [T, nq] (e.g. the reference being tracked) drawn over them in `GHOST_RGBA`, moved by
     `ghost_offset` (x, y metres; (0, 0): overlaid, where the gap is the tracking error); returns
     the path. `strip`: also a PNG of `strip_frames` evenly spaced frames side by side. `model`:
     a model holding the body and more (a task's arena: a ball, boxes), whose qpos `qpos` is.
-    `markers` [T, 3]: a sphere drawn at each frame's point (go-to-target's target)."""
+    `markers` [T, 3]: a sphere drawn at each frame's point (go-to-target's target). `side_camera`:
+    a camera of `model` whose view, rendered at `side_pixels` square (what a policy sees) and
+    scaled up to the frame's height, is drawn to the right of each frame."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     import imageio.v2 as imageio
 
@@ -97,6 +102,8 @@ def render_poses(
     writer = imageio.get_writer(path, fps=fps, codec="libx264", macro_block_size=1)
     keep = set(np.linspace(0, len(qpos) - 1, strip_frames).round().astype(int).tolist())
     kept = []
+    side = None if side_camera is None else CameraRenderer(model, side_pixels, side_pixels, side_camera, False)
+    rows = np.arange(height) * side_pixels // height  # nearest pixel, scaled to the frame's height
     try:
         with mujoco.Renderer(model, height, width) as renderer:
             for t in range(len(qpos)):
@@ -111,11 +118,16 @@ def render_poses(
                 if markers is not None:
                     _add_marker(renderer.scene, markers[t])
                 image = renderer.render()
+                if side is not None:
+                    view = side.render(qpos[t])[rows][:, rows]
+                    image = np.concatenate([image, view], axis=1)
                 writer.append_data(image)
                 if strip is not None and t in keep:
                     kept.append(image)
     finally:
         writer.close()
+        if side is not None:
+            side.close()
     if strip is not None:
         imageio.imwrite(strip, np.concatenate(kept, axis=1))
     return path
@@ -235,7 +247,7 @@ def task_video(
     r = rollout_task(run, name, checkpoint)
     path = render_poses(
         load_body(), r.qpos, r.fps, out / f"{name}.mp4", width=width, height=height,
-        strip=out / f"{name}.png", model=r.model, markers=r.markers,
+        strip=out / f"{name}.png", model=r.model, markers=r.markers, side_camera=r.camera,
     )  # fmt: skip
     end = "terminated" if r.terminated else "ran its time"
     print(

@@ -17,7 +17,9 @@ from comic.agents.checkpoints import load_run, policy_of
 from comic.agents.config import TrainConfig
 from comic.agents.evaluation import mean_policy
 from comic.agents.spec import spec_from_task
+from comic.sim.vision import EGOCENTRIC
 from comic.tasks import registry, tracking
+from comic.tasks.corridors import CorridorTask
 from comic.tasks.tracking import ClipRollout, TrackingTask, TrackingTaskConfig
 from comic.tasks.walker import WalkerTask
 
@@ -82,6 +84,9 @@ class TaskRollout:
     """Reward term name -> [n] its weighted share of each step's reward."""
     markers: np.ndarray | None = None
     """[n, 3] the task's target at each frame, where it has one (go-to-target)."""
+    camera: str | None = None
+    """A camera of the model whose view is shown beside the body (the corridors' egocentric
+    camera, at the resolution the policy sees)."""
 
 
 def run_task_names(config: TrainConfig) -> tuple[str, ...]:
@@ -104,16 +109,14 @@ def rollout_task(
     task = entry.build(options, 1, False)
     if not isinstance(task, WalkerTask):
         raise ValueError(f"task {name!r} is not a walker task: nothing to render")
-    if hasattr(task, "boxes"):
-        raise ValueError(
-            f"rendering a corridor ({name!r}) is not built yet: its boxes are per environment, "
-            "not in the model"
-        )
     target = getattr(task, "target", None)
     fns = agent_functions(config.network, spec_from_task(task, name), None)
     params, obs_stats = policy_of(ck, fns.networks)
     act = mean_policy(fns.networks, params, obs_stats, 1, seed, fns.act_mean_by_task[name])
     step = task.reset(seed)
+    model, camera = task.tm.model, None
+    if isinstance(task, CorridorTask):  # its course, as environment 0 has it for the episode
+        model, camera = task.course_model(0), EGOCENTRIC
     qpos, reward, first = [task.sim.qpos[0].copy()], [], np.ones(1, bool)
     terms: dict[str, list[float]] = {}
     markers = [] if target is None else [target[0].copy()]
@@ -130,7 +133,7 @@ def rollout_task(
         if target is not None:
             markers.append(target[0].copy())
     return TaskRollout(
-        name, task.tm.model, np.array(qpos), np.array(reward), bool(step.terminated[0]),
+        name, model, np.array(qpos), np.array(reward), bool(step.terminated[0]),
         1.0 / task.control_timestep, {k: np.array(v) for k, v in terms.items()},
-        np.array(markers) if markers else None,
+        np.array(markers) if markers else None, camera,
     )  # fmt: skip
