@@ -32,6 +32,7 @@ from comic.mocap.data import DEFAULT_DATA, open_library
 from comic.mocap.library import ClipLibrary
 from comic.tasks import registry, rewards
 from comic.tasks.rewards import quat_diff
+from comic.tasks.starts import FailureStarts
 from comic.tasks.types import HIGH, LEARNER, LOW, VALUE, ObsGroup
 from comic.tasks.walker import (
     Transition,
@@ -72,6 +73,10 @@ class TrackingConfig(WalkerConfig):
     the normalised episode length is the fraction of the whole clip tracked. `reset` gives
     environment i the i-th usable clip (cycling), so an evaluation with as many environments as
     clips tracks each clip once; auto-resets pick a usable clip uniformly."""
+    start_priority: float = 0.0
+    """Fraction of episode starts drawn where episodes fail (`comic.tasks.starts`): a 1 s segment
+    of a clip in proportion to the terminations seen there, then a frame in it; the rest
+    uniform over all valid frames, as dm_control (0, the default: all of them)."""
     body_error_multiplier: float = 1.0
     """Weight of the body-position part of the tracking error (dm_control's default)."""
     reference: tuple[str, ...] = REFERENCE
@@ -100,6 +105,8 @@ class TrackingConfig(WalkerConfig):
             raise ValueError(f"termination_threshold must be > 0, got {self.termination_threshold}")
         if self.min_steps < 1:
             raise ValueError(f"min_steps must be >= 1, got {self.min_steps}")
+        if not 0 <= self.start_priority <= 1:
+            raise ValueError(f"start_priority must be in [0, 1], got {self.start_priority}")
         if self.teacher_lookahead < 1:
             raise ValueError(f"teacher_lookahead must be >= 1, got {self.teacher_lookahead}")
         if not (self.teacher_kp >= 0 and self.teacher_kd >= 0):
@@ -235,6 +242,11 @@ class TrackingTask(WalkerTask):
                 f"{self.max_ref_step + config.min_steps} frames: nowhere to start an episode",
             )
         self._last_step = self.ref.num_frames - self.max_ref_step - 1
+        self.failure_starts = FailureStarts(self._start_counts)
+        if config.start_priority > 0:  # then snapshots keep where episodes failed
+            self.start_visits = self.failure_starts.visits
+            self.start_failures = self.failure_starts.failures
+            self._state_arrays = (*self._state_arrays, "start_visits", "start_failures")
         self._obs_order = self.body.actuator_joint_ids
         B = config.num_envs
         self.clip_index = np.zeros(B, dtype=np.int64)
@@ -301,7 +313,11 @@ class TrackingTask(WalkerTask):
         if self.config.start_at_clip_start:
             clip = self._rng.choice(self.usable_clips, size=n)
             return clip, np.zeros(n, np.int64)
-        return sample_starts(self._rng, self._start_counts, n)
+        clip, frame = sample_starts(self._rng, self._start_counts, n)
+        if self.config.start_priority > 0 and self.failure_starts.failures.any():
+            hard = self._rng.random(n) < self.config.start_priority
+            clip[hard], frame[hard] = self.failure_starts.sample(self._rng, int(hard.sum()))
+        return clip, frame
 
     def reset_to(
         self,
@@ -360,6 +376,8 @@ class TrackingTask(WalkerTask):
         max_len = self._last_step[self.clip_index] - self.start_step
         terminated = err > self.config.termination_threshold
         truncated = (self.time_step >= self._last_step[self.clip_index]) & ~terminated
+        if self.config.start_priority > 0 and not self.config.start_at_clip_start:
+            self.failure_starts.record(self.clip_index, self.time_step, terminated & ~faults)
         info = {
             "termination_error": np.where(faults, np.inf, err),
             "body_pos_error": np.where(faults, np.inf, body_err),

@@ -234,7 +234,7 @@ class WalkerTask:
     A subclass implements `_start(envs)` (choose the start states and call `_place`),
     `_transition(f, faults)` (reward terms, termination, info at the new state) and
     `_observe(f, rows)` (its observation groups; `proprioception` gives 'proprio'), and lists in
-    `_state_arrays` the per-environment arrays it keeps, which snapshots then include.
+    `_state_arrays` the arrays it keeps (per environment, or its own state), which snapshots then include.
     """
 
     name = "walker"

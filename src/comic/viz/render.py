@@ -102,7 +102,11 @@ def render_poses(
     writer = imageio.get_writer(path, fps=fps, codec="libx264", macro_block_size=1)
     keep = set(np.linspace(0, len(qpos) - 1, strip_frames).round().astype(int).tolist())
     kept = []
-    side = None if side_camera is None else CameraRenderer(model, side_pixels, side_pixels, side_camera, False)
+    side = (
+        None
+        if side_camera is None
+        else CameraRenderer(model, side_pixels, side_pixels, side_camera, False)
+    )
     rows = np.arange(height) * side_pixels // height  # nearest pixel, scaled to the frame's height
     try:
         with mujoco.Renderer(model, height, width) as renderer:
