@@ -181,8 +181,12 @@ def test_config_json_round_trip_and_validation(tmp_path):
     # a config of this format missing a field names it and the version
     current = config_to_dict(cfg)
     del current["vmpo"]["beta"]
-    with pytest.raises(ValueError, match=r"format version 2\) lacks VMPOConfig fields \['beta'\]"):
+    with pytest.raises(ValueError, match=r"format version 3\) lacks VMPOConfig fields \['beta'\]"):
         config_from_dict(current)
+    # format 2 (before start_priority): the field takes its default, the old behaviour
+    v2 = {**config_to_dict(tracking), "version": 2}
+    del v2["task"]["tracking"]["start_priority"]
+    assert config_from_dict(v2) == tracking
     with pytest.raises(ValueError, match="format version 9"):
         config_from_dict({**config_to_dict(cfg), "version": 9})
     with pytest.raises(OptionError, match="num_envs"):

@@ -277,13 +277,21 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
 
 def policy_of(ck: dict[str, Any], networks: Any) -> tuple[Any, Any]:
     """(params, obs_stats) of checkpoint `ck` as jax arrays, checked against the structure and
-    shapes `networks` (built from the run's config) give them: what acting with its policy needs."""
+    shapes `networks` (built from the run's config) give them: what acting with its policy needs.
+    The value heads are zeros where the checkpoint's do not fit (a task of other clips)."""
     from comic.agents.spec import init_obs_stats
 
     where = ck.get("path", "checkpoint")
     ts = ck["train_state"]
     template = jax.eval_shape(networks.init, jax.random.key(0))
-    params = restore_tree(template, ts.params, where)
+    acting = {k: v for k, v in template.items() if k != "value"}
+    params = restore_tree(acting, {k: ts.params.get(k) for k in acting}, where)
+    try:  # the value heads, which acting does not use, where they fit this task's inputs
+        params["value"] = restore_tree(template["value"], ts.params.get("value"), where)
+    except CheckpointError:  # e.g. another number of clips in the value's clip one-hot
+        params["value"] = jax.tree_util.tree_map(
+            lambda t: np.zeros(t.shape, t.dtype), template["value"]
+        )
     stats = restore_tree(
         init_obs_stats(networks.spec), serialization.to_state_dict(ts.obs_stats), where, False
     )

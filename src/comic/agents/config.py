@@ -26,8 +26,10 @@ from comic.tasks import registry
 
 T = TypeVar("T")
 
-CONFIG_VERSION = 2
-"""The format of config.json: 1 (no 'version' key) before tasks had a registry, 2 since."""
+CONFIG_VERSION = 3
+"""The format of config.json: 1 (no 'version' key) before tasks had a registry, 2 since, 3 since
+tracking's `start_priority`. A config of an earlier version gives each field added since its
+default, which is the behaviour of the comic that wrote it."""
 
 
 def _default_task_options() -> Any:
@@ -194,8 +196,9 @@ def _migrate_v1(d: dict[str, Any]) -> dict[str, Any]:
 
 def config_from_dict(d: dict[str, Any]) -> TrainConfig:
     """Inverse of `config_to_dict`, for configs of this and earlier versions. An unknown key is an
-    error naming it; so is a field missing from a config of this version. Version 1 configs miss
-    fields added since: those take the values `_migrate_v1` gives, else their defaults."""
+    error naming it; so is a field missing from a config of this version. Earlier versions miss
+    fields added since: those take the values `_migrate_v1` gives (version 1), else their
+    defaults."""
     d = dict(d)
     version = d.pop("version", 1)
     if not isinstance(version, int) or not 1 <= version <= CONFIG_VERSION:

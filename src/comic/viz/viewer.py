@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from comic.viz.recording import Player, Track, aim
 from comic.skills import is_pretrained
+from comic.viz.recording import Player, Track, aim
 
 Loaders = dict[str, Callable[[], Track]]
 """Name shown in the picker -> a function making its track (called when first picked)."""
