@@ -225,7 +225,7 @@ class TrackingTask(WalkerTask):
 
     name = "tracking"
     reward_terms: tuple[str, ...] = rewards.REWARD_TERMS
-    _state_arrays = ("clip_index", "time_step", "start_step")
+    _state_arrays: tuple[str, ...] = ("clip_index", "time_step", "start_step")
 
     def __init__(self, library: ClipLibrary, config: TrackingConfig = TrackingConfig()):
         super().__init__(config, float(library.dt), library.body_version)
