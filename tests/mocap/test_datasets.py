@@ -115,3 +115,18 @@ def test_deepmimic_loops_adds_ten_second_walk_and_run(tmp_path, body2020):
         assert clip.report["loop_cycles"] > 5
     again = load_dataset("deepmimic_loops", body2020, cache_dir=tmp_path)  # from the cache
     np.testing.assert_array_equal(again["deepmimic_run_loop"].qpos, lib["deepmimic_run_loop"].qpos)
+
+
+def test_a_cache_entry_keeps_the_clip_order_of_its_build(lib2020, tmp_path, body2020):
+    """A run that reads the cache must be the run that built it, clip index for clip index: the
+    looped walk and run are built walk first, and their files sort run first."""
+    DS._store(lib2020, tmp_path / "entry", {"dataset": "x"})
+    reverse = DS.ClipLibrary(lib2020.clips[::-1])
+    DS._store(reverse, tmp_path / "reverse", {"dataset": "x"})
+    assert DS.load_entry(tmp_path / "entry", body2020).names == lib2020.names
+    assert DS.load_entry(tmp_path / "reverse", body2020).names == reverse.names
+    assert reverse.names != tuple(sorted(reverse.names))
+    manifest = tmp_path / "reverse" / "manifest.json"
+    manifest.write_text(manifest.read_text().replace(lib2020.names[0], "other"))
+    with pytest.raises(ClipError, match="other clips than its files"):
+        DS.load_entry(tmp_path / "reverse", body2020)

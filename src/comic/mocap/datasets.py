@@ -158,7 +158,7 @@ def load_dataset(
     target = cache_root(cache_dir) / f"{name}-{body.version}-{key[:16]}"
     if target.is_dir() and not rebuild:
         try:
-            return ClipLibrary.load(target, body)
+            return load_entry(target, body)
         except ClipError:
             pass  # unreadable entry (e.g. edited by hand): rebuild it below
     clips = [c for c, _ in retarget_files(inputs[:-1], body, dt, workers)]
@@ -180,13 +180,27 @@ def _looped(
     target = cache_root(cache_dir) / f"{name}-{body.version}-{key[:16]}"
     if target.is_dir() and not rebuild:
         try:
-            return ClipLibrary.load(target, body)
+            return load_entry(target, body)
         except ClipError:
             pass
     clips = [deepmimic.import_deepmimic(f, body, dt=dt, loop_seconds=seconds) for f in files]
     library = ClipLibrary(tuple(clips))
     _store(library, target, {"dataset": name, "body": body.version, "dt": dt, "key": key})
     return library
+
+
+def load_entry(target: Path, body: Body) -> ClipLibrary:
+    """The library of cache entry `target`, its clips in the order the build gave them (its
+    manifest's), so that a run reading the cache is the run that built it, clip index for clip
+    index."""
+    library = ClipLibrary.load(target, body)
+    try:
+        order = json.loads((target / "manifest.json").read_text())["clips"]
+    except (OSError, ValueError, KeyError):
+        return library
+    if sorted(order) != sorted(library.names):
+        raise ClipError(target, "its manifest lists other clips than its files")
+    return ClipLibrary(tuple(library[name] for name in order))
 
 
 def _store(library: ClipLibrary, target: Path, manifest: dict) -> None:
