@@ -62,7 +62,7 @@ def exported(lib2020, tmp_path_factory) -> tuple[Path, Path]:
         num_envs=2,
         unroll_length=8,
         total_steps=32,
-        eval_every_steps=0,
+        eval_every_steps=16,
         eval_envs=2,
         run_dir=str(root / "run"),
         progress=False,
@@ -84,7 +84,7 @@ def test_exported_skills_act_as_the_run_does(exported):
     assert evaluate(out) == evaluate(run)
     record = skills.info(out)
     assert record["made_by"]["command"] == "comic train --tiny"
-    assert record["made_by"]["env_steps"] == 32
+    assert record["made_by"]["env_steps"] == 32 and record["made_by"]["hours"] is not None
     assert record["check"]["figures"] == skills.check_figures(out, tuple(record["check"]["clips"]))
     full = ckpt.load_checkpoint(ckpt.latest_checkpoint(run))
     shipped = ckpt.load_checkpoint(ckpt.latest_checkpoint(out))
@@ -115,6 +115,27 @@ def test_exported_skills_act_as_the_run_does(exported):
         train(dataclasses.replace(config, run_dir=str(out), low_level_from=None), resume=True)
     with pytest.raises(RunError, match="exists: pass --overwrite"):
         skills.export_skills(run, out, "again")
+
+
+def test_a_run_keeps_the_policy_of_its_best_evaluation(exported):
+    """checkpoints/best.msgpack holds the policy of the evaluation with the most of the whole
+    clips tracked, which evaluates to that figure again; resuming does not look at it."""
+    import csv
+
+    from comic.agents.evaluation import evaluate
+
+    run, _ = exported
+    key = "eval/clip/normalised_episode_length"
+    with open(run / "metrics.csv") as f:
+        evals = [(float(r[key]), int(r["env_steps"])) for r in csv.DictReader(f) if r[key]]
+    assert len(evals) == 2
+    best = json.loads((run / "checkpoints" / "best.json").read_text())
+    value, steps = max(evals, key=lambda e: (e[0], -e[1]))  # the first of equals
+    assert (best["value"], best["env_steps"]) == (value, steps)
+    path = run / "checkpoints" / "best.msgpack"
+    again = evaluate(run, checkpoint=path)
+    assert again["clip/normalised_episode_length"] == value and again["env_steps"] == steps
+    assert path not in ckpt.checkpoint_files(run)
 
 
 def test_a_checkpoint_of_another_format_names_both_formats(exported, tmp_path):

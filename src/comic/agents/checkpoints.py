@@ -238,6 +238,36 @@ def save_checkpoint(run_dir: Path, payload: dict[str, Any], keep: int) -> Path:
     return path
 
 
+BEST = "best"
+"""checkpoints/best.msgpack: the policy (parameters and statistics, `comic.skills` kind) of the
+run's best evaluation so far; best.json beside it says which and how good."""
+
+
+def save_best(
+    run_dir: Path, state: Any, env_steps: int, updates: int, figure: str, value: float
+) -> Path:
+    """Write the policy of `state` as the run's best, with best.json (figure, value, steps)."""
+    from comic.skills import strip_checkpoint
+
+    ckpt_dir = Path(run_dir) / "checkpoints"
+    ckpt_dir.mkdir(parents=True, exist_ok=True)
+    ck = {"train_state": jax.device_get(state), "env_steps": env_steps, "updates": updates}
+    path = ckpt_dir / f"{BEST}{SUFFIX}"
+    write_checkpoint_file(path, strip_checkpoint(ck))
+    record = {"figure": figure, "value": value, "env_steps": env_steps, "checkpoint": path.name}
+    atomic_write(ckpt_dir / f"{BEST}.json", json.dumps(record, indent=2).encode())
+    return path
+
+
+def best_so_far(run_dir: str | Path) -> float | None:
+    """The figure of the run's best evaluation so far (None before any)."""
+    path = Path(run_dir) / "checkpoints" / f"{BEST}.json"
+    try:
+        return float(json.loads(path.read_text())["value"])
+    except (OSError, ValueError, KeyError):
+        return None
+
+
 def task_snapshot(task: BatchedTask) -> tuple[str, Any]:
     """What a checkpoint keeps of the task: ('state', task.get_state()) if the task offers
     get_state/set_state, else ('none', None) (the task is reset on resume)."""

@@ -38,6 +38,7 @@ from flax import serialization
 from comic.agents.actor import Actor, ActorState, AgentFunctions, UnrollStats, agent_functions
 from comic.agents.checkpoints import (
     atomic_write,
+    best_so_far,
     check_run_dir,
     clean_tmp,
     json_safe,
@@ -47,6 +48,7 @@ from comic.agents.checkpoints import (
     restore_task,
     restore_tree,
     run_config,
+    save_best,
     save_checkpoint,
     task_snapshot,
 )
@@ -324,6 +326,8 @@ class _Loop:
         self.terms = actor.term_keys
         self.columns = metric_columns(self.terms, self.eval_keys())
         self.run_dir = Path(config.run_dir)
+        self.best_key = _best_key(config, fns.networks.spec, evaluations)
+        self.best = best_so_far(self.run_dir)
         self.elapsed0 = progress.wall_s
         self.start = time.perf_counter()
 
@@ -402,6 +406,16 @@ class _Loop:
                 writer.close()
         p.wall_s = self.wall()
 
+    def _keep_best(self, metrics: dict[str, float]) -> None:
+        """Write the policy to checkpoints/best.msgpack when `best_key` beats every evaluation
+        before it."""
+        value = metrics.get(self.best_key, math.nan)
+        if not np.isfinite(value) or (self.best is not None and value <= self.best):
+            return
+        self.best = value
+        p = self.progress
+        save_best(self.run_dir, self.state, p.env_steps, p.updates, self.best_key, value)
+
     def _update(self, window: dict[str, Any], rows: Any, writer: Any, bar: Any) -> dict[str, Any]:
         """One unroll and learner step, with the evaluation and the metrics row when due."""
         config, p = self.config, self.progress
@@ -423,6 +437,7 @@ class _Loop:
             eval_metrics = self.evaluate(config.seed + 7919 * p.updates)
             while p.next_eval <= p.env_steps:
                 p.next_eval += config.eval_every_steps
+            self._keep_best(eval_metrics)
         # Rows fall only on the update schedule (not at a segment's end), so a resumed run
         # writes the rows of the uninterrupted one.
         if p.updates % config.log_every_updates == 0 or do_eval:
@@ -445,6 +460,18 @@ class _Loop:
         if not np.isfinite(diag.loss):
             raise FloatingPointError(f"non-finite loss at update {p.updates}: {diag}")
         return window
+
+
+def _best_key(
+    config: TrainConfig, spec: AgentSpec, evaluations: dict[str, list[registry.Evaluation]]
+) -> str:
+    """The evaluation figure that picks the best policy: the main task's first fixed evaluation's
+    normalised episode length (tracking: the fraction of the whole clips tracked), else its
+    reward per step."""
+    main = config.task_name
+    prefix = "" if len(spec.tasks) == 1 else f"{main}/"
+    fixed = evaluations.get(main, [])
+    return prefix + (f"{fixed[0].prefix}normalised_episode_length" if fixed else "reward_per_step")
 
 
 # ---------------------------------------------------------------------------------------------
