@@ -66,3 +66,20 @@ def test_a_signal_checkpoints_and_resume_continues_exactly(tmp_path, sig):
         np.testing.assert_array_equal, resumed["train_state"], full["train_state"]
     )
     assert _rows(run) == _rows(straight)
+
+
+def test_one_request_delivered_twice_is_one_stop():
+    """A Ctrl-C that reaches the process twice at once (from the terminal and from `uv run`
+    passing it on) asks for the checkpointed stop; a second request later stops at once."""
+    from comic.agents.train import SAME_REQUEST_S, stop_on_signals
+
+    with stop_on_signals() as stop:
+        os.kill(os.getpid(), signal.SIGINT)
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)
+        assert stop.is_set()
+        time.sleep(SAME_REQUEST_S + 0.1)
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.5)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler

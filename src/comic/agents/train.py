@@ -210,18 +210,27 @@ def _window_from(window: dict[str, Any] | None) -> dict[str, Any] | None:
 # ---------------------------------------------------------------------------------------------
 
 
+SAME_REQUEST_S = 1.0
+
+
 @contextlib.contextmanager
 def stop_on_signals() -> Iterator[threading.Event]:
     """While inside: the first SIGINT or SIGTERM sets the event (the loop stops at the next update
-    boundary, after a checkpoint); a second one stops at once (KeyboardInterrupt)."""
+    boundary, after a checkpoint); a second one stops at once (KeyboardInterrupt). A signal within
+    `SAME_REQUEST_S` of the first is the same request delivered twice (a wrapper such as `uv run`
+    passing on a Ctrl-C, a kill sent to the wrapper and the process), not a second one."""
     stop = threading.Event()
     if threading.current_thread() is not threading.main_thread():
         yield stop
         return
+    first = [math.inf]
 
     def handler(signum: int, frame: Any) -> None:
         if stop.is_set():
+            if time.monotonic() - first[0] < SAME_REQUEST_S:
+                return
             raise KeyboardInterrupt
+        first[0] = time.monotonic()
         stop.set()
         print(
             f"\n{signal.Signals(signum).name}: stopping after this update (again to stop now)",
