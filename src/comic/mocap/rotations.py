@@ -7,24 +7,28 @@ from __future__ import annotations
 
 import numpy as np
 
+from comic.arrays import as_float, namespace
+
 
 def normalize(q: np.ndarray) -> np.ndarray:
     """[..., 4] unit quaternions (w, x, y, z); raises ValueError on a zero quaternion."""
-    q = np.asarray(q, dtype=np.float64)
-    n = np.linalg.norm(q, axis=-1, keepdims=True)
-    if (n < 1e-12).any():
+    xp = namespace(q)
+    q = as_float(q)
+    n = xp.linalg.norm(q, axis=-1, keepdims=True)
+    if xp is np and (n < 1e-12).any():  # (JAX arrays: no check, it may be traced)
         raise ValueError("zero-norm quaternion")
     return q / n
 
 
 def quat_to_mat(q: np.ndarray) -> np.ndarray:
     """[..., 4] quaternions (w, x, y, z, need not be unit) → [..., 3, 3] rotation matrices."""
-    w, x, y, z = np.moveaxis(normalize(q), -1, 0)
-    return np.stack(
+    xp = namespace(q)
+    w, x, y, z = xp.moveaxis(normalize(q), -1, 0)
+    return xp.stack(
         [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+            xp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            xp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            xp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
         ],
         axis=-2,
     )
@@ -63,9 +67,10 @@ def mat_to_quat(m: np.ndarray) -> np.ndarray:
 
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product a ⊗ b of [..., 4] quaternions (rotation b first, then a)."""
-    aw, ax, ay, az = np.moveaxis(np.asarray(a, np.float64), -1, 0)
-    bw, bx, by, bz = np.moveaxis(np.asarray(b, np.float64), -1, 0)
-    return np.stack(
+    xp = namespace(a, b)
+    aw, ax, ay, az = xp.moveaxis(as_float(a), -1, 0)
+    bw, bx, by, bz = xp.moveaxis(as_float(b), -1, 0)
+    return xp.stack(
         [
             aw * bw - ax * bx - ay * by - az * bz,
             aw * bx + ax * bw + ay * bz - az * by,
@@ -78,8 +83,8 @@ def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def quat_conj(q: np.ndarray) -> np.ndarray:
     """[..., 4] conjugate (the inverse of a unit quaternion)."""
-    q = np.asarray(q, np.float64)
-    return q * np.array([1.0, -1.0, -1.0, -1.0])
+    q = as_float(q)
+    return q * namespace(q).asarray([1.0, -1.0, -1.0, -1.0], q.dtype)
 
 
 def axis_angle_quat(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:

@@ -7,13 +7,15 @@ with the terms and kernels of `comic_reward_fn` in dm_control's
 norms; dm_control (and we) use means: ε = 0.5 mean|b - b_ref| + 0.5 mean|q - q_ref|.
 
 Everything here is a pure function over a leading batch dimension B; nothing normalises its inputs
-in place. Quaternions are wxyz.
+in place. Quaternions are wxyz. Each runs on numpy or JAX arrays (`comic.arrays.namespace`): the CPU
+task and the `warp` backend call the same functions.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from comic.arrays import namespace
 from comic.mocap.rotations import quat_conj, quat_mul
 
 REWARD_TERMS = (
@@ -41,20 +43,22 @@ def quat_diff(source: np.ndarray, target: np.ndarray) -> np.ndarray:
 
 def quat_to_axisangle(q: np.ndarray) -> np.ndarray:
     """[..., 3] axis * angle of unit quaternions [..., 4], the angle wrapped into [-pi, pi)."""
-    angle = 2 * np.arccos(np.clip(q[..., 0], -1.0, 1.0))
+    xp = namespace(q)
+    angle = 2 * xp.arccos(xp.clip(q[..., 0], -1.0, 1.0))
     small = angle < _AXISANGLE_TOL
-    half_sin = np.where(small, 1.0, np.sin(angle / 2))
+    half_sin = xp.where(small, 1.0, xp.sin(angle / 2))
     wrapped = (angle + np.pi) % (2 * np.pi) - np.pi
     out = q[..., 1:4] / half_sin[..., None] * wrapped[..., None]
-    return np.where(small[..., None], 0.0, out)
+    return xp.where(small[..., None], 0.0, out)
 
 
 def bounded_quat_dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """[...] rotation distance in [0, pi/2] between quaternions [..., 4] (sign-invariant)."""
-    a = a / np.linalg.norm(a, axis=-1, keepdims=True)
-    b = b / np.linalg.norm(b, axis=-1, keepdims=True)
-    dot = np.sum(a * b, axis=-1)
-    return 0.5 * np.arccos(np.minimum(1.0, 2 * dot**2 - 1))
+    xp = namespace(a, b)
+    a = a / xp.linalg.norm(a, axis=-1, keepdims=True)
+    b = b / xp.linalg.norm(b, axis=-1, keepdims=True)
+    dot = xp.sum(a * b, axis=-1)
+    return 0.5 * xp.arccos(xp.minimum(1.0, 2 * dot**2 - 1))
 
 
 def termination_error(
@@ -68,21 +72,23 @@ def termination_error(
 
     joints, joints_ref: [B, nj] joint angles; body_pos_world, body_pos_ref_world: [B, nb, 3].
     """
-    err_joints = np.mean(np.abs(joints_ref - joints), axis=-1)
-    err_bodies = np.mean(np.abs(body_pos_ref_world - body_pos_world), axis=(-2, -1))
+    xp = namespace(joints, body_pos_world)
+    err_joints = xp.mean(xp.abs(joints_ref - joints), axis=-1)
+    err_bodies = xp.mean(xp.abs(body_pos_ref_world - body_pos_world), axis=(-2, -1))
     return 0.5 * body_error_multiplier * err_bodies + 0.5 * err_joints
 
 
 def body_position_error(body_pos_world: np.ndarray, body_pos_ref_world: np.ndarray) -> np.ndarray:
     """[B] mean over bodies of the distance |b - b_ref| in metres (an evaluation figure, not a
     reward term); inputs [B, nb, 3]."""
-    return np.mean(np.linalg.norm(body_pos_world - body_pos_ref_world, axis=-1), axis=-1)
+    xp = namespace(body_pos_world)
+    return xp.mean(xp.linalg.norm(body_pos_world - body_pos_ref_world, axis=-1), axis=-1)
 
 
 def _sq(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """[B] sum of squared differences over all but the batch axis."""
     d = (a - b).reshape(a.shape[0], -1)
-    return np.sum(d * d, axis=1)
+    return namespace(d).sum(d * d, axis=1)
 
 
 def comic_reward_terms(
@@ -102,11 +108,12 @@ def comic_reward_terms(
     termination_error [B]; com [B, 3]; joints_vel [B, nj]; appendages [B, 5, 3] (root frame);
     body quaternions [B, nb, 4].
     """
+    xp = namespace(com_world, body_quat_world)
     quat_dist = bounded_quat_dist(body_quat_world, body_quat_ref_world)
     return {
         "termination": 0.5 * (1.0 - termination_error / threshold),
-        "center_of_mass": 0.5 * 0.1 * np.exp(-10.0 * _sq(com_world, com_ref_world)),
-        "joints_velocity": 0.5 * 1.0 * np.exp(-0.1 * _sq(joints_vel, joints_vel_ref)),
-        "appendages": 0.5 * 0.15 * np.exp(-40.0 * _sq(appendages_ego, appendages_ref_ego)),
-        "body_quaternions": 0.5 * 0.65 * np.exp(-2.0 * np.sum(quat_dist**2, axis=-1)),
+        "center_of_mass": 0.5 * 0.1 * xp.exp(-10.0 * _sq(com_world, com_ref_world)),
+        "joints_velocity": 0.5 * 1.0 * xp.exp(-0.1 * _sq(joints_vel, joints_vel_ref)),
+        "appendages": 0.5 * 0.15 * xp.exp(-40.0 * _sq(appendages_ego, appendages_ref_ego)),
+        "body_quaternions": 0.5 * 0.65 * xp.exp(-2.0 * xp.sum(quat_dist**2, axis=-1)),
     }

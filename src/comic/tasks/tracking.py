@@ -23,7 +23,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Annotated
 
-import mujoco
 import numpy as np
 from tyro.conf import Suppress
 
@@ -31,14 +30,18 @@ from comic.errors import ClipError
 from comic.mocap.data import DEFAULT_DATA, open_library
 from comic.mocap.library import ClipLibrary
 from comic.tasks import registry, rewards
-from comic.tasks.rewards import quat_diff
+from comic.tasks.reference import (
+    Reference,
+    reference_observables,
+    teacher_actions,
+    tracking_terms,
+)
 from comic.tasks.types import HIGH, LEARNER, LOW, VALUE, ObsGroup
 from comic.tasks.walker import (
     Transition,
     WalkerConfig,
     WalkerFeatures,
     WalkerTask,
-    to_ego,
 )
 
 REFERENCE = (
@@ -112,80 +115,6 @@ class TrackingConfig(WalkerConfig):
                 f"reference: unknown or repeated observables {bad or self.reference}; known: "
                 f"{REFERENCE}"
             )
-
-
-@dataclass(frozen=True, eq=False)
-class Reference:
-    """All frames of all clips of a library as flat arrays; frame t of clip c is row `offset[c] + t`."""
-
-    offset: np.ndarray
-    """[C] first row of each clip."""
-    num_frames: np.ndarray
-    """[C] frames per clip."""
-    duration: np.ndarray
-    """[C] seconds from first to last frame."""
-    qpos: np.ndarray
-    """[F, nq]"""
-    qvel: np.ndarray
-    """[F, nv]"""
-    body_pos_world: np.ndarray
-    """[F, nb, 3]"""
-    body_quat_world: np.ndarray
-    """[F, nb, 4]"""
-    com_world: np.ndarray
-    """[F, 3]"""
-    appendages_ego: np.ndarray
-    """[F, 5, 3]"""
-    ego_bodies_quats: np.ndarray = field(repr=False)
-    """[F, nb, 4] body orientations relative to the root orientation of the same frame."""
-
-    @classmethod
-    def from_library(cls, library: ClipLibrary) -> Reference:
-        n = library.num_frames
-        cat = lambda f: np.concatenate([getattr(c, f) for c in library.clips])  # noqa: E731
-        qpos = cat("qpos")
-        body_quat = cat("body_quat_world")
-        return cls(
-            offset=np.cumsum(n) - n,
-            num_frames=n,
-            duration=np.array([c.duration for c in library.clips]),
-            qpos=qpos,
-            qvel=cat("qvel"),
-            body_pos_world=cat("body_pos_world"),
-            body_quat_world=body_quat,
-            com_world=cat("com_world"),
-            appendages_ego=cat("appendages_ego"),
-            ego_bodies_quats=quat_diff(qpos[:, None, 3:7], body_quat),
-        )
-
-
-def position_actions(model: mujoco.MjModel, target: np.ndarray) -> np.ndarray:
-    """Actions [n, nu] whose position targets are the angles `target` [n, nu] of the actuated
-    joints, clipped to [-1, 1]: the inverse of the position actuators' force law
-    gain * u + b0 - kp * q = 0."""
-    gain, bias0 = model.actuator_gainprm[:, 0], model.actuator_biasprm[:, 0]
-    kp = -model.actuator_biasprm[:, 1]
-    return np.clip((kp * target - bias0) / gain, -1.0, 1.0)
-
-
-def teacher_actions(
-    model: mujoco.MjModel,
-    ref_qpos: np.ndarray,
-    ref_qvel: np.ndarray,
-    qpos: np.ndarray,
-    qvel: np.ndarray,
-    kp: float,
-    kd: float,
-    dt: float,
-) -> np.ndarray:
-    """Actions [n, nu] of a PD teacher: position targets at the reference joint angles
-    (`ref_qpos` [n, nq]) plus kp times the current error of each actuated joint (`qpos` [n, nq])
-    plus kd * dt times its speed error (`ref_qvel`, `qvel` [n, nv]); kp = kd = 0 is open loop."""
-    joints = model.actuator_trnid[:, 0]
-    q, v = model.jnt_qposadr[joints], model.jnt_dofadr[joints]
-    target = ref_qpos[:, q]
-    target = target + kp * (target - qpos[:, q]) + kd * dt * (ref_qvel[:, v] - qvel[:, v])
-    return position_actions(model, target)
 
 
 def start_counts(num_frames: np.ndarray, max_ref_step: int, min_steps: int) -> np.ndarray:
@@ -334,28 +263,9 @@ class TrackingTask(WalkerTask):
 
     def _transition(self, f: WalkerFeatures, faults: np.ndarray) -> Transition:
         self.time_step += 1
-        g = self.ref.offset[self.clip_index] + self.time_step
-        r = self.ref
-        err = rewards.termination_error(
-            f.joints,
-            r.qpos[g, 7:],
-            f.body_pos_world,
-            r.body_pos_world[g],
-            self.config.body_error_multiplier,
+        terms, err, body_err = tracking_terms(
+            self.ref, f, self.clip_index, self.time_step, self.config
         )
-        terms = rewards.comic_reward_terms(
-            err,
-            self.config.termination_threshold,
-            f.com_world,
-            r.com_world[g],
-            f.joints_vel,
-            r.qvel[g, 6:],
-            f.appendages_ego,
-            r.appendages_ego[g],
-            f.body_quat_world,
-            r.body_quat_world[g],
-        )
-        body_err = rewards.body_position_error(f.body_pos_world, r.body_pos_world[g])
         # read before the automatic reset replaces the finished episodes' starts
         max_len = self._last_step[self.clip_index] - self.start_step
         terminated = err > self.config.termination_threshold
@@ -435,29 +345,12 @@ class TrackingTask(WalkerTask):
         self, f: WalkerFeatures, rows: np.ndarray | None
     ) -> dict[str, np.ndarray]:
         """Every reference observable enabled (dm_control's names), float64 [n, dim]: the clip's
-        frames t + ref_steps relative to the body."""
+        frames t + ref_steps relative to the body (`reference_observables`)."""
         sel = slice(None) if rows is None else rows
-        clip, t = self.clip_index[sel], self.time_step[sel]
-        enabled = set(self.config.reference)
-        obs_j = self._obs_order
-        g = (self.ref.offset[clip] + t)[:, None] + self.ref_steps[None, :]
-        r = self.ref
-        o: dict[str, np.ndarray] = {}
-        rel_pos_world = r.body_pos_world[g] - f.body_pos_world[:, None]
-        o["reference_rel_joints"] = (r.qpos[g, 7:] - f.joints[:, None])[..., obs_j]
-        o["reference_rel_bodies_pos_global"] = rel_pos_world
-        if "reference_rel_bodies_quats" in enabled:
-            o["reference_rel_bodies_quats"] = quat_diff(
-                f.body_quat_world[:, None], r.body_quat_world[g]
-            )
-        o["reference_rel_bodies_pos_local"] = to_ego(rel_pos_world, f.root_xmat)
-        o["reference_ego_bodies_quats"] = r.ego_bodies_quats[g]
-        o["reference_rel_root_quat"] = quat_diff(f.root_quat[:, None], r.qpos[g, 3:7])
-        o["reference_rel_root_pos_local"] = to_ego(
-            r.qpos[g, 0:3] - f.root_pos[:, None], f.root_xmat
-        )
-        o["reference_appendages_pos"] = r.appendages_ego[g]
-        return o
+        return reference_observables(
+            self.ref, f, self.clip_index[sel], self.time_step[sel], self.ref_steps,
+            self._obs_order, self.config.reference,
+        )  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------

@@ -13,12 +13,13 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Annotated, NamedTuple
+from typing import Annotated, Any, NamedTuple
 
 import mujoco
 import numpy as np
 from tyro.conf import Suppress
 
+from comic.arrays import namespace
 from comic.body import PHYSICS_TIMESTEP
 from comic.mocap.rotations import quat_to_mat
 from comic.sim.batched import BatchedSim
@@ -58,7 +59,7 @@ class WalkerFeatures:
         self.appendages_ego = s["appendages_ego"].take(sd)
         self.end_effectors_ego = s["end_effectors_ego"].take(sd)
         self.root_xpos = s["root_pos_world"].take(sd)
-        self.root_xmat = np.swapaxes(s["root_axes"].take(sd), 1, 2)
+        self.root_xmat = s["root_axes"].take(sd).swapaxes(1, 2)
         self.gyro = s["gyro"].take(sd)
         self.velocimeter = s["velocimeter"].take(sd)
         self.accelerometer = s["accelerometer"].take(sd)
@@ -90,7 +91,7 @@ def to_ego(vec_world: np.ndarray, xmat: np.ndarray) -> np.ndarray:
     """[n, ..., 3] world vectors expressed in the frames xmat [n, 3, 3] (v @ R)."""
     n = vec_world.shape[0]
     flat = vec_world.reshape(n, -1, 3)
-    return np.einsum("nki,nij->nkj", flat, xmat).reshape(vec_world.shape)
+    return namespace(flat).einsum("nki,nij->nkj", flat, xmat).reshape(vec_world.shape)
 
 
 def velocimeter_control(
@@ -98,13 +99,13 @@ def velocimeter_control(
 ) -> np.ndarray:
     """[n, 3] root velocity over the last control step, in the previous root frame."""
     vel_world = (root_pos - prev_root_pos) / dt
-    return np.einsum("ni,nij->nj", vel_world, quat_to_mat(prev_root_quat))
+    return namespace(vel_world).einsum("ni,nij->nj", vel_world, quat_to_mat(prev_root_quat))
 
 
 def gyro_control(root_quat: np.ndarray, prev_root_quat: np.ndarray, dt: float) -> np.ndarray:
     """[n, 3] root angular velocity over the last control step (axis-angle / dt)."""
     d = quat_diff(prev_root_quat, root_quat)
-    d = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    d = d / namespace(d).linalg.norm(d, axis=-1, keepdims=True)
     return quat_to_axisangle(d) / dt
 
 
@@ -146,11 +147,11 @@ PROPRIOCEPTION: dict[str, Observable] = {
     "sensors_velocimeter": Observable(lambda wm: 3, lambda x: x.f.velocimeter),
     "sensors_touch": Observable(
         lambda wm: wm.sensors["touch"].index.size,
-        lambda x: (x.f.touch > TOUCH_THRESHOLD).astype(np.float64),
+        lambda x: (x.f.touch > TOUCH_THRESHOLD) * 1.0,
     ),
     "sensors_torque": Observable(
         lambda wm: wm.sensors["torque"].index.size,
-        lambda x: np.tanh(2 * x.f.torque / TORQUE_SCALE),
+        lambda x: namespace(x.f.torque).tanh(2 * x.f.torque / TORQUE_SCALE),
     ),
     "velocimeter_control": Observable(
         lambda wm: 3,
@@ -167,6 +168,37 @@ PROPRIOCEPTION: dict[str, Observable] = {
 
 PROPRIO = tuple(PROPRIOCEPTION)
 """The default 'proprio' group: every walker observable, in dm_control's order."""
+
+
+def proprioception(x: Inputs, names: tuple[str, ...], dtype: Any) -> Any:
+    """The 'proprio' group [n, size]: the observables `names` of `PROPRIOCEPTION` concatenated
+    (numpy or JAX, as the features are)."""
+    n = len(x.f.joints)
+    parts = [PROPRIOCEPTION[name].value(x).reshape(n, -1) for name in names]
+    return namespace(x.f.joints).concatenate(parts, axis=1, dtype=dtype)
+
+
+def walker_model(
+    config: WalkerConfig, body_version: str = "2020", arena: Arena = FLOOR
+) -> WalkerModel:
+    """The walker in `arena`, compiled with the options of `config` (warm-start, noslip)."""
+    tm = build_model(body_version, config.physics_timestep, arena)
+    if not config.solver_warmstart:
+        tm.model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_WARMSTART)
+    if not config.noslip:
+        tm.model.opt.noslip_iterations = 0
+    return tm
+
+
+def substeps(control_timestep: float, physics_timestep: float) -> int:
+    """Physics steps per control step; raises ValueError unless a whole number >= 1."""
+    n_sub = control_timestep / physics_timestep
+    if abs(n_sub - round(n_sub)) > 1e-6 or round(n_sub) < 1:
+        raise ValueError(
+            f"control step {control_timestep} s is not a whole multiple of the physics step "
+            f"{physics_timestep} s"
+        )
+    return int(round(n_sub))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -196,6 +228,10 @@ class WalkerConfig:
     """Start the constraint solver from the last step's accelerations (MuJoCo's default, and
     dm_control's: trajectories stay bit-identical to its); False sets mjDSBL_WARMSTART, which was
     up to ~10-20% faster on falling humanoids, about equal on tracking ones (BENCHMARKS.md)."""
+    noslip: bool = True
+    """Run MuJoCo's noslip solver after the main one (dm_control's arenas: 5 iterations); False
+    sets `noslip_iterations` 0, a cheaper physics (the `warp` backend's reference, see
+    BENCHMARKS.md)."""
     acc_sensors_at_new_state: bool = True
     """Accelerometer, touch and torque read at the new state under the applied control (one
     `mj_forward` per control step, as dm_control); False: from the last substep (~8% faster)."""
@@ -249,17 +285,9 @@ class WalkerTask:
         arena: Arena = FLOOR,
     ):
         self.config = config
-        self.tm = build_model(body_version, config.physics_timestep, arena)
-        if not config.solver_warmstart:
-            self.tm.model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_WARMSTART)
+        self.tm = walker_model(config, body_version, arena)
         self.body = self.tm.body
-        n_sub = control_timestep / config.physics_timestep
-        if abs(n_sub - round(n_sub)) > 1e-6 or round(n_sub) < 1:
-            raise ValueError(
-                f"control step {control_timestep} s is not a whole multiple of the physics step "
-                f"{config.physics_timestep} s"
-            )
-        self.n_substeps = int(round(n_sub))
+        self.n_substeps = substeps(control_timestep, config.physics_timestep)
         self._stage = int(
             mujoco.mjtStage.mjSTAGE_ACC
             if config.acc_sensors_at_new_state
@@ -317,12 +345,7 @@ class WalkerTask:
             self.body.actuator_joint_ids,
             self.control_timestep,
         )
-        n = len(f.joints)
-        return np.concatenate(
-            [PROPRIOCEPTION[name].value(x).reshape(n, -1) for name in self.config.proprio],
-            axis=1,
-            dtype=self.obs_dtype,
-        )
+        return proprioception(x, self.config.proprio, self.obs_dtype)
 
     def _place(self, envs: np.ndarray, qpos: np.ndarray, qvel: np.ndarray) -> None:
         """Set environments `envs` [n] (sorted) to qpos [n, nq] and qvel [n, nv] and observe them."""
