@@ -26,9 +26,10 @@ from typing import Annotated
 import numpy as np
 from tyro.conf import Suppress
 
-from comic.errors import ClipError
+from comic.errors import ClipError, OptionError
 from comic.mocap.data import DEFAULT_DATA, open_library
 from comic.mocap.library import ClipLibrary
+from comic.sim import mjwarp
 from comic.tasks import registry, rewards
 from comic.tasks.reference import (
     Reference,
@@ -146,6 +147,7 @@ class TrackingTask(WalkerTask):
     """
 
     name = "tracking"
+    backend = "cpu"
     reward_terms: tuple[str, ...] = rewards.REWARD_TERMS
     _state_arrays = ("clip_index", "time_step", "start_step")
 
@@ -358,6 +360,10 @@ class TrackingTask(WalkerTask):
 # ---------------------------------------------------------------------------------------------
 
 
+BACKENDS = ("cpu", "warp")
+"""Where a tracking run's environments run (`TrackingTaskConfig.backend`)."""
+
+
 @dataclass(frozen=True)
 class TrackingTaskConfig:
     """Options of a tracking run: its clips and the task (`TrackingConfig`, whose environment count
@@ -370,10 +376,16 @@ class TrackingTaskConfig:
     """Clip subset of the data (e.g. 'walk_tiny', 'locomotion_small'); None takes all clips."""
     tracking: TrackingConfig = TrackingConfig()
     """The tracking task: termination, reference frames, the imitation teacher, physics."""
+    backend: str = "cpu"
+    """'cpu': MuJoCo's C code on the CPU cores (the exact task); 'warp': MuJoCo Warp on a GPU (or
+    warp's CPU device where there is none), the observations, rewards and resets in JAX on the
+    same device, float32 (README, "GPU backend"; needs mujoco-warp)."""
 
     def __post_init__(self) -> None:
         if not self.data:
             raise ValueError("data must name a bundled data set or a file")
+        if self.backend not in BACKENDS:
+            raise OptionError("backend", self.backend, f"must be one of {', '.join(BACKENDS)}")
 
 
 def build(options: TrackingTaskConfig, num_envs: int, learner_groups: bool = False) -> TrackingTask:
@@ -382,18 +394,28 @@ def build(options: TrackingTaskConfig, num_envs: int, learner_groups: bool = Fal
     config = dataclasses.replace(
         options.tracking, num_envs=num_envs, reference_action=learner_groups
     )
+    if options.backend == "warp":
+        mjwarp.require("--backend warp")
     try:
-        return TrackingTask(library, config)
+        return _task(library, config, options.backend)
     except ClipError as e:  # say which option gave the clips
         raise ClipError(f"--data {options.data}", e.problem) from None
 
 
+def _task(library: ClipLibrary, config: TrackingConfig, backend: str) -> TrackingTask:
+    if backend == "warp":
+        from comic.tasks.tracking_warp import WarpTrackingTask
+
+        return WarpTrackingTask(library, config)  # type: ignore[return-value]
+    return TrackingTask(library, config)
+
+
 def whole_clip_task(task: TrackingTask) -> TrackingTask:
     """A copy of a tracking task whose episodes start at each clip's first frame, one environment
-    per clip (`TrackingConfig.start_at_clip_start`)."""
+    per clip (`TrackingConfig.start_at_clip_start`), on the same backend."""
     n = task.usable_clips.size
     config = dataclasses.replace(task.config, num_envs=n, start_at_clip_start=True)
-    return TrackingTask(task.library, config)
+    return _task(task.library, config, getattr(task, "backend", "cpu"))
 
 
 def whole_clip_evaluation(task: TrackingTask) -> list[registry.Evaluation]:

@@ -48,6 +48,7 @@ class WarpTrackingTask:
     JAX arrays); `TrackingTask`'s observations, reward terms, info and episode rules."""
 
     name = "tracking"
+    backend = "warp"
     reward_terms: tuple[str, ...] = rewards.REWARD_TERMS
 
     def __init__(
