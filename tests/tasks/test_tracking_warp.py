@@ -145,3 +145,26 @@ def test_noslip_option_sets_the_model(lib2020):
     off = TrackingTask(lib2020, dataclasses.replace(on.config, noslip=False))
     assert on.tm.model.opt.noslip_iterations == 5
     assert off.tm.model.opt.noslip_iterations == 0
+
+
+@pytest.mark.slow
+def test_a_tracking_policy_follows_as_many_clips_on_both_backends():
+    """The PD teacher (a policy that tracks most bundled clips) on every clip from its first frame:
+    the fraction of each clip it follows on the exact CPU task and on the warp backend (same
+    options, noslip included) agree within the evaluation's noise."""
+    from comic.agents.evaluation import run_episodes
+    from comic.mocap.data import open_library
+    from comic.tasks.tracking import TrackingConfig, TrackingTask, whole_clip_task
+    from comic.tasks.tracking_warp import WarpTrackingTask
+
+    lib = open_library("deepmimic")
+    config = TrackingConfig(num_envs=1, nthread=1, reference_action=True)
+    tracked = []
+    for task in (TrackingTask(lib, config), WarpTrackingTask(lib, config, device="cpu")):
+        clips = whole_clip_task(task)
+        episodes = run_episodes(clips, lambda obs, first: np.asarray(obs["reference_action"]), 0)
+        tracked.append(episodes.normalised_length)
+    cpu, warp = tracked
+    assert cpu.mean() > 0.4  # the teacher does track
+    assert abs(cpu.mean() - warp.mean()) <= 0.1, (cpu, warp)
+    assert np.mean(np.abs(cpu - warp) <= 0.25) >= 0.75, (cpu, warp)

@@ -19,7 +19,6 @@ What differs from the CPU simulator (the physics is validated against it, not as
 
 from __future__ import annotations
 
-import functools
 import importlib.util
 from typing import Any, NamedTuple
 
@@ -44,19 +43,24 @@ def require(option: str = "--backend warp") -> None:
         raise UserError(option, "needs the packages mujoco-warp and warp-lang (pip install them)")
 
 
-@functools.cache
+_device: list[str] = []
+"""The device `init` chose (once set, `init(None)` keeps it)."""
+
+
 def init(device: str | None = None) -> str:
-    """Initialise warp once, quietly, on `device` ('cpu', 'cuda:0'; None: a GPU where there is
-    one, else the CPU); returns the device's name. Kernels compile once into warp's kernel cache
-    (`warp.config.kernel_cache_dir`, by default in the user's cache directory) and load from it
-    afterwards."""
+    """Initialise warp quietly on `device` ('cpu', 'cuda:0'; None: the device chosen before, else
+    a GPU where there is one, else the CPU); returns the device's name. Kernels compile once into
+    warp's kernel cache (`warp.config.kernel_cache_dir`, by default in the user's cache directory)
+    and load from it afterwards."""
     import warp as wp
 
     setattr(wp.config, "quiet", True)  # noqa: B010 (not in warp's type stubs)
     wp.init()
-    name = device or ("cuda:0" if wp.get_cuda_device_count() > 0 else "cpu")
-    wp.set_device(name)
-    return name
+    if device is None:
+        device = _device[0] if _device else "cuda:0" if wp.get_cuda_device_count() > 0 else "cpu"
+    wp.set_device(device)
+    _device[:] = [device]
+    return device
 
 
 class State(NamedTuple):
@@ -117,16 +121,14 @@ class WarpSim:
     def state(self) -> State:
         """The current state and sensors as JAX arrays (copies on the device, so that later steps
         do not change them)."""
+        import jax
         import jax.numpy as jnp
 
         self._wp.synchronize_device(self.device)
         to = self._wp.to_jax
-        return State(
-            *(
-                jnp.array(to(a))
-                for a in (self.qpos, self.qvel, self.act, self.time, self.sensordata)
-            )
-        )
+        arrays = (self.qpos, self.qvel, self.act, self.time, self.sensordata)
+        # the copies must be done before warp writes these arrays again
+        return jax.block_until_ready(State(*(jnp.array(to(a)) for a in arrays)))
 
     def _write(self, dst: Any, value: Any) -> None:
         """Copy the JAX array `value` into the warp array `dst` (on the device)."""
@@ -174,7 +176,8 @@ class WarpSim:
         import jax.numpy as jnp
 
         wp = self._wp
-        self._mjw.reset_data(self.m, self.d, wp.from_jax(mask.astype(jnp.int32)))
+        mask_i = mask.astype(jnp.int32).block_until_ready()
+        self._mjw.reset_data(self.m, self.d, wp.from_jax(mask_i))
         keep = self.state()
         self._write(self.qpos, jnp.where(mask[:, None], qpos, keep.qpos).astype(jnp.float32))
         self._write(self.qvel, jnp.where(mask[:, None], qvel, keep.qvel).astype(jnp.float32))
