@@ -3,8 +3,9 @@
 Figures, each named in the last line's JSON:
 
 - fidelity: from the same clip states and the same teacher actions, the per-environment error of
-  the warp task against the CPU task with noslip off after `--fidelity-steps` control steps
-  (median and largest over environments: qpos, reward, termination error);
+  the warp task against the CPU task with noslip off (and, 'fidelity_noslip/', both with the exact
+  task's noslip) after `--fidelity-steps` control steps (median and largest over environments:
+  qpos, reward, termination error);
 - env steps/s of the warp tracking task (physics, observations, rewards and resets on the device)
   and of its physics alone, at each of `--sizes` worlds, beside the CPU task at `--cpu-sizes`;
 - end-to-end `comic train --backend warp` env steps/s (`--train-envs`, `--train-steps`);
@@ -21,13 +22,12 @@ worlds; on warp's CPU device (`--device cpu`, or no GPU) give small ones:
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 import tempfile
 import time
 
 import numpy as np
-
-from benchmarks.common import print_figures
 
 
 def teacher_task_pair(num_envs: int, device: str | None, noslip: bool = False):
@@ -41,9 +41,10 @@ def teacher_task_pair(num_envs: int, device: str | None, noslip: bool = False):
     return TrackingTask(lib, config), WarpTrackingTask(lib, config, device=device)
 
 
-def fidelity(num_envs: int, steps: int, device: str | None) -> dict[str, float]:
-    """Per-environment errors of the warp task against the CPU task (noslip off)."""
-    cpu, gpu = teacher_task_pair(num_envs, device)
+def fidelity(num_envs: int, steps: int, device: str | None, noslip: bool) -> dict[str, float]:
+    """Per-environment errors of the warp task against the CPU task, both with or without noslip
+    ('fidelity/...' or 'fidelity_noslip/...')."""
+    cpu, gpu = teacher_task_pair(num_envs, device, noslip)
     cpu.reset(0)
     gpu.reset(0)
     rng = np.random.default_rng(0)
@@ -57,10 +58,10 @@ def fidelity(num_envs: int, steps: int, device: str | None) -> dict[str, float]:
     qpos = np.abs(np.asarray(gpu.sim.state().qpos) - cpu.sim.qpos).max(1)
     reward = np.abs(np.asarray(w.reward) - c.reward)
     err = np.abs(np.asarray(w.info["termination_error"]) - c.info["termination_error"])
-    out = {}
+    out, prefix = {}, "fidelity_noslip" if noslip else "fidelity"
     for name, e in (("qpos", qpos), ("reward", reward), ("termination_error", err)):
-        out[f"fidelity/{name}_median"] = float(np.median(e))
-        out[f"fidelity/{name}_max"] = float(e.max())
+        out[f"{prefix}/{name}_median"] = float(np.median(e))
+        out[f"{prefix}/{name}_max"] = float(e.max())
     return out
 
 
@@ -175,7 +176,8 @@ def main() -> None:
     gpu = device.startswith("cuda")
     sizes = a.sizes if a.sizes is not None else ([1024, 4096, 8192] if gpu else [16])
     figures: dict[str, float | str] = {"device": device}
-    figures |= fidelity(a.fidelity_envs, a.fidelity_steps, device)
+    for noslip in (False, True):
+        figures |= fidelity(a.fidelity_envs, a.fidelity_steps, device, noslip)
     figures |= env_figures(sizes, a.cpu_sizes, a.steps, device)
     if a.train_steps:
         figures |= train_figures(a.train_envs, a.train_steps)
@@ -183,7 +185,12 @@ def main() -> None:
         figures |= policy_figures(a.run)
     for k, v in figures.items():
         print(f"{k:40s} {v:.4g}" if isinstance(v, float) else f"{k:40s} {v}")
-    print_figures(figures)
+    # errors span 1e-8 to 1e-1: 4 significant digits, not 4 decimal places
+    print(
+        json.dumps(
+            {k: float(f"{v:.4g}") if isinstance(v, float) else v for k, v in figures.items()}
+        )
+    )
 
 
 if __name__ == "__main__":

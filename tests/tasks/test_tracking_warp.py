@@ -77,6 +77,36 @@ def test_warp_matches_the_cpu_task_with_noslip_off(pair):
         np.testing.assert_array_equal(c.info["clip_index"], np.asarray(w.info["clip_index"]))
 
 
+def test_warp_reset_of_some_worlds_leaves_the_others(pair):
+    cpu, gpu = pair
+    start_both(pair, seed=3)
+    gpu.step(np.asarray(gpu.obs["reference_action"]))
+    before, warm = gpu.sim.state(), gpu.sim.warmstart()
+    obs = {g: np.asarray(v) for g, v in gpu.obs.items()}
+    rows, rest = np.arange(3), np.arange(3, B)
+    gpu.reset_to(rows, np.full(3, cpu.usable_clips[0]), np.zeros(3, np.int64))
+    after = gpu.sim.state()
+    # the others' state is untouched (their sensors were recomputed with actuation off: the task
+    # read them before)
+    for a, b in ((before.qpos, after.qpos), (before.qvel, after.qvel), (before.act, after.act),
+                 (before.time, after.time), (warm, gpu.sim.warmstart())):  # fmt: skip
+        np.testing.assert_array_equal(np.asarray(a)[rest], np.asarray(b)[rest])
+    for g, v in gpu.obs.items():
+        np.testing.assert_array_equal(obs[g][rest], np.asarray(v)[rest])
+    np.testing.assert_array_equal(np.asarray(after.time)[rows], 0.0)
+    np.testing.assert_array_equal(np.asarray(gpu.obs["time_in_clip"])[rows], 0.0)
+    g0 = cpu.ref.offset[cpu.usable_clips[0]]
+    np.testing.assert_allclose(np.asarray(after.qpos)[rows], cpu.ref.qpos[[g0] * 3], atol=1e-6)
+
+
+def test_backend_option_is_checked():
+    from comic.errors import OptionError
+    from comic.tasks.tracking import TrackingTaskConfig
+
+    with pytest.raises(OptionError, match="cpu, warp"):
+        TrackingTaskConfig(backend="mjx")
+
+
 @pytest.mark.slow
 def test_warp_restarts_finished_episodes_on_the_device(pair):
     cpu, gpu = pair  # the CPU task gives the clips' bookkeeping

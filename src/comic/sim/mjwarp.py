@@ -172,7 +172,9 @@ class WarpSim:
         """Start the worlds where `mask` [B] (JAX bool) is set afresh at qpos [B, nq], qvel [B, nv]
         (JAX; rows elsewhere are ignored): `mj_resetData` (time, activations, controls and the
         solver warm-start zeroed), then every stage with actuation disabled, as dm_control's
-        `after_reset`. The other worlds keep their state; their derived fields are recomputed."""
+        `after_reset`. The other worlds keep their state (qpos, qvel, act, time, warm-start), but
+        their sensors and derived fields are recomputed with actuation off too: read `state()`
+        before a reset for theirs."""
         import jax.numpy as jnp
 
         wp = self._wp
