@@ -20,6 +20,7 @@ What differs from the CPU simulator (the physics is validated against it, not as
 from __future__ import annotations
 
 import importlib.util
+import os
 from typing import Any, NamedTuple
 
 import mujoco
@@ -58,6 +59,10 @@ def init(device: str | None = None) -> str:
     wp.init()
     if device is None:
         device = _device[0] if _device else "cuda:0" if wp.get_cuda_device_count() > 0 else "cpu"
+    if device.startswith("cuda"):
+        # JAX takes 75% of a GPU's memory at its start by default: leave warp its share (this
+        # works if JAX has not started on the GPU yet; else set the variable before the run)
+        os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     wp.set_device(device)
     _device[:] = [device]
     return device
