@@ -181,7 +181,7 @@ def test_config_json_round_trip_and_validation(tmp_path):
     # a config of this format missing a field names it and the version
     current = config_to_dict(cfg)
     del current["vmpo"]["beta"]
-    with pytest.raises(ValueError, match=r"format version 2\) lacks VMPOConfig fields \['beta'\]"):
+    with pytest.raises(ValueError, match=r"format version 3\) lacks VMPOConfig fields \['beta'\]"):
         config_from_dict(current)
     with pytest.raises(ValueError, match="format version 9"):
         config_from_dict({**config_to_dict(cfg), "version": 9})

@@ -10,18 +10,21 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
+import warnings
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Protocol
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from comic.agents import distributions as dists
+from comic.agents.checkpoints import restore_task, restore_tree, task_snapshot
 from comic.agents.learner import make_update
 from comic.agents.networks import NetworkConfig, Networks, Params, make_networks, reset_carry
 from comic.agents.spec import AgentSpec, ObsStats, concat_rows, flatten_obs, normalize_obs
-from comic.agents.vmpo import Trajectory, VMPOConfig
+from comic.agents.vmpo import TrainState, Trajectory, VMPOConfig
+from comic.errors import CheckpointError
 from comic.tasks.types import HIGH, LEARNER, LOW, BatchedTask, TimeStep, obs_shapes
 
 
@@ -220,6 +223,82 @@ class Actor:
             episode_length=ep_len,
         )
         return traj, new_state, stats
+
+
+# ---------------------------------------------------------------------------------------------
+# Where each learner update's batch comes from: this process, or actors elsewhere (Ray).
+# ---------------------------------------------------------------------------------------------
+
+
+class Actors(Protocol):
+    """The actors' side of the loop: a batch [T, B] per learner update."""
+
+    term_keys: tuple[str, ...]
+    columns: tuple[str, ...]
+    """Their own metrics.csv columns (none in one process)."""
+
+    def next(
+        self, learner: TrainState, version: int
+    ) -> tuple[Trajectory, UnrollStats, dict[str, float]]:
+        """The batch of the learner's next update, `version` updates into the run; its unroll
+        figures and the source's own figures (for `columns`)."""
+        ...
+
+    def summarise(self, figures: list[dict[str, float]], elapsed: float) -> dict[str, float]:
+        """Their `columns` of a metrics row, from the figures of the window's updates."""
+        ...
+
+    def snapshot(self) -> dict[str, Any]:
+        """What a checkpoint keeps of them: 'actor' and 'tasks'."""
+        ...
+
+    def close(self) -> None: ...
+
+
+class LocalActors:
+    """The actor in this process: each update's batch is an unroll with the newest parameters."""
+
+    columns: tuple[str, ...] = ()
+
+    def __init__(self, actor: Actor, state: ActorState, unroll_length: int):
+        self.actor, self.state, self.unroll_length = actor, state, unroll_length
+        self.term_keys = actor.term_keys
+
+    def next(
+        self, learner: TrainState, version: int
+    ) -> tuple[Trajectory, UnrollStats, dict[str, float]]:
+        traj, self.state, stats = self.actor.unroll(
+            learner.params, learner.obs_stats, self.state, self.unroll_length
+        )
+        return traj, stats, {}
+
+    def summarise(self, figures: list[dict[str, float]], elapsed: float) -> dict[str, float]:
+        return {}
+
+    def snapshot(self) -> dict[str, Any]:
+        tasks = {n: task_snapshot(t) for n, t in self.actor.tasks.items()}
+        return {"actor": self.state, "tasks": tasks}
+
+    def close(self) -> None:
+        pass
+
+
+def restore_actor(ck: dict[str, Any], actor: Actor, seed: int, what: str) -> ActorState:
+    """The actor state of checkpoint `ck` (its tasks restored), in the structure of a fresh one."""
+    try:
+        fresh = actor.initial_state(seed + ck["updates"])
+        saved = restore_tree(vars(fresh), ck["actor"], what, check_dtype=False)
+        restored = [restore_task(t, ck["tasks"][n]) for n, t in actor.tasks.items()]
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(what, f"unreadable actor or task ({e!r})") from None
+    if all(restored):
+        return ActorState(**saved)
+    warnings.warn(
+        "a task has no get_state/set_state: the resumed run restarts its episodes and is "
+        "not identical to an uninterrupted one",
+        stacklevel=3,
+    )
+    return dataclasses.replace(fresh, key=saved["key"])
 
 
 def _flat(shape: tuple[int, ...]) -> int:

@@ -51,9 +51,11 @@ RUN_CONTROL_FIELDS = (
     "checkpoint_minutes",
     "keep_checkpoints",
     "run_dir",
+    "cluster",
 )
-"""Config fields a resumed run may change (the run directory may have moved); any other
-difference is an error."""
+"""Config fields a resumed run may change (the run directory may have moved, the cluster and its
+actors may be others); any other difference is an error, and so is a resume that moves a run
+between one process and Ray (their checkpoints hold different actor state)."""
 
 
 def atomic_write(path: Path, data: bytes) -> None:
@@ -203,8 +205,8 @@ def has_checkpoints(run_dir: str | Path) -> bool:
 
 def save_checkpoint(run_dir: Path, payload: dict[str, Any], keep: int) -> Path:
     """Write checkpoints/step_<env_steps>.msgpack atomically and delete all but the newest `keep`.
-    `payload`: train_state (TrainState), actor (ActorState), tasks ({name: `task_snapshot`}), and
-    plain data (counters, the metrics window)."""
+    `payload`: train_state (TrainState), actor (ActorState, or None for actors on Ray), tasks
+    ({name: `task_snapshot`}), and plain data (counters, the metrics window)."""
     ckpt_dir = Path(run_dir) / "checkpoints"
     ckpt_dir.mkdir(parents=True, exist_ok=True)
     path = ckpt_dir / f"step_{payload['env_steps']:012d}{SUFFIX}"
@@ -212,7 +214,10 @@ def save_checkpoint(run_dir: Path, payload: dict[str, Any], keep: int) -> Path:
     tree = {
         **payload,
         "train_state": serialization.to_state_dict(jax.device_get(payload["train_state"])),
-        "actor": serialization.to_state_dict(
+        # None where the actors are elsewhere (Ray): a resume starts them afresh
+        "actor": None
+        if actor is None
+        else serialization.to_state_dict(
             {f.name: getattr(actor, f.name) for f in dataclasses.fields(actor)}
         ),
     }
@@ -334,6 +339,12 @@ def check_run_dir(run_dir: Path, config: TrainConfig, resume: bool) -> None:
             raise RunError(
                 f"--resume {run_dir}", f"options differ from the run's config.json in {diff}"
             )
+        was, now = a["cluster"]["ray"], b["cluster"]["ray"]
+        if (was is None) != (now is None):
+            raise RunError(
+                f"--ray {now}", f"the run in {run_dir} ran {'on Ray' if now is None else 'in one process'}"
+                + (f" (--ray {was})" if was else "") + ": resume it the same way"
+            )  # fmt: skip
         if not has_checkpoints(run_dir):
             raise RunError(
                 f"--resume {run_dir}",

@@ -26,12 +26,59 @@ from comic.tasks import registry
 
 T = TypeVar("T")
 
-CONFIG_VERSION = 2
-"""The format of config.json: 1 (no 'version' key) before tasks had a registry, 2 since."""
+CONFIG_VERSION = 3
+"""The format of config.json: 1 (no 'version' key) before tasks had a registry, 2 before the
+cluster options, 3 since."""
 
 
 def _default_task_options() -> Any:
     return registry.get(registry.DEFAULT_TASK).config_type()
+
+
+@dataclass(frozen=True)
+class ClusterConfig:
+    """Where the actors run: in this process (the default), or as Ray actors on a cluster, each
+    with its own batch of `num_envs` environments, feeding this process's learner
+    (`comic.agents.distributed`)."""
+
+    ray: str | None = None
+    """Run the actors on Ray: 'local' starts Ray on this machine; HOST:PORT (or ray://HOST:PORT)
+    joins a running cluster (`ray start --head` on one node, every node with this comic
+    installed). Without it, actor and learner take turns in this process."""
+    actors: int = 1
+    """With --ray: Ray actors, each stepping its own batch of num_envs environments; each learner
+    update takes one actor's batch, so the updates of a run do not depend on the actor count."""
+    actor_cpus: int = 1
+    """With --ray: CPUs each actor reserves on its node (its physics threads)."""
+    queue_depth: int = 2
+    """With --ray: unrolls queued per actor; 2 lets an actor step the next unroll while the
+    learner learns from the last one, at the price of one learner update of staleness."""
+    max_staleness: int = 8
+    """With --ray: the most learner updates a trajectory may lag behind the parameters it is
+    learnt with (updates since those it was collected with); older ones are dropped, counted as
+    ray/dropped. actors * queue_depth - 1 is what the queues give in steady state and must not
+    exceed it."""
+
+    def __post_init__(self) -> None:
+        for name in ("actors", "actor_cpus", "queue_depth"):
+            if getattr(self, name) < 1:
+                raise OptionError(name, getattr(self, name), "must be >= 1")
+        if self.max_staleness < 0:
+            raise OptionError("max_staleness", self.max_staleness, "must be >= 0")
+        if self.ray is None:
+            if self.actors != 1:
+                raise OptionError("actors", self.actors, "needs --ray ADDRESS (or --ray local)")
+            return
+        host, _, port = self.ray.removeprefix("ray://").rpartition(":")
+        if self.ray not in ("local", "auto") and not (host and port.isdigit()):
+            raise OptionError("ray", self.ray, "is neither 'local', 'auto' nor HOST:PORT")
+        if self.actors * self.queue_depth - 1 > self.max_staleness:
+            raise OptionError(
+                "max_staleness",
+                self.max_staleness,
+                f"is below what {self.actors} actors with queues of {self.queue_depth} give "
+                f"({self.actors * self.queue_depth - 1}): raise it or lower --queue-depth",
+            )
 
 
 @dataclass(frozen=True)
@@ -84,6 +131,8 @@ class TrainConfig(Generic[T]):
     catch=0.2), each taking that fraction of the environments, with its own high level and value
     heads and its default options (and the run's --data where it takes clips), all sharing the low
     level with the main task, which keeps the rest."""
+    cluster: ClusterConfig = field(default_factory=ClusterConfig)
+    """Where the actors run (--ray, --actors): this process, or Ray actors on a cluster."""
 
     def __post_init__(self) -> None:
         require_finite(self)
@@ -205,9 +254,11 @@ def config_from_dict(d: dict[str, Any]) -> TrainConfig:
         )
     if version == 1:
         d = _migrate_v1(d)
+    if version < 3:  # runs saved before the cluster options ran in one process
+        d = {**d, "cluster": dataclasses.asdict(ClusterConfig())}
     task = dict(d.pop("task", {}))
     entry = registry.get(task.pop("name", registry.DEFAULT_TASK))
-    strict = version == CONFIG_VERSION
+    strict = version >= 2  # version 2 lacks only the cluster options, which the migration adds
     options = _build(entry.config_type, task, strict, version)
     return _build(TrainConfig, {**d, "task": options}, strict, version, built=("task",))
 

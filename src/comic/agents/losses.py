@@ -19,7 +19,6 @@ from typing import TYPE_CHECKING, NamedTuple
 import chex
 import jax
 import jax.numpy as jnp
-import rlax
 
 from comic.agents import distributions as dists
 
@@ -141,6 +140,10 @@ def vmpo_policy_loss(
     Returns:
       (scalar loss: mean of rlax's per-example loss, its parts).
     """
+    # Imported here: rlax brings distrax and TensorFlow Probability (seconds of import), which
+    # only the learner needs, not an actor process that only acts.
+    import rlax
+
     chex.assert_equal_shape([log_probs, advantages, kl.mean, kl.cov, kl.weights])
     chex.assert_rank(log_probs, 2)
     penalty = lambda alpha, eps: rlax.LagrangePenalty(alpha=alpha, epsilon=jnp.float32(eps))  # noqa: E731

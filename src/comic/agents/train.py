@@ -25,7 +25,6 @@ import signal
 import sys
 import threading
 import time
-import warnings
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -35,7 +34,14 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from comic.agents.actor import Actor, ActorState, AgentFunctions, UnrollStats, agent_functions
+from comic.agents.actor import (
+    Actor,
+    Actors,
+    AgentFunctions,
+    LocalActors,
+    agent_functions,
+    restore_actor,
+)
 from comic.agents.checkpoints import (
     atomic_write,
     check_run_dir,
@@ -44,18 +50,24 @@ from comic.agents.checkpoints import (
     load_checkpoint,
     load_newest,
     load_run,
-    restore_task,
     restore_tree,
     run_config,
     save_checkpoint,
-    task_snapshot,
 )
 from comic.agents.config import TrainConfig, config_to_dict
 from comic.agents.evaluation import EVAL_FIGURES, evaluate_agent
 from comic.agents.learner import init_train_state
+from comic.agents.metrics import (
+    accumulate,
+    metric_columns,
+    new_window,
+    truncate_csv,
+    window_from,
+    window_row,
+)
 from comic.agents.networks import Params, param_counts
 from comic.agents.spec import AgentSpec, ObsStats, init_obs_stats, spec_from_tasks, stats_key
-from comic.agents.vmpo import Diagnostics, TrainState
+from comic.agents.vmpo import TrainState
 from comic.errors import CheckpointError, RunError
 from comic.tasks import registry
 from comic.tasks.types import LOW, BatchedTask
@@ -86,7 +98,7 @@ class Progress:
     window: dict[str, Any] | None = None
 
 
-def _tasks(
+def build_tasks(
     config: TrainConfig, learner_groups: bool, rows: dict[str, int]
 ) -> dict[str, BatchedTask]:
     """The run's tasks with rows[name] environments each: the main task's options as configured,
@@ -157,47 +169,23 @@ def _fresh_state(config: TrainConfig, fns: AgentFunctions) -> TrainState:
     )
 
 
-def _resume(
-    ck: dict[str, Any], actor: Actor, config: TrainConfig, fns: AgentFunctions, where: Path
-) -> tuple[TrainState, ActorState, Progress]:
-    """The learner, actor and counters of checkpoint `ck`, each restored into the structure a
-    fresh run of `config` has (the file's own structure is not trusted); the tasks restored."""
-    what = str(where)
+def _restore_learner(
+    ck: dict[str, Any], config: TrainConfig, fns: AgentFunctions, what: str
+) -> tuple[TrainState, Progress]:
+    """The learner state and counters of checkpoint `ck`, restored into the structure a fresh run
+    of `config` has (the file's own structure is not trusted)."""
     key = jax.random.key(config.seed)
     template = init_train_state(fns.networks, config.vmpo, key, config.train_low_level)
     state = restore_tree(template, serialization.to_state_dict(ck["train_state"]), what)
     state = jax.tree_util.tree_map(jnp.asarray, state)
     try:
-        fresh = actor.initial_state(config.seed + ck["updates"])
-        saved = restore_tree(vars(fresh), ck["actor"], what, check_dtype=False)
-        restored = [restore_task(t, ck["tasks"][n]) for n, t in actor.tasks.items()]
-        window = _window_from(ck["window"])
+        window = window_from(ck["window"])
         progress = Progress(
             ck["env_steps"], ck["updates"], ck["csv_rows"], ck["wall_s"], ck["next_eval"], window
         )
     except (KeyError, TypeError, ValueError) as e:
-        raise CheckpointError(what, f"unreadable actor, task or counters ({e!r})") from None
-    if all(restored):
-        actor_state = ActorState(**saved)
-    else:
-        warnings.warn(
-            "a task has no get_state/set_state: the resumed run restarts its episodes and is "
-            "not identical to an uninterrupted one",
-            stacklevel=3,
-        )
-        actor_state = dataclasses.replace(fresh, key=saved["key"])
-    return state, actor_state, progress
-
-
-def _window_from(window: dict[str, Any] | None) -> dict[str, Any] | None:
-    """The metrics window of a checkpoint (the updates since the last metrics row)."""
-    if window is None:
-        return None
-    return {
-        "stats": [UnrollStats(**s) for s in window["stats"]],
-        "diag": [Diagnostics(**d) for d in window["diag"]],
-        "learn_s": float(window["learn_s"]),
-    }
+        raise CheckpointError(what, f"unreadable counters ({e!r})") from None
+    return state, progress
 
 
 # ---------------------------------------------------------------------------------------------
@@ -242,54 +230,45 @@ def train(
     """Train by V-MPO for `config.total_steps` environment steps; returns a summary with the final
     evaluation. `task`/`eval_task` replace the tasks `config.task` names (tests, other callers);
     `tasks`/`eval_tasks` give several tasks that share one batch and one low level (their
-    `num_envs` summing to `config.num_envs`), each with its own high level and value."""
+    `num_envs` summing to `config.num_envs`), each with its own high level and value. With
+    `config.cluster.ray` the actors are Ray actors that build their tasks from the config."""
     run_dir = Path(config.run_dir)
     check_run_dir(run_dir, config, resume)
     if config.low_level_from is not None and not Path(config.low_level_from).exists():
         where = f"--low-level-from {config.low_level_from}"
         raise RunError(where, "no such run directory or checkpoint file")
-    imitate = config.vmpo.imitation_weight > 0
+    on_ray = config.cluster.ray is not None
+    if on_ray and (task is not None or tasks is not None):
+        raise ValueError("actors on Ray build their tasks from the config: pass no task objects")
     name = config.task_name
-    if tasks is None:
+    if tasks is None and not on_ray:
         rows = config.task_rows(config.num_envs)
-        tasks = {name: task} if task is not None else _tasks(config, imitate, rows)
+        imitate = config.vmpo.imitation_weight > 0
+        tasks = {name: task} if task is not None else build_tasks(config, imitate, rows)
     if eval_tasks is None:
         eval_tasks = (
             {name: eval_task}
             if eval_task is not None
-            else _tasks(
+            else build_tasks(
                 config, False, dict.fromkeys(config.task_rows(config.num_envs), config.eval_envs)
             )
         )
-    total = sum(t.num_envs for t in tasks.values())
-    if total != config.num_envs:
-        raise ValueError(f"task has {total} environments, config.num_envs is {config.num_envs}")
-    spec = spec_from_tasks(tasks)
-    fns = agent_functions(config.network, spec, config.vmpo, config.train_low_level)
-    actor = Actor(fns.networks, tasks)
-    evaluations = _evaluations(config, eval_tasks)
     if run_dir.is_dir():
         clean_tmp(run_dir)
-    if resume:
-        ckpt_path, ck = load_newest(run_dir)
-        state, actor_state, progress = _resume(ck, actor, config, fns, ckpt_path)
+    ck_path, ck = load_newest(run_dir) if resume else (None, None)
+    if tasks is None:
+        from comic.agents.distributed import RayActors
+
+        actors: Actors = RayActors(config, first_update=ck["updates"] if ck else 0)
+        fns, state, progress = _learner(config, actors.spec, ck, ck_path)  # type: ignore[attr-defined]
     else:
-        state = _fresh_state(config, fns)
-        actor_state = actor.initial_state(config.seed)
-        next_eval = config.eval_every_steps if config.eval_every_steps > 0 else math.inf
-        progress = Progress(next_eval=next_eval)
-    # Written once the run can start, so a run that failed to start leaves no run directory.
-    run_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write(run_dir / "config.json", json.dumps(config_to_dict(config), indent=2).encode())
-    print(
-        f"comic train: {config.network.architecture} low level, D={config.network.latent_size}, "
-        f"beta={config.vmpo.beta}, parameters {param_counts(state.params)}"
-        + ("" if config.train_low_level else f", low level frozen from {config.low_level_from}"),
-        file=sys.stderr,
-    )
-    loop = _Loop(config, fns, actor, eval_tasks, evaluations, state, actor_state, progress)
-    with stop_on_signals() as stop:
-        loop.run(stop)
+        actors, fns, state, progress = _local(config, tasks, ck, ck_path)
+    try:
+        loop = _start(config, fns, actors, eval_tasks, state, progress)
+        with stop_on_signals() as stop:
+            loop.run(stop)
+    finally:
+        actors.close()
     final = loop.evaluate(config.seed + 104729)
     summary = {
         "env_steps": loop.progress.env_steps,
@@ -301,6 +280,63 @@ def train(
     return summary
 
 
+def _learner(
+    config: TrainConfig, spec: AgentSpec, ck: dict[str, Any] | None, where: Path | None
+) -> tuple[AgentFunctions, TrainState, Progress]:
+    """The learner's functions for the tasks of `spec`, its state and the counters: fresh, or
+    those of checkpoint `ck` (read from `where`)."""
+    fns = agent_functions(config.network, spec, config.vmpo, config.train_low_level)
+    if ck is not None:
+        state, progress = _restore_learner(ck, config, fns, str(where))
+    else:
+        state = _fresh_state(config, fns)
+        next_eval = config.eval_every_steps if config.eval_every_steps > 0 else math.inf
+        progress = Progress(next_eval=next_eval)
+    return fns, state, progress
+
+
+def _local(
+    config: TrainConfig,
+    tasks: dict[str, BatchedTask],
+    ck: dict[str, Any] | None,
+    where: Path | None,
+) -> tuple[LocalActors, AgentFunctions, TrainState, Progress]:
+    """The actor in this process over `tasks`, and the learner, fresh or from checkpoint `ck`."""
+    total = sum(t.num_envs for t in tasks.values())
+    if total != config.num_envs:
+        raise ValueError(f"task has {total} environments, config.num_envs is {config.num_envs}")
+    fns, state, progress = _learner(config, spec_from_tasks(tasks), ck, where)
+    actor = Actor(fns.networks, tasks)
+    if ck is not None:
+        actor_state = restore_actor(ck, actor, config.seed, str(where))
+    else:
+        actor_state = actor.initial_state(config.seed)
+    return LocalActors(actor, actor_state, config.unroll_length), fns, state, progress
+
+
+def _start(
+    config: TrainConfig,
+    fns: AgentFunctions,
+    actors: Actors,
+    eval_tasks: dict[str, BatchedTask],
+    state: TrainState,
+    progress: Progress,
+) -> _Loop:
+    """The loop, once the run can start: config.json written (so a run that failed to start
+    leaves no run directory) and the networks' sizes said."""
+    run_dir = Path(config.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write(run_dir / "config.json", json.dumps(config_to_dict(config), indent=2).encode())
+    print(
+        f"comic train: {config.network.architecture} low level, D={config.network.latent_size}, "
+        f"beta={config.vmpo.beta}, parameters {param_counts(state.params)}"
+        + ("" if config.train_low_level else f", low level frozen from {config.low_level_from}"),
+        file=sys.stderr,
+    )
+    evaluations = _evaluations(config, eval_tasks)
+    return _Loop(config, fns, actors, eval_tasks, evaluations, state, progress)
+
+
 class _Loop:
     """One `train` call's loop: updates, evaluations, metrics rows and checkpoints."""
 
@@ -308,18 +344,17 @@ class _Loop:
         self,
         config: TrainConfig,
         fns: AgentFunctions,
-        actor: Actor,
+        actors: Actors,
         eval_tasks: dict[str, BatchedTask],
         evaluations: dict[str, list[registry.Evaluation]],
         state: TrainState,
-        actor_state: ActorState,
         progress: Progress,
     ):
-        self.config, self.fns, self.actor = config, fns, actor
+        self.config, self.fns, self.actors = config, fns, actors
         self.eval_tasks, self.evaluations = eval_tasks, evaluations
-        self.state, self.actor_state, self.progress = state, actor_state, progress
-        self.terms = actor.term_keys
-        self.columns = metric_columns(self.terms, self.eval_keys())
+        self.state, self.progress = state, progress
+        self.terms = actors.term_keys
+        self.columns = metric_columns(self.terms, self.eval_keys(), actors.columns)
         self.run_dir = Path(config.run_dir)
         self.elapsed0 = progress.wall_s
         self.start = time.perf_counter()
@@ -349,8 +384,7 @@ class _Loop:
         p = self.progress
         payload = {
             "train_state": self.state,
-            "actor": self.actor_state,
-            "tasks": {n: task_snapshot(t) for n, t in self.actor.tasks.items()},
+            **self.actors.snapshot(),
             "env_steps": p.env_steps,
             "updates": p.updates,
             "csv_rows": p.csv_rows,
@@ -363,7 +397,7 @@ class _Loop:
     def run(self, stop: threading.Event) -> None:
         config, p = self.config, self.progress
         csv_path = self.run_dir / "metrics.csv"
-        _truncate_csv(csv_path, p.csv_rows, self.columns)
+        truncate_csv(csv_path, p.csv_rows, self.columns)
         from tensorboardX import SummaryWriter
         from tqdm import tqdm
 
@@ -376,7 +410,7 @@ class _Loop:
             dynamic_ncols=True,
             file=sys.stderr,
         )
-        window: dict[str, Any] = _new_window()
+        window: dict[str, Any] = new_window(bool(self.actors.columns))
         if p.window is not None:  # the updates since the last row, so the next row is complete
             window.update(p.window)
         last_ckpt = time.perf_counter()
@@ -402,9 +436,7 @@ class _Loop:
     def _update(self, window: dict[str, Any], rows: Any, writer: Any, bar: Any) -> dict[str, Any]:
         """One unroll and learner step, with the evaluation and the metrics row when due."""
         config, p = self.config, self.progress
-        traj, self.actor_state, stats = self.actor.unroll(
-            self.state.params, self.state.obs_stats, self.actor_state, config.unroll_length
-        )
+        traj, stats, figures = self.actors.next(self.state, p.updates)
         t0 = time.perf_counter()
         assert self.fns.update is not None
         self.state, diag = self.fns.update(self.state, traj)
@@ -412,7 +444,7 @@ class _Loop:
         t_learn = time.perf_counter() - t0
         p.env_steps += config.steps_per_update
         p.updates += 1
-        _accumulate(window, stats, diag, t_learn)
+        accumulate(window, stats, diag, t_learn, figures)
         bar.update(config.steps_per_update)
         do_eval = p.env_steps >= p.next_eval
         eval_metrics: dict[str, float] = {}
@@ -423,9 +455,10 @@ class _Loop:
         # Rows fall only on the update schedule (not at a segment's end), so a resumed run
         # writes the rows of the uninterrupted one.
         if p.updates % config.log_every_updates == 0 or do_eval:
-            row = _window_row(
-                window, self.terms, self.columns, p.env_steps, p.updates, self.wall(), eval_metrics
-            )
+            row = window_row(
+                window, self.terms, self.columns, p.env_steps, p.updates, self.wall(),
+                eval_metrics, self.actors.summarise if self.actors.columns else None,
+            )  # fmt: skip
             rows.writerow(row)
             p.csv_rows += 1
             for k, v in row.items():
@@ -438,88 +471,7 @@ class _Loop:
                     "sps": f"{row['steps_per_s']:.0f}",
                 }
             )
-            window = _new_window()
+            window = new_window(bool(self.actors.columns))
         if not np.isfinite(diag.loss):
             raise FloatingPointError(f"non-finite loss at update {p.updates}: {diag}")
         return window
-
-
-# ---------------------------------------------------------------------------------------------
-# Metrics.
-# ---------------------------------------------------------------------------------------------
-
-
-def metric_columns(terms: tuple[str, ...], eval_keys: list[str]) -> list[str]:
-    """The columns of metrics.csv."""
-    train = [
-        "env_steps",
-        "updates",
-        "wall_s",
-        "steps_per_s",
-        "reward_per_step",
-        "episode_length",
-        "episode_return",
-        "episodes",
-    ]
-    train += [f"reward/{k}" for k in terms]
-    train += [f"learner/{f}" for f in Diagnostics._fields]
-    train += ["time/physics_frac", "time/inference_frac", "time/learn_frac"]
-    return train + [f"eval/{k}" for k in eval_keys]
-
-
-def _truncate_csv(path: Path, rows: int, columns: list[str]) -> None:
-    """Keep the header and the first `rows` rows (those the checkpoint had seen); a fresh file gets
-    the header."""
-    lines = path.read_text().splitlines(keepends=True) if path.exists() else []
-    header = ",".join(columns) + "\n"
-    atomic_write(path, (header + "".join(lines[1 : 1 + rows])).encode())
-
-
-def _new_window() -> dict[str, Any]:
-    return {"stats": [], "diag": [], "learn_s": 0.0, "t0": time.perf_counter()}
-
-
-def _accumulate(
-    window: dict[str, Any], stats: UnrollStats, diag: Diagnostics, t_learn: float
-) -> None:
-    window["stats"].append(stats)
-    window["diag"].append(diag)
-    window["learn_s"] += t_learn
-
-
-def _window_row(
-    window: dict[str, Any],
-    terms: tuple[str, ...],
-    columns: list[str],
-    env_steps: int,
-    updates: int,
-    wall: float,
-    eval_metrics: dict[str, float],
-) -> dict[str, Any]:
-    stats: list[UnrollStats] = window["stats"]
-    steps = sum(s.steps for s in stats)
-    lengths = [x for s in stats for x in s.episode_lengths]
-    returns = [x for s in stats for x in s.episode_returns]
-    elapsed = max(time.perf_counter() - window["t0"], 1e-9)
-    physics, inference = sum(s.physics_s for s in stats), sum(s.inference_s for s in stats)
-    row: dict[str, Any] = {
-        "env_steps": env_steps,
-        "updates": updates,
-        "wall_s": wall,
-        "steps_per_s": steps / elapsed,
-        "reward_per_step": sum(s.reward_sum for s in stats) / max(steps, 1),
-        "episode_length": float(np.mean(lengths)) if lengths else math.nan,
-        "episode_return": float(np.mean(returns)) if returns else math.nan,
-        "episodes": len(lengths),
-        "time/physics_frac": physics / elapsed,
-        "time/inference_frac": inference / elapsed,
-        "time/learn_frac": window["learn_s"] / elapsed,
-    }
-    for k in terms:
-        row[f"reward/{k}"] = sum(s.term_sums[k] for s in stats) / max(steps, 1)
-    for f in Diagnostics._fields:
-        row[f"learner/{f}"] = float(np.mean([getattr(d, f) for d in window["diag"]]))
-    for c in columns:
-        if c.startswith("eval/"):
-            row[c] = eval_metrics.get(c[len("eval/") :], "")
-    return row

@@ -14,7 +14,7 @@ V-MPO to output z. Baselines in the same command (`--baseline`):
   their random initialisation to within ~1e-9; its input statistics are those of the task's first
   batch), then loaded and frozen like trained skills.
 
-Progress, checkpoints, `--resume` and Ctrl-C are `comic train`'s; `comic eval RUN_DIR` evaluates the
+Progress, checkpoints, `--resume`, Ctrl-C and `--ray ADDRESS --actors K` are `comic train`'s; `comic eval RUN_DIR` evaluates the
 run like any other.
 """
 
@@ -25,7 +25,7 @@ from pathlib import Path
 
 from comic.agents.checkpoints import run_config
 from comic.agents.commands import _pop, parse_train_args, train_cli
-from comic.agents.config import TrainConfig
+from comic.agents.config import ClusterConfig, TrainConfig
 from comic.errors import UserError
 
 BASELINES = ("scratch", "untrained")
@@ -94,6 +94,7 @@ def make_untrained_skills(config: TrainConfig) -> Path:
         task_evaluations=False,
         progress=False,
         low_level_from=None,
+        cluster=ClusterConfig(),  # one update: in this process, even for a run on Ray
     )
     train(untrained)
     return path

@@ -33,8 +33,19 @@ _STAGE_ACC = int(mujoco.mjtStage.mjSTAGE_ACC)
 _DSBL_ACTUATION = int(mujoco.mjtDisableBit.mjDSBL_ACTUATION)
 
 
+THREADS_ENV = "COMIC_PHYSICS_THREADS"
+"""Environment variable that caps the physics threads (set for actors on Ray: their CPUs)."""
+
+
 def default_threads() -> int:
-    """Threads for the batch: the CPUs this process may run on."""
+    """Threads for the batch: the CPUs this process may run on (at most $COMIC_PHYSICS_THREADS)."""
+    cap = os.environ.get(THREADS_ENV, "")
+    if cap.isdigit() and int(cap) > 0:
+        return min(int(cap), _cpus())
+    return _cpus()
+
+
+def _cpus() -> int:
     try:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux

@@ -1,0 +1,127 @@
+"""The rows of metrics.csv: the updates since the last row (a "window") summed up into one row of
+train, learner, timing and evaluation columns, and, where the actors run on Ray, the columns of
+their queues (`comic.agents.distributed`)."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from comic.agents.actor import UnrollStats
+from comic.agents.checkpoints import atomic_write
+from comic.agents.vmpo import Diagnostics
+
+Summarise = Callable[[list[dict[str, float]], float], dict[str, float]]
+"""(per-update figures of the actors' source, window seconds) -> its columns of the row."""
+
+
+def metric_columns(
+    terms: tuple[str, ...], eval_keys: list[str], source_columns: tuple[str, ...] = ()
+) -> list[str]:
+    """The columns of metrics.csv: train, learner and timing columns, the actors' source's own
+    (none in one process), then the evaluation's."""
+    train = [
+        "env_steps",
+        "updates",
+        "wall_s",
+        "steps_per_s",
+        "reward_per_step",
+        "episode_length",
+        "episode_return",
+        "episodes",
+    ]
+    train += [f"reward/{k}" for k in terms]
+    train += [f"learner/{f}" for f in Diagnostics._fields]
+    train += ["time/physics_frac", "time/inference_frac", "time/learn_frac"]
+    return train + list(source_columns) + [f"eval/{k}" for k in eval_keys]
+
+
+def truncate_csv(path: Path, rows: int, columns: list[str]) -> None:
+    """Keep the header and the first `rows` rows (those the checkpoint had seen); a fresh file gets
+    the header."""
+    lines = path.read_text().splitlines(keepends=True) if path.exists() else []
+    header = ",".join(columns) + "\n"
+    atomic_write(path, (header + "".join(lines[1 : 1 + rows])).encode())
+
+
+def new_window(with_source: bool = False) -> dict[str, Any]:
+    """An empty window; `with_source` keeps the per-update figures of the actors' source too."""
+    window: dict[str, Any] = {"stats": [], "diag": [], "learn_s": 0.0, "t0": time.perf_counter()}
+    if with_source:
+        window["source"] = []
+    return window
+
+
+def window_from(window: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The metrics window of a checkpoint (the updates since the last metrics row)."""
+    if window is None:
+        return None
+    out = {
+        "stats": [UnrollStats(**s) for s in window["stats"]],
+        "diag": [Diagnostics(**d) for d in window["diag"]],
+        "learn_s": float(window["learn_s"]),
+    }
+    if "source" in window:
+        out["source"] = [dict(f) for f in window["source"]]
+    return out
+
+
+def accumulate(
+    window: dict[str, Any],
+    stats: UnrollStats,
+    diag: Diagnostics,
+    t_learn: float,
+    source: dict[str, float] | None = None,
+) -> None:
+    window["stats"].append(stats)
+    window["diag"].append(diag)
+    window["learn_s"] += t_learn
+    if "source" in window:
+        window["source"].append(source or {})
+
+
+def window_row(
+    window: dict[str, Any],
+    terms: tuple[str, ...],
+    columns: list[str],
+    env_steps: int,
+    updates: int,
+    wall: float,
+    eval_metrics: dict[str, float],
+    summarise: Summarise | None = None,
+) -> dict[str, Any]:
+    """One row of metrics.csv from the updates of `window`."""
+    stats: list[UnrollStats] = window["stats"]
+    steps = sum(s.steps for s in stats)
+    lengths = [x for s in stats for x in s.episode_lengths]
+    returns = [x for s in stats for x in s.episode_returns]
+    elapsed = max(time.perf_counter() - window["t0"], 1e-9)
+    physics, inference = sum(s.physics_s for s in stats), sum(s.inference_s for s in stats)
+    row: dict[str, Any] = {
+        "env_steps": env_steps,
+        "updates": updates,
+        "wall_s": wall,
+        "steps_per_s": steps / elapsed,
+        "reward_per_step": sum(s.reward_sum for s in stats) / max(steps, 1),
+        "episode_length": float(np.mean(lengths)) if lengths else math.nan,
+        "episode_return": float(np.mean(returns)) if returns else math.nan,
+        "episodes": len(lengths),
+        "time/physics_frac": physics / elapsed,
+        "time/inference_frac": inference / elapsed,
+        "time/learn_frac": window["learn_s"] / elapsed,
+    }
+    for k in terms:
+        row[f"reward/{k}"] = sum(s.term_sums[k] for s in stats) / max(steps, 1)
+    for f in Diagnostics._fields:
+        row[f"learner/{f}"] = float(np.mean([getattr(d, f) for d in window["diag"]]))
+    if summarise is not None:
+        row.update(summarise(window["source"], elapsed))
+    for c in columns:
+        if c.startswith("eval/"):
+            row[c] = eval_metrics.get(c[len("eval/") :], "")
+    return row

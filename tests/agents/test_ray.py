@@ -1,0 +1,209 @@
+"""Actors on Ray feeding one learner (`comic.agents.distributed`), on a local Ray cluster on
+127.0.0.1 with two actors: learning the toy task, an actor killed mid-run, a learner stopped and
+resumed; and the options' errors, which need no cluster."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import os
+import signal
+import subprocess
+import sys
+
+import pytest
+
+from comic.agents import distributed as dist
+from comic.agents import train as tr
+from comic.agents.config import ClusterConfig, TrainConfig
+from comic.agents.networks import NetworkConfig
+from comic.agents.vmpo import VMPOConfig
+from comic.errors import OptionError, RunError
+from comic.tasks.toy import ToyTaskConfig
+
+FAST_VMPO = VMPOConfig(
+    discount=0.9, learning_rate=1e-3, epsilon_mean=0.05, epsilon_cov=1e-3, target_period=5
+)
+TWO_ACTORS = ClusterConfig(ray="local", actors=2)
+
+
+def _config(tmp_path, name="run", **kw) -> TrainConfig:
+    base = dict(
+        task=ToyTaskConfig(),
+        network=NetworkConfig(width=32, latent_size=4),
+        vmpo=FAST_VMPO,
+        num_envs=8,
+        unroll_length=8,
+        total_steps=20 * 64,
+        seed=3,
+        run_dir=str(tmp_path / name),
+        eval_every_steps=0,
+        eval_envs=4,
+        log_every_updates=1,
+        progress=False,
+        cluster=TWO_ACTORS,
+    )
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _rows(run_dir) -> list[dict[str, str]]:
+    return list(csv.DictReader(open(run_dir / "metrics.csv")))
+
+
+def test_cluster_options_refused_with_their_names():
+    with pytest.raises(OptionError, match="actors") as e:
+        ClusterConfig(ray="local", actors=0)
+    assert e.value.option == "--actors"
+    with pytest.raises(OptionError, match="needs --ray"):
+        ClusterConfig(actors=2)
+    with pytest.raises(OptionError, match="HOST:PORT") as e:
+        ClusterConfig(ray="nowhere")
+    assert e.value.option == "--ray"
+    with pytest.raises(OptionError, match="raise it or lower --queue-depth"):
+        ClusterConfig(ray="local", actors=4, queue_depth=2, max_staleness=6)
+    assert ClusterConfig(ray="10.0.0.1:6379", actors=4, queue_depth=2).max_staleness == 8
+
+
+def test_unreachable_cluster_is_one_line(tmp_path, capsys):
+    """A --ray address where nothing listens: `comic train` says so in one line, exit status 1,
+    and leaves no run directory."""
+    from comic.cli import main
+
+    if dist._ray().is_initialized():
+        pytest.skip("a Ray connection of this process is already up")
+    argv = ["train", "--task", "toy", "--ray", "127.0.0.1:9", "--run-dir", str(tmp_path / "r")]
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 1
+    assert (
+        capsys.readouterr()
+        .err.strip()
+        .splitlines()[-1]
+        .startswith("error: --ray 127.0.0.1:9: no Ray cluster answers there")
+    )
+    assert not (tmp_path / "r").exists()
+
+
+def test_one_process_imports_no_ray(tmp_path):
+    """Without --ray nothing of Ray is imported."""
+    code = (
+        "import sys; from comic.cli import main; main(sys.argv[1:]); "
+        "assert 'ray' not in sys.modules, 'ray imported'"
+    )
+    argv = ["train", "--task", "toy", "--steps", "64", "--num-envs", "8", "--eval-envs", "2",
+            "--run-dir", str(tmp_path / "r"), "--no-progress"]  # fmt: skip
+    done = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+
+
+def test_summarise_hand_numbers():
+    source = dist.RayActors.__new__(dist.RayActors)
+    source.workers = [None, None]
+    figures = [
+        {"dropped": 0.0, "lost": 0.0, "restarts": 0.0, "staleness": 1.0, "wait_s": 0.5},
+        {"dropped": 1.0, "lost": 2.0, "restarts": 1.0, "staleness": 3.0, "wait_s": 1.5},
+    ]
+    out = source.summarise(figures, elapsed=4.0)
+    assert out == {
+        "ray/staleness": 2.0,
+        "ray/staleness_max": 3.0,
+        "ray/dropped": 1.0,
+        "ray/lost": 2.0,
+        "ray/restarts": 1.0,
+        "ray/actors": 2.0,
+        "ray/learner_wait_frac": 0.5,
+    }
+    assert set(out) == set(dist.COLUMNS)
+
+
+@pytest.fixture(scope="module")
+def ray_cluster():
+    """One local Ray instance on loopback for the module (starting one costs ~10 s)."""
+    assert dist.connect(TWO_ACTORS)
+    ray = dist._ray()
+    yield ray
+    ray.shutdown()
+
+
+@pytest.fixture
+def each_batch(monkeypatch):
+    """Call hooks[i](source, version) after the learner receives each batch; records the
+    sources and the batch numbers learnt from."""
+    hooks: list = []
+    seen: dict = {"sources": [], "versions": []}
+    original = dist.RayActors.next
+
+    def next_batch(self, learner, version):
+        out = original(self, learner, version)
+        if self not in seen["sources"]:
+            seen["sources"].append(self)
+        seen["versions"].append(version)
+        for hook in hooks:
+            hook(self, version)
+        return out
+
+    monkeypatch.setattr(dist.RayActors, "next", next_batch)
+    return hooks, seen
+
+
+def test_two_ray_actors_learn_the_toy_task_through_a_killed_actor(
+    tmp_path, ray_cluster, each_batch
+):
+    """The one-process learning test's thresholds (tests/agents/test_train.py), the batches coming
+    from two actors, one of them killed (SIGKILL to its process) a sixth into the run: its queued
+    batches are lost, never learnt from, a new actor takes its place, and the run makes the
+    updates it would have made, each from a batch of its own."""
+    hooks, seen = each_batch
+    killed = []
+
+    def kill_actor_0(source, version):
+        if version == 12:
+            pid = ray_cluster.get(source.workers[0].pid.remote())
+            os.kill(pid, signal.SIGKILL)
+            killed.append(pid)
+
+    hooks.append(kill_actor_0)
+    cfg = _config(
+        tmp_path, num_envs=32, unroll_length=16, total_steps=40_960, eval_envs=32,
+        log_every_updates=10,
+    )  # fmt: skip
+    out = tr.train(cfg)
+    assert killed and out["updates"] == 80 and out["env_steps"] == 40_960
+    assert out["eval/reward_per_step"] > 0.8, out
+    assert out["eval/normalised_episode_length"] > 0.85, out
+    assert out["eval/body_pos_error_cm"] < 6.0, out
+    rows = _rows(tmp_path / "run")
+    assert [int(r["updates"]) for r in rows] == list(range(10, 81, 10))
+    assert all(0 <= float(r["ray/staleness_max"]) <= cfg.cluster.max_staleness for r in rows)
+    assert sum(float(r["ray/restarts"]) for r in rows) >= 1
+    assert sum(float(r["ray/lost"]) for r in rows) >= 1
+    (source,) = seen["sources"]
+    assert len(source.used) == 80  # eighty distinct batches
+    assert source.workers == []  # closed
+
+
+def test_stopped_learner_resumes_with_new_actors(tmp_path, ray_cluster, each_batch):
+    """SIGTERM to the learner stops it after an update with a checkpoint; the resumed learner
+    starts new actors from that checkpoint and finishes the run, row for row."""
+    hooks, seen = each_batch
+
+    def stop_learner(source, version):
+        if version == 6:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    hooks.append(stop_learner)
+    cfg = _config(tmp_path)
+    with pytest.raises(tr.Interrupted) as stopped:
+        tr.train(cfg)
+    assert stopped.value.checkpoint.name == f"step_{7 * 64:012d}.msgpack"
+    hooks.clear()
+    out = tr.train(cfg, resume=True)
+    assert out["updates"] == 20
+    rows = _rows(tmp_path / "run")
+    assert [int(r["env_steps"]) for r in rows] == [64 * u for u in range(1, 21)]
+    first, second = seen["sources"]
+    assert first.first_update == 0 and second.first_update == 7
+    assert seen["versions"] == list(range(20))
+    with pytest.raises(RunError, match="resume it the same way"):
+        tr.train(dataclasses.replace(cfg, cluster=ClusterConfig()), resume=True)
