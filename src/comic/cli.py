@@ -13,7 +13,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from comic.mocap.data import DEFAULT_DATA  # noqa: E402
 
-BENCHMARKS = ("data", "env", "train", "learning", "teacher", "planner", "joint", "transfer")
+BENCHMARKS = (
+    "data", "env", "train", "learning", "teacher", "planner", "joint", "transfer", "ray",
+)  # fmt: skip
 """Modules `benchmarks/<name>.py` of the repository, each with a `main()` whose last line is JSON."""
 
 

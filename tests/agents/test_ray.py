@@ -6,10 +6,12 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 import os
 import signal
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -207,3 +209,31 @@ def test_stopped_learner_resumes_with_new_actors(tmp_path, ray_cluster, each_bat
     assert seen["versions"] == list(range(20))
     with pytest.raises(RunError, match="resume it the same way"):
         tr.train(dataclasses.replace(cfg, cluster=ClusterConfig()), resume=True)
+
+
+@pytest.mark.slow
+def test_killed_learner_resumes_from_its_checkpoint(tmp_path):
+    """SIGKILL to a `comic train --ray local` process once it has a checkpoint; `--resume` takes
+    the newest checkpoint, starts new actors and finishes the run with all its updates."""
+    run = tmp_path / "run"
+    argv = ["train", "--task", "toy", "--ray", "local", "--actors", "2", "--steps", str(40 * 64),
+            "--num-envs", "8", "--width", "32", "--latent-size", "4", "--eval-envs", "2",
+            "--eval-every-steps", "0", "--log-every-updates", "1", "--checkpoint-minutes", "0.001",
+            "--keep-checkpoints", "100", "--run-dir", str(run), "--no-progress"]  # fmt: skip
+    code = "import sys; from comic.cli import main; main(sys.argv[1:])"
+    learner = subprocess.Popen([sys.executable, "-c", code, *argv], start_new_session=True)
+    try:
+        deadline = time.monotonic() + 300
+        while len(list(run.glob("checkpoints/step_*.msgpack"))) < 3:
+            assert learner.poll() is None and time.monotonic() < deadline
+            time.sleep(0.2)
+        os.killpg(learner.pid, signal.SIGKILL)  # the learner and the Ray it started
+    finally:
+        learner.wait()
+    saved = sorted(run.glob("checkpoints/step_*.msgpack"))
+    assert learner.returncode == -signal.SIGKILL and int(saved[-1].stem[5:]) < 40 * 64
+    argv = ["train", "--run-dir", str(run), "--resume", "--ray", "local", "--actors", "2"]
+    done = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert json.loads(done.stdout.strip().splitlines()[-1])["updates"] == 40
+    assert [int(r["updates"]) for r in _rows(run)] == list(range(1, 41))

@@ -30,6 +30,7 @@ import os
 import socket
 import sys
 import time
+import warnings
 from typing import Any
 
 import jax
@@ -85,7 +86,11 @@ def connect(cluster: ClusterConfig) -> bool:
         except AttributeError:  # not Linux
             cpus = os.cpu_count() or 1
         num_cpus = max(cpus, cluster.actors * cluster.actor_cpus)
-        ray.init(address="local", num_cpus=num_cpus, _node_ip_address="127.0.0.1", **common)
+        with warnings.catch_warnings():
+            # Ray starts its processes with fork + exec, which Python warns about once JAX runs
+            # threads; nothing runs between the two
+            warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
+            ray.init(address="local", num_cpus=num_cpus, _node_ip_address="127.0.0.1", **common)
         return True
     if address != "auto":
         host, _, port = address.removeprefix("ray://").rpartition(":")
