@@ -67,6 +67,20 @@ def test_cluster_options_refused_with_their_names():
     assert ClusterConfig(ray="10.0.0.1:6379", actors=4, queue_depth=2).max_staleness == 8
 
 
+def test_bad_cluster_options_on_the_command_line(tmp_path, capsys):
+    """`--actors 0` is one line naming the option (status 2); `comic transfer` takes --ray too."""
+    from comic.agents.transfer import parse_transfer_args
+    from comic.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["train", "--task", "toy", "--ray", "local", "--actors", "0"])
+    assert e.value.code == 2
+    assert capsys.readouterr().err.strip() == "error: --actors 0: must be >= 1"
+    argv = ["--task", "toy", "--baseline", "scratch", "--ray", "local", "--actors", "2"]
+    config, _, _ = parse_transfer_args([*argv, "--run-dir", str(tmp_path / "t")])
+    assert config.cluster == TWO_ACTORS
+
+
 def test_unreachable_cluster_is_one_line(tmp_path, capsys):
     """A --ray address where nothing listens: `comic train` says so in one line, exit status 1,
     and leaves no run directory."""

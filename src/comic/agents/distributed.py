@@ -55,9 +55,9 @@ COLUMNS = (
 """The metrics.csv columns of a Ray run: mean and largest staleness (learner updates) of the
 batches learnt from, batches dropped as too stale, lost with a dead actor, actors replaced, actors
 alive, and the fraction of the time the learner waited for a batch."""
-MAX_FAILURES = 3
-"""Actor deaths in a row, with no batch in between, after which the run stops (a broken node or
-an actor that cannot start would otherwise be replaced for ever)."""
+MAX_FAILURES_PER_ACTOR = 2
+"""Actor deaths in a row, with no batch in between, per actor of the run after which it stops
+(an actor that cannot start would otherwise be replaced for ever; a lost node takes many)."""
 
 
 def _ray() -> Any:
@@ -248,7 +248,7 @@ class RayActors:
 
     def _died(self, call: _Call, figures: dict[str, float]) -> None:
         self.failures += 1
-        if self.failures > MAX_FAILURES:
+        if self.failures > MAX_FAILURES_PER_ACTOR * len(self.workers):
             raise RunError(
                 f"--ray {self.cluster.ray}",
                 f"actors died {self.failures} times in a row without delivering a batch",

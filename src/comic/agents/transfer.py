@@ -14,8 +14,8 @@ V-MPO to output z. Baselines in the same command (`--baseline`):
   their random initialisation to within ~1e-9; its input statistics are those of the task's first
   batch), then loaded and frozen like trained skills.
 
-Progress, checkpoints, `--resume`, Ctrl-C and `--ray ADDRESS --actors K` are `comic train`'s; `comic eval RUN_DIR` evaluates the
-run like any other.
+Progress, checkpoints, `--resume`, Ctrl-C and actors on Ray (`--ray ADDRESS --actors K`) are
+`comic train`'s; `comic eval RUN_DIR` evaluates the run like any other.
 """
 
 from __future__ import annotations
