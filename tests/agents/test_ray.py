@@ -26,6 +26,7 @@ from comic.tasks.toy import ToyTaskConfig
 FAST_VMPO = VMPOConfig(
     discount=0.9, learning_rate=1e-3, epsilon_mean=0.05, epsilon_cov=1e-3, target_period=5
 )
+"""The learner of the one-process learning test (tests/agents/test_train.py)."""
 TWO_ACTORS = ClusterConfig(ray="local", actors=2)
 
 
@@ -167,7 +168,7 @@ def test_two_ray_actors_learn_the_toy_task_through_a_killed_actor(
     tmp_path, ray_cluster, each_batch
 ):
     """The one-process learning test's thresholds (tests/agents/test_train.py), the batches coming
-    from two actors, one of them killed (SIGKILL to its process) a sixth into the run: its queued
+    from two actors, one of them killed (SIGKILL to its process) early in the run: its queued
     batches are lost, never learnt from, a new actor takes its place, and the run makes the
     updates it would have made, each from a batch of its own."""
     hooks, seen = each_batch
@@ -181,21 +182,21 @@ def test_two_ray_actors_learn_the_toy_task_through_a_killed_actor(
 
     hooks.append(kill_actor_0)
     cfg = _config(
-        tmp_path, num_envs=32, unroll_length=16, total_steps=40_960, eval_envs=32,
-        log_every_updates=10,
+        tmp_path, num_envs=32, unroll_length=16, total_steps=100_000, eval_envs=32,
+        log_every_updates=14,
     )  # fmt: skip
     out = tr.train(cfg)
-    assert killed and out["updates"] == 80 and out["env_steps"] == 40_960
+    assert killed and out["updates"] == 196 and out["env_steps"] == 196 * 512
     assert out["eval/reward_per_step"] > 0.8, out
     assert out["eval/normalised_episode_length"] > 0.85, out
     assert out["eval/body_pos_error_cm"] < 6.0, out
     rows = _rows(tmp_path / "run")
-    assert [int(r["updates"]) for r in rows] == list(range(10, 81, 10))
+    assert [int(r["updates"]) for r in rows] == list(range(14, 197, 14))
     assert all(0 <= float(r["ray/staleness_max"]) <= cfg.cluster.max_staleness for r in rows)
     assert sum(float(r["ray/restarts"]) for r in rows) >= 1
     assert sum(float(r["ray/lost"]) for r in rows) >= 1
     (source,) = seen["sources"]
-    assert len(source.used) == 80  # eighty distinct batches
+    assert len(source.used) == 196  # as many distinct batches
     assert source.workers == []  # closed
 
 
