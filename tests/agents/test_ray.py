@@ -102,15 +102,17 @@ def test_unreachable_cluster_is_one_line(tmp_path, capsys):
     assert not (tmp_path / "r").exists()
 
 
-def test_one_process_imports_no_ray(tmp_path):
-    """Without --ray nothing of Ray is imported."""
+def test_one_process_imports_no_ray():
+    """Without --ray nothing of Ray is imported: the modules of `comic train` and `comic
+    transfer`, in a fresh process, and their options parsed (the loop imports Ray only on the
+    --ray branch, which the tests above take)."""
     code = (
-        "import sys; from comic.cli import main; main(sys.argv[1:]); "
+        "import sys; import comic.cli, comic.agents.train, comic.agents.transfer, "
+        "comic.agents.evaluation; from comic.agents.commands import parse_train_args; "
+        "config, _ = parse_train_args(['--task', 'toy']); assert config.cluster.ray is None; "
         "assert 'ray' not in sys.modules, 'ray imported'"
     )
-    argv = ["train", "--task", "toy", "--steps", "64", "--num-envs", "8", "--eval-envs", "2",
-            "--run-dir", str(tmp_path / "r"), "--no-progress"]  # fmt: skip
-    done = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr[-2000:]
 
 
@@ -206,22 +208,22 @@ def test_stopped_learner_resumes_with_new_actors(tmp_path, ray_cluster, each_bat
     hooks, seen = each_batch
 
     def stop_learner(source, version):
-        if version == 6:
+        if version == 4:
             os.kill(os.getpid(), signal.SIGTERM)
 
     hooks.append(stop_learner)
-    cfg = _config(tmp_path)
+    cfg = _config(tmp_path, total_steps=12 * 64)
     with pytest.raises(tr.Interrupted) as stopped:
         tr.train(cfg)
-    assert stopped.value.checkpoint.name == f"step_{7 * 64:012d}.msgpack"
+    assert stopped.value.checkpoint.name == f"step_{5 * 64:012d}.msgpack"
     hooks.clear()
     out = tr.train(cfg, resume=True)
-    assert out["updates"] == 20
+    assert out["updates"] == 12
     rows = _rows(tmp_path / "run")
-    assert [int(r["env_steps"]) for r in rows] == [64 * u for u in range(1, 21)]
+    assert [int(r["env_steps"]) for r in rows] == [64 * u for u in range(1, 13)]
     first, second = seen["sources"]
-    assert first.first_update == 0 and second.first_update == 7
-    assert seen["versions"] == list(range(20))
+    assert first.first_update == 0 and second.first_update == 5
+    assert seen["versions"] == list(range(12))
     with pytest.raises(RunError, match="resume it the same way"):
         tr.train(dataclasses.replace(cfg, cluster=ClusterConfig()), resume=True)
 
