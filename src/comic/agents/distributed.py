@@ -193,7 +193,10 @@ class RayActors:
         try:
             return self.ray.get(self.workers[0].spec.remote())
         except self.ray.exceptions.RayError as e:
-            raise RunError(f"--ray {self.cluster.ray}", f"an actor failed to start: {e}") from None
+            # one line: the last of Ray's report is the actor's own error (its traceback's end)
+            why = [line.strip() for line in str(e).splitlines() if line.strip()] or [repr(e)]
+            where = f"--ray {self.cluster.ray}"
+            raise RunError(where, f"an actor failed to start: {why[-1]}") from None
 
     def _fill(self, learner: TrainState, version: int) -> None:
         """Queue `unroll` calls until every actor has `queue_depth`, with the newest parameters."""
