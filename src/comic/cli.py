@@ -16,7 +16,7 @@ from comic.mocap.data import DEFAULT_DATA  # noqa: E402
 
 BENCHMARKS = (
     "data", "env", "train", "learning", "teacher", "planner", "joint", "transfer", "skills",
-    "warp",
+    "warp", "ray",
 )  # fmt: skip
 """Modules `benchmarks/<name>.py` of the repository, each with a `main()` whose last line is JSON."""
 

@@ -181,10 +181,14 @@ def test_config_json_round_trip_and_validation(tmp_path):
     # a config of this format missing a field names it and the version
     current = config_to_dict(cfg)
     del current["vmpo"]["beta"]
-    with pytest.raises(ValueError, match=r"format version 3\) lacks VMPOConfig fields \['beta'\]"):
+    with pytest.raises(ValueError, match=r"format version 4\) lacks VMPOConfig fields \['beta'\]"):
         config_from_dict(current)
-    # format 2 (before start_priority): the field takes its default, the old behaviour
-    v2 = {**config_to_dict(tracking), "version": 2}
+    # formats 2 (before start_priority) and 3 (before the cluster options): the fields added
+    # since take their defaults, the old behaviour
+    v3 = {**config_to_dict(tracking), "version": 3}
+    del v3["cluster"]
+    assert config_from_dict(v3) == tracking
+    v2 = {**v3, "version": 2}
     del v2["task"]["tracking"]["start_priority"]
     assert config_from_dict(v2) == tracking
     with pytest.raises(ValueError, match="format version 9"):
