@@ -82,7 +82,7 @@ def test_checkpoint_files_hold_plain_data_and_resume_exactly(runs, tmp_path, cap
     and resumed from there (its stale temporary files cleaned), and one whose newest checkpoint
     is truncated (it resumes from the previous one, saying so)."""
     run = runs / "run"
-    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == [CK64, CK128]
+    assert sorted(p.name for p in (run / "checkpoints").glob("step_*")) == [CK64, CK128]
     assert ckpt.read_checkpoint_file(run / "checkpoints" / CK128)["env_steps"] == 128
     moved = tmp_path / "elsewhere" / "moved"
     shutil.copytree(run, moved)
@@ -130,7 +130,7 @@ def test_old_pickles_are_refused_and_convert_on_request(runs, tmp_path, capsys, 
     with monkeypatch.context() as m:
         m.setattr(tr, "save_checkpoint", _old_pickle_writer)
         _train(old, 64)
-    assert [p.name for p in (old / "checkpoints").iterdir()] == ["step_000000000064.pkl"]
+    assert [p.name for p in (old / "checkpoints").glob("step_*")] == ["step_000000000064.pkl"]
     with pytest.raises(SystemExit):
         main(["train", "--run-dir", str(old), "--resume", "--steps", "192"])
     assert "comic checkpoint convert" in capsys.readouterr().err

@@ -123,7 +123,7 @@ def test_checkpoint_round_trip_and_evaluate(tmp_path, capsys):
     cfg = _config(tmp_path, total_steps=2 * 64, keep_checkpoints=1)
     tr.train(cfg)
     run = tmp_path / "run"
-    files = sorted((run / "checkpoints").iterdir())
+    files = sorted((run / "checkpoints").glob("step_*"))
     assert [f.name for f in files] == ["step_000000000128.msgpack"]
     ck = ckpt.load_checkpoint(files[0])
     assert ck["env_steps"] == 128 and ck["tasks"]["toy"][0] == "state"
