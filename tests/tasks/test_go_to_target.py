@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from comic.errors import OptionError
 from comic.tasks import registry
 from comic.tasks.go_to_target import GoToTargetConfig, GoToTargetTask, nonfoot_ground_contacts
 
@@ -22,7 +23,7 @@ def test_registered_and_built_with_its_groups():
     [("floor_size", 0.0), ("distance_tolerance", -1.0), ("steps_before_moving_target", 0)],
 )
 def test_bad_options_are_one_line_errors(field, value):
-    with pytest.raises(ValueError, match=field):
+    with pytest.raises(OptionError, match=field):
         GoToTargetConfig(**{field: value})
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from comic.errors import OptionError
 from comic.tasks.starts import FailureStarts
 from comic.tasks.tracking import TrackingConfig, TrackingTask, sample_starts
 
@@ -67,5 +68,5 @@ def test_prioritised_starts_follow_the_terminations_and_snapshots(lib2020):
             t.failure_starts.segment_of(clip, frame) == hard
         ).all()
     np.testing.assert_array_equal(copy.failure_starts.failures, fs.failures)
-    with pytest.raises(ValueError, match="start_priority must be in"):
+    with pytest.raises(OptionError, match="start_priority must be in"):
         TrackingConfig(start_priority=1.5)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from comic.errors import OptionError
 from comic.mocap.library import END_MARGIN
 from comic.tasks import rewards
 from comic.tasks.tracking import TrackingConfig, TrackingTask, sample_starts, start_counts
@@ -56,9 +57,9 @@ def test_reference_action_is_the_pd_teacher(lib2020, lookahead, kp, kd):
 
 
 def test_teacher_config_is_checked():
-    with pytest.raises(ValueError, match="teacher_lookahead"):
+    with pytest.raises(OptionError, match="teacher_lookahead"):
         TrackingConfig(teacher_lookahead=0)
-    with pytest.raises(ValueError, match="teacher_kp"):
+    with pytest.raises(OptionError, match="teacher_kd must be >= 0, got -1.0"):
         TrackingConfig(teacher_kd=-1.0)
 
 
@@ -259,7 +260,7 @@ def test_step_before_reset_and_bad_action_shape(lib2020):
     ],
 )
 def test_config_is_validated(kwargs, match):
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(OptionError, match=match):
         TrackingConfig(**kwargs)
 
 

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from comic.errors import OptionError
 from comic.mocap.data import DEFAULT_DATA, open_library
 from comic.sim.model import Arena, Ball
 from comic.tasks import registry
@@ -61,9 +62,13 @@ class CatchConfig:
         for name in ("throw_distance", "flight_time", "catch_height"):
             lo, hi = getattr(self, name)
             if not 0 < lo <= hi:
-                raise ValueError(f"{name} must be a range 0 < low <= high, got {(lo, hi)}")
-        if self.lateral < 0 or self.fall_height <= 0 or self.episode_steps < 1:
-            raise ValueError("lateral must be >= 0, fall_height > 0 and episode_steps >= 1")
+                raise OptionError(name, (lo, hi), "must be a range 0 < low <= high")
+        if not self.lateral >= 0:
+            raise OptionError("lateral", self.lateral, "must be >= 0")
+        if not self.fall_height > 0:
+            raise OptionError("fall_height", self.fall_height, "must be > 0")
+        if self.episode_steps < 1:
+            raise OptionError("episode_steps", self.episode_steps, "must be >= 1")
 
 
 def throw_velocity(start: np.ndarray, target: np.ndarray, seconds: np.ndarray) -> np.ndarray:

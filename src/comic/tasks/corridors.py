@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from comic.errors import OptionError
 from comic.sim.model import PARKED, Arena, Corridor
 from comic.sim.vision import CameraRenderer, bind_camera, ray_depth
 from comic.tasks import registry
@@ -109,21 +110,16 @@ class CorridorConfig(WalkerConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.vision not in VISION:
-            raise ValueError(f"vision must be one of {VISION}, got {self.vision!r}")
-        if self.depth_size < 1 or not self.max_depth > 0:
-            raise ValueError(
-                f"depth_size must be >= 1 and max_depth > 0, got {self.depth_size}, "
-                f"{self.max_depth}"
-            )
-        if not (self.corridor_width > 0 and self.corridor_length > 0):
-            raise ValueError(
-                f"corridor_width and corridor_length must be > 0, got {self.corridor_width}, "
-                f"{self.corridor_length}"
-            )
+            raise OptionError("vision", self.vision, f"must be one of {VISION}")
+        if self.depth_size < 1:
+            raise OptionError("depth_size", self.depth_size, "must be >= 1")
+        for name in ("max_depth", "corridor_width", "corridor_length"):
+            if not getattr(self, name) > 0:
+                raise OptionError(name, getattr(self, name), "must be > 0")
         if not self.target_velocity > 0:
-            raise ValueError(f"target_velocity must be > 0, got {self.target_velocity}")
+            raise OptionError("target_velocity", self.target_velocity, "must be > 0")
         if not self.time_limit > 0:
-            raise ValueError(f"time_limit must be > 0, got {self.time_limit}")
+            raise OptionError("time_limit", self.time_limit, "must be > 0")
 
 
 @dataclass(frozen=True)

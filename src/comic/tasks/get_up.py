@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from comic.body import Body
+from comic.errors import OptionError
 from comic.mocap.data import DEFAULT_DATA, open_library
 from comic.mocap.datasets import cache_root
 from comic.mocap.library import ClipLibrary
@@ -53,11 +54,12 @@ class GetUpConfig:
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.lying_fraction <= 1.0:
-            raise ValueError(f"lying_fraction must be in [0, 1], got {self.lying_fraction}")
+            raise OptionError("lying_fraction", self.lying_fraction, "must be in [0, 1]")
         if self.float_height < 0:
-            raise ValueError(f"float_height must be >= 0, got {self.float_height}")
-        if self.episode_steps < 1 or self.bank_size < 1:
-            raise ValueError("episode_steps and bank_size must be >= 1")
+            raise OptionError("float_height", self.float_height, "must be >= 0")
+        for name in ("episode_steps", "bank_size"):
+            if getattr(self, name) < 1:
+                raise OptionError(name, getattr(self, name), "must be >= 1")
 
 
 def head_heights(library: ClipLibrary, body: Body) -> np.ndarray:

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from comic.errors import OptionError
 from comic.sim.model import Arena
 from comic.tasks import registry
 from comic.tasks.types import HIGH, LOW, VALUE, ObsGroup
@@ -49,15 +50,15 @@ class GoToTargetConfig(WalkerConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         if not self.floor_size > 0:
-            raise ValueError(f"floor_size must be > 0, got {self.floor_size}")
+            raise OptionError("floor_size", self.floor_size, "must be > 0")
         if not self.distance_tolerance > 0:
-            raise ValueError(f"distance_tolerance must be > 0, got {self.distance_tolerance}")
+            raise OptionError("distance_tolerance", self.distance_tolerance, "must be > 0")
         if self.steps_before_moving_target < 1:
-            raise ValueError(
-                f"steps_before_moving_target must be >= 1, got {self.steps_before_moving_target}"
+            raise OptionError(
+                "steps_before_moving_target", self.steps_before_moving_target, "must be >= 1"
             )
         if not self.time_limit > 0:
-            raise ValueError(f"time_limit must be > 0, got {self.time_limit}")
+            raise OptionError("time_limit", self.time_limit, "must be > 0")
 
 
 def upright_qpos(qpos0: np.ndarray, xy: np.ndarray) -> np.ndarray:

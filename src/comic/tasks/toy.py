@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from comic.errors import OptionError
 from comic.tasks import registry
 from comic.tasks.types import HIGH, LOW, VALUE, ObsGroup, TimeStep
 
@@ -43,12 +44,15 @@ class ToyTaskConfig:
     """Episodes never start in a clip's last `min_frames_left` frames."""
 
     def __post_init__(self) -> None:
-        if self.num_clips < 1 or self.reference_steps < 1 or self.dt <= 0 or self.max_speed <= 0:
-            raise ValueError("num_clips, reference_steps, dt and max_speed must be positive")
+        for name in ("num_clips", "reference_steps", "dt", "max_speed"):
+            if not getattr(self, name) > 0:
+                raise OptionError(name, getattr(self, name), "must be > 0")
         if self.clip_length <= self.min_frames_left + self.reference_steps:
-            raise ValueError("clip_length must exceed min_frames_left + reference_steps")
+            raise OptionError(
+                "clip_length", self.clip_length, "must exceed min_frames_left + reference_steps"
+            )
         if self.termination_error <= 0:
-            raise ValueError(f"termination_error must be > 0, got {self.termination_error}")
+            raise OptionError("termination_error", self.termination_error, "must be > 0")
 
 
 def position_reward(err: np.ndarray) -> np.ndarray:

@@ -102,26 +102,26 @@ class TrackingConfig(WalkerConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         if not self.ref_steps or any(int(s) != s or s < 1 for s in self.ref_steps):
-            raise ValueError(f"ref_steps must be positive integers, got {self.ref_steps}")
+            raise OptionError("ref_steps", self.ref_steps, "must be positive integers")
         if list(self.ref_steps) != sorted(set(self.ref_steps)):
-            raise ValueError(f"ref_steps must be increasing and unique, got {self.ref_steps}")
+            raise OptionError("ref_steps", self.ref_steps, "must be increasing and unique")
         if not self.termination_threshold > 0:
-            raise ValueError(f"termination_threshold must be > 0, got {self.termination_threshold}")
+            raise OptionError("termination_threshold", self.termination_threshold, "must be > 0")
         if self.min_steps < 1:
-            raise ValueError(f"min_steps must be >= 1, got {self.min_steps}")
+            raise OptionError("min_steps", self.min_steps, "must be >= 1")
         if not 0 <= self.start_priority <= 1:
-            raise ValueError(f"start_priority must be in [0, 1], got {self.start_priority}")
+            raise OptionError("start_priority", self.start_priority, "must be in [0, 1]")
         if self.teacher_lookahead < 1:
-            raise ValueError(f"teacher_lookahead must be >= 1, got {self.teacher_lookahead}")
-        if not (self.teacher_kp >= 0 and self.teacher_kd >= 0):
-            raise ValueError(
-                f"teacher_kp and teacher_kd must be >= 0, got {self.teacher_kp}, {self.teacher_kd}"
-            )
+            raise OptionError("teacher_lookahead", self.teacher_lookahead, "must be >= 1")
+        for name in ("teacher_kp", "teacher_kd"):
+            if not getattr(self, name) >= 0:
+                raise OptionError(name, getattr(self, name), "must be >= 0")
         bad = [n for n in self.reference if n not in REFERENCE]
         if bad or len(set(self.reference)) != len(self.reference):
-            raise ValueError(
-                f"reference: unknown or repeated observables {bad or self.reference}; known: "
-                f"{REFERENCE}"
+            raise OptionError(
+                "reference",
+                bad or self.reference,
+                f"holds unknown or repeated observables; known: {REFERENCE}",
             )
 
 

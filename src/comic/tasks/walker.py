@@ -21,6 +21,7 @@ from tyro.conf import Suppress
 
 from comic.arrays import namespace
 from comic.body import PHYSICS_TIMESTEP
+from comic.errors import OptionError
 from comic.mocap.rotations import quat_to_mat
 from comic.sim.batched import BatchedSim
 from comic.sim.model import FLOOR, Arena, WalkerModel, build_model
@@ -238,20 +239,22 @@ class WalkerConfig:
 
     def __post_init__(self) -> None:
         if self.num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {self.num_envs}")
+            raise OptionError("num_envs", self.num_envs, "must be >= 1")
         if not self.physics_timestep > 0:
-            raise ValueError(f"physics_timestep must be > 0, got {self.physics_timestep}")
+            raise OptionError("physics_timestep", self.physics_timestep, "must be > 0")
         bad = [n for n in self.proprio if n not in PROPRIOCEPTION]
         if bad or len(set(self.proprio)) != len(self.proprio):
-            raise ValueError(
-                f"proprio: unknown or repeated observables {bad or self.proprio}; known: {PROPRIO}"
+            raise OptionError(
+                "proprio",
+                bad or self.proprio,
+                f"holds unknown or repeated observables; known: {PROPRIO}",
             )
         if self.obs_dtype not in ("float32", "float64"):
-            raise ValueError(f"obs_dtype must be 'float32' or 'float64', got {self.obs_dtype!r}")
+            raise OptionError("obs_dtype", self.obs_dtype, "must be 'float32' or 'float64'")
         if self.nthread < 0:
-            raise ValueError(f"nthread must be >= 0, got {self.nthread}")
+            raise OptionError("nthread", self.nthread, "must be >= 0")
         if not self.max_abs_qvel > 0:
-            raise ValueError(f"max_abs_qvel must be > 0, got {self.max_abs_qvel}")
+            raise OptionError("max_abs_qvel", self.max_abs_qvel, "must be > 0")
 
 
 class Transition(NamedTuple):
