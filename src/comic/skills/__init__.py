@@ -169,7 +169,7 @@ def export_skills(
         alone = dataclasses.replace(config.task, data=DEFAULT_DATA)
         clips_alone = evaluate(out, task=tracking.build(alone, config.eval_envs))
         figures |= {f"{DEFAULT_DATA}/{k}": v for k, v in clips_alone.items() if k != "env_steps"}
-    wall = _run_hours(Path(run))
+    wall = _run_hours(Path(run), int(ck["env_steps"]))
     made = {
         "command": command,
         "commit": _commit(),
@@ -184,8 +184,9 @@ def export_skills(
     return record
 
 
-def _run_hours(run: Path) -> float | None:
-    """Wall-clock hours of the run, from its metrics.csv's last wall_s (None if unknown)."""
+def _run_hours(run: Path, env_steps: int) -> float | None:
+    """Wall-clock hours of the run up to `env_steps`, from the wall_s of its metrics.csv's last
+    row at or before them (None if unknown)."""
     import csv
 
     path = run / "metrics.csv"
@@ -194,6 +195,6 @@ def _run_hours(run: Path) -> float | None:
     last = None
     with open(path) as f:
         for row in csv.DictReader(f):
-            if row.get("wall_s"):
+            if row.get("wall_s") and int(row["env_steps"]) <= env_steps:
                 last = row["wall_s"]
     return None if last is None else round(float(last) / 3600, 2)
