@@ -211,14 +211,15 @@ def stop_on_signals() -> Iterator[threading.Event]:
     if threading.current_thread() is not threading.main_thread():
         yield stop
         return
-    first = [math.inf]
+    first = math.inf
 
     def handler(signum: int, frame: Any) -> None:
+        nonlocal first
         if stop.is_set():
-            if time.monotonic() - first[0] < SAME_REQUEST_S:
+            if time.monotonic() - first < SAME_REQUEST_S:
                 return
             raise KeyboardInterrupt
-        first[0] = time.monotonic()
+        first = time.monotonic()
         stop.set()
         print(
             f"\n{signal.Signals(signum).name}: stopping after this update (again to stop now)",

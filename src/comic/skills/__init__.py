@@ -42,7 +42,7 @@ most this many control steps (about a second and a quarter)."""
 
 def resolve_run(run: str | Path) -> Path:
     """The directory of run `run`: the shipped skills for 'pretrained', else the path itself."""
-    if str(run) != PRETRAINED:
+    if not is_pretrained(run):
         return Path(run)
     path = SKILLS_DIR / PRETRAINED
     if not (path / "config.json").is_file():
@@ -123,7 +123,7 @@ def check_clips(run: str | Path) -> tuple[str, ...]:
 
 
 def _commit() -> str:
-    """The commit of this checkout (with '-dirty' if it has changes), or 'unknown'."""
+    """The commit of this checkout (its short hash), or 'unknown' outside a git checkout."""
     root = Path(__file__).resolve().parents[3]
     try:
         head = subprocess.run(
