@@ -9,9 +9,11 @@
   action, and a sampled one) against uniform random raw actions, on go-to-target: how long the body
   stays up (steps until a non-foot geom touches the ground, at most 1000) and how far its root
   travels horizontally in that time;
-- `learning --skills RUN --minutes M`: `comic transfer` on go-to-target for M minutes of wall clock
-  each: over RUN's frozen skills, over untrained skills, and from scratch; the evaluation's return
-  per episode against wall-clock time, a PNG and the final figures.
+- `learning --skills RUN --minutes M [--task go_to_target|gaps]`: `comic transfer` on the task for M
+  minutes of wall clock each: over RUN's frozen skills, over untrained skills, and from scratch
+  (`--variants` picks some); the evaluation's return per episode against wall-clock time, a PNG and
+  the final figures. A run directory that exists is resumed, so a comparison can be lengthened
+  sitting by sitting: M more minutes each time.
 
 The last printed line is a JSON object of the figures.
 """
@@ -233,7 +235,7 @@ def _curve(run: Path) -> list[tuple[float, float, float]]:
 def _command(run: Path, args, extra: list[str], seed: int) -> list[str]:
     if (run / "config.json").exists():
         return [sys.executable, "-m", "comic.cli", "transfer", "--run-dir", str(run), "--resume"]
-    return [sys.executable, "-m", "comic.cli", "transfer", "--task", "go_to_target",
+    return [sys.executable, "-m", "comic.cli", "transfer", "--task", args.task,
             "--skills", args.skills, *extra, "--run-dir", str(run), "--steps", "100000000",
             "--eval-every-steps", str(args.eval_every), "--eval-envs", "16", "--seed", str(seed),
             "--nthread", str(args.nthread), "--no-progress", "--checkpoint-minutes", "5"]  # fmt: skip
@@ -269,8 +271,9 @@ def run_learning(args) -> dict[str, float]:
     out.mkdir(parents=True, exist_ok=True)
     figures: dict[str, float] = {}
     curves: dict[str, list] = {}
-    for name, extra in VARIANTS.items():
-        runs = [out / f"{name}_seed{s}" for s in args.seeds]
+    for name in args.variants:
+        extra = VARIANTS[name]
+        runs = [out / f"{args.task}_{name}_seed{s}" for s in args.seeds]
         cmds = [_command(r, args, extra, s) for r, s in zip(runs, args.seeds, strict=True)]
         _run_for(cmds, [out / f"{r.name}.log" for r in runs], args.minutes)
         curves[name] = [_curve(r) for r in runs]
@@ -282,11 +285,11 @@ def run_learning(args) -> dict[str, float]:
               f"(seeds {list(args.seeds)}: {np.round(finals, 3).tolist()})", flush=True)  # fmt: skip
         figures |= {f"{name}_eval_return": mean, f"{name}_eval_return_se": se}
         figures[f"{name}_wall_s"] = wall
-    _plot(curves, out / "transfer_learning.png", args.minutes)
+    _plot(curves, out / f"transfer_learning_{args.task}.png", args.task)
     return figures
 
 
-def _plot(curves: dict, path: Path, minutes: float) -> None:
+def _plot(curves: dict, path: Path, task: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -300,7 +303,7 @@ def _plot(curves: dict, path: Path, minutes: float) -> None:
                         color=f"C{list(curves).index(name)}", label=name if k == 0 else None)  # fmt: skip
     ax.set_xlabel("wall clock (min)")
     ax.set_ylabel("evaluation return per episode")
-    ax.set_title(f"go-to-target, {minutes:g} min each")
+    ax.set_title(f"{task}: {', '.join(curves)}")
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=100)
@@ -318,6 +321,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--minutes", type=float, default=60.0, help="wall clock per learning run")
     p.add_argument("--eval-every", type=int, default=50_000, help="env steps between evaluations")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1], help="run side by side")
+    p.add_argument("--task", choices=("go_to_target", "gaps"), default="go_to_target")
+    p.add_argument("--variants", nargs="+", choices=tuple(VARIANTS), default=list(VARIANTS))
     p.add_argument("--nthread", type=int, default=1, help="physics threads per learning run")
     p.add_argument("--out", default="bench_out/transfer")
     args = p.parse_args(sys.argv[1:] if argv is None else argv)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -36,14 +37,25 @@ def test_shipped_skills_reach_their_recorded_figures():
     assert ckpt.load_checkpoint(path)["train_state"].opt_state is None
 
 
-def test_transfer_takes_pretrained_as_its_skills():
-    from comic.agents.transfer import parse_transfer_args
+def test_transfer_runs_over_the_pretrained_skills(tmp_path, capsys):
+    """`comic transfer --skills pretrained` trains a high level over the shipped low level, which
+    stays as shipped."""
+    from comic.cli import main
 
-    config, resume, baseline = parse_transfer_args(
-        ["--task", "go_to_target", "--skills", "pretrained", "--run-dir", "unused"]
-    )
-    assert (config.low_level_from, config.freeze_low_level, baseline) == ("pretrained", True, None)
+    run = tmp_path / "g2t"
+    main(["transfer", "--task", "go_to_target", "--skills", "pretrained", "--run-dir", str(run),
+          "--num-envs", "4", "--unroll-length", "8", "--steps", "64", "--eval-envs", "2",
+          "--eval-every-steps", "0", "--no-progress"])  # fmt: skip
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["updates"] == 2 and np.isfinite(summary["eval/reward_per_step"])
+    config = ckpt.run_config(run)
+    assert (config.low_level_from, config.freeze_low_level) == ("pretrained", True)
     assert config.network == ckpt.run_config(skills.PRETRAINED).network
+    ours = ckpt.load_checkpoint(ckpt.latest_checkpoint(run))["train_state"].params["low_level"]
+    (shipped,) = ckpt.checkpoint_files(skills.PRETRAINED)
+    theirs = ckpt.load_checkpoint(shipped)["train_state"].params["low_level"]
+    same = jax.tree_util.tree_map(np.array_equal, ours, theirs)
+    assert all(jax.tree_util.tree_leaves(same))
 
 
 @pytest.fixture(scope="module")

@@ -249,7 +249,7 @@ def train(
     `config.cluster.ray` the actors are Ray actors that build their tasks from the config."""
     run_dir = Path(config.run_dir)
     check_run_dir(run_dir, config, resume)
-    if config.low_level_from is not None and not Path(config.low_level_from).exists():
+    if config.low_level_from is not None and not resolve_run(config.low_level_from).exists():
         where = f"--low-level-from {config.low_level_from}"
         raise RunError(where, "no such run directory or checkpoint file")
     on_ray = config.cluster.ray is not None

@@ -110,10 +110,12 @@ class VMPOConfig:
     learn by V-MPO alone, as does a weight of 0 (the paper's recipe). On the deepmimic data the
     teacher alone tracks 66% of the whole clips (57% without feedback), more than either V-MPO or
     PPO reached in an hour from scratch (BENCHMARKS.md)."""
-    imitation_updates: int = 10_000
+    imitation_updates: int = 0
     """Learner steps over which the imitation weight decays linearly to 0, leaving the reward to
-    improve on the teacher (0: it never decays). 10,000 steps of [8, 64] batches are 5.1M
-    environment steps."""
+    improve on the teacher (0, the default: it never decays). 10,000 steps of [8, 64] batches are
+    5.1M environment steps. Measured (BENCHMARKS.md, "Shipped skills"): decaying over 10,000
+    steps, the whole-clip tracked fraction fell from 0.61 to 0.44 by 6M env steps as the policy
+    left the teacher; held constant it stayed at 0.56-0.62."""
 
     def __post_init__(self) -> None:
         require_finite(self)
