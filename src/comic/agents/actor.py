@@ -3,6 +3,11 @@
 The batch's rows are the tasks' environments, task after task (one task, or several sharing the
 low level: `AgentSpec.tasks`). Each step, every task's high level gives z for its rows, the shared
 low level gives the actions of all rows at once, and each task steps its own rows.
+
+`Actor` keeps the unroll on the host (numpy buffers; the tasks' arrays are numpy). `DeviceActor`,
+for tasks whose arrays are JAX arrays on a device (`on_device`: the warp tracking task), keeps the
+whole unroll there: the same policy step and the same per-step record (`transition`), with device
+buffers and the episode figures summed on the device (`make_actor` picks one).
 """
 
 from __future__ import annotations
@@ -12,7 +17,7 @@ import functools
 import time
 import warnings
 from collections.abc import Callable
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -101,16 +106,18 @@ def agent_functions(
 
 @dataclasses.dataclass
 class ActorState:
-    """What the actor carries between unrolls (all numpy; checkpointed)."""
+    """What the actor carries between unrolls (checkpointed): numpy arrays, or, for `DeviceActor`,
+    JAX arrays on the device."""
 
-    key: np.ndarray
-    carry: tuple[np.ndarray, ...]
+    key: Any
+    """The policy's JAX key as its key data."""
+    carry: tuple[Any, ...]
     timestep: dict[str, TimeStep]
     """Task -> its latest `TimeStep`."""
-    first: np.ndarray
+    first: Any
     """[B] bool: timestep.obs starts an episode."""
-    episode_return: np.ndarray
-    episode_length: np.ndarray
+    episode_return: Any
+    episode_length: Any
 
 
 @dataclasses.dataclass
@@ -125,6 +132,10 @@ class UnrollStats:
     episode_lengths: list[float] = dataclasses.field(default_factory=list)
     physics_s: float = 0.0
     inference_s: float = 0.0
+    episode_totals: tuple[Any, Any, Any] | None = None
+    """A device unroll's ended episodes as (count, sum of returns, sum of lengths) instead of the
+    two lists; its `reward_sum`, `term_sums` and these are JAX scalars on the device until the
+    metrics row reads them (`comic.agents.metrics.read_figures`)."""
 
 
 def term_keys(spec: AgentSpec) -> tuple[str, ...]:
@@ -134,9 +145,14 @@ def term_keys(spec: AgentSpec) -> tuple[str, ...]:
     return tuple(f"{t.name}/{k}" for t in spec.tasks for k in t.reward_terms)
 
 
+def stack_terms(reward_terms: dict[str, Any], terms: tuple[str, ...], xp: Any = np) -> Any:
+    """The terms' contributions as one float32 array [B, K] (numpy, or `xp` = jax.numpy)."""
+    return xp.stack([xp.asarray(reward_terms[k], xp.float32) for k in terms], axis=-1)
+
+
 def reward_contributions(ts: TimeStep, terms: tuple[str, ...], name: str = "task") -> np.ndarray:
     """Each term's contribution to the reward, [B, K]; they must sum to the reward."""
-    r = np.stack([np.asarray(ts.reward_terms[k], np.float32) for k in terms], axis=-1)
+    r = stack_terms(ts.reward_terms, terms)
     if not np.allclose(r.sum(-1), ts.reward, atol=1e-4):
         raise ValueError(
             f"the reward of task {name!r} is not the sum of its reward terms {terms}: the terms "
@@ -157,6 +173,12 @@ class Actor:
         self.rows = {n: task.num_envs for n, task in self.tasks.items()}
         self.num_envs = sum(self.rows.values())
         self.shapes = {n: obs_shapes(task) for n, task in self.tasks.items()}
+        self.next_groups = {
+            n: tuple(g for g, gs in task.obs_spec.items() if LEARNER not in gs.roles)
+            for n, task in self.tasks.items()
+        }
+        """Task -> the groups a trajectory's next_obs keeps (learner groups are read at the step's
+        own state only)."""
         self.groups = policy_groups(spec)
         self.terms = {t.name: t.reward_terms for t in spec.tasks}
         self.term_keys = term_keys(spec)
@@ -196,10 +218,8 @@ class Actor:
             t2 = time.perf_counter()
             stats.inference_s += t1 - t0
             stats.physics_s += t2 - t1
-            buf.record(t, obs, nts, action, np.asarray(eps), np.asarray(z), first)
-            done = np.concatenate([np.asarray(s.terminated) | np.asarray(s.truncated)
-                                   for s in nts.values()])  # fmt: skip
-            reward = np.concatenate([s.reward for s in nts.values()])
+            buf.record(t, transition(self, obs, nts, action, np.asarray(eps), np.asarray(z), first))
+            done, reward = done_and_reward(nts)
             ep_ret += reward
             ep_len += 1
             stats.reward_sum += float(np.sum(reward))
@@ -305,56 +325,237 @@ def _flat(shape: tuple[int, ...]) -> int:
     return int(np.prod(shape)) if shape else 1
 
 
+def transition(
+    actor: Actor,
+    obs: dict[str, dict[str, Any]],
+    nts: dict[str, TimeStep],
+    action: Any,
+    eps: Any,
+    z: Any,
+    first: Any,
+    xp: Any = np,
+) -> Trajectory:
+    """One step's record, a `Trajectory` without its T axis (and no carry), float32: the
+    observations `obs` {task: {group: [B_k, size]}} the policy saw, what the tasks' `TimeStep`s
+    `nts` of the step say, the action [B, A], eps and z [B, D] and `first` [B]. numpy on the host
+    (the reward terms checked to sum to the reward), or `xp` = jax.numpy under jit."""
+    f32 = xp.float32
+
+    def rewards(name: str, s: TimeStep) -> Any:
+        if xp is np:
+            return reward_contributions(s, actor.terms[name], name)
+        return stack_terms(s.reward_terms, actor.terms[name], xp)
+
+    final = {
+        n: flatten_obs({g: s.final_obs[g] for g in actor.next_groups[n]}, actor.shapes[n])
+        for n, s in nts.items()
+    }
+    return Trajectory(
+        obs={n: {g: xp.asarray(obs[n][g], f32) for g in actor.tasks[n].obs_spec} for n in nts},
+        next_obs={n: {g: xp.asarray(v, f32) for g, v in final[n].items()} for n in nts},
+        reward_terms={n: rewards(n, s) for n, s in nts.items()},
+        terminated={n: xp.asarray(s.terminated, f32) for n, s in nts.items()},
+        truncated={n: xp.asarray(s.truncated, f32) for n, s in nts.items()},
+        action=xp.asarray(action, f32),
+        latent_noise=xp.asarray(eps, f32),
+        latent=xp.asarray(z, f32),
+        first=xp.asarray(first, f32),
+        carry=(),
+    )
+
+
+def done_and_reward(nts: dict[str, TimeStep], xp: Any = np) -> tuple[Any, Any]:
+    """The batch's [B] episode ends (terminated or truncated) and rewards of the tasks' steps."""
+    done = xp.concatenate([xp.asarray(s.terminated) | xp.asarray(s.truncated)
+                           for s in nts.values()])  # fmt: skip
+    return done, xp.concatenate([s.reward for s in nts.values()])
+
+
 class _Buffers:
-    """The numpy arrays an unroll is written into."""
+    """The numpy arrays an unroll is written into: a `Trajectory` of [T, B, ...] (no carry)."""
 
     def __init__(self, actor: Actor, length: int):
-        self.actor = actor
         b, spec = actor.num_envs, actor.networks.spec
-        self.obs = {
+        obs = {
             n: {g: np.zeros((length, actor.rows[n], _flat(gs.shape)), np.float32)
                 for g, gs in actor.tasks[n].obs_spec.items()}
             for n in actor.tasks
         }  # fmt: skip
-        self.next_obs = {
-            n: {g: np.zeros_like(v) for g, v in groups.items()
-                if LEARNER not in actor.tasks[n].obs_spec[g].roles}
-            for n, groups in self.obs.items()
-        }  # fmt: skip
-        self.rewards = {
+        next_obs = {
+            n: {g: np.zeros_like(obs[n][g]) for g in actor.next_groups[n]} for n in actor.tasks
+        }
+        rewards = {
             n: np.zeros((length, actor.rows[n], len(actor.terms[n])), np.float32)
             for n in actor.tasks
         }
-        self.terminated = {n: np.zeros((length, actor.rows[n]), np.float32) for n in actor.tasks}
-        self.truncated = {n: np.zeros((length, actor.rows[n]), np.float32) for n in actor.tasks}
-        self.action = np.zeros((length, b, spec.action_size), np.float32)
         d = actor.networks.config.latent_size
-        self.eps = np.zeros((length, b, d), np.float32)
-        self.z = np.zeros((length, b, d), np.float32)
-        self.first = np.zeros((length, b), np.float32)
+        self.steps = Trajectory(
+            obs=obs,
+            next_obs=next_obs,
+            reward_terms=rewards,
+            terminated={n: np.zeros((length, actor.rows[n]), np.float32) for n in actor.tasks},
+            truncated={n: np.zeros((length, actor.rows[n]), np.float32) for n in actor.tasks},
+            action=np.zeros((length, b, spec.action_size), np.float32),
+            latent_noise=np.zeros((length, b, d), np.float32),
+            latent=np.zeros((length, b, d), np.float32),
+            first=np.zeros((length, b), np.float32),
+            carry=(),
+        )
 
-    def record(self, t, obs, nts, action, eps, z, first) -> None:
-        a = self.actor
-        for n, s in nts.items():
-            for g in self.obs[n]:
-                self.obs[n][g][t] = obs[n][g]
-            for g, v in flatten_obs(s.final_obs, a.shapes[n]).items():
-                if g in self.next_obs[n]:
-                    self.next_obs[n][g][t] = v
-            self.rewards[n][t] = reward_contributions(s, a.terms[n], n)
-            self.terminated[n][t], self.truncated[n][t] = s.terminated, s.truncated
-        self.action[t], self.eps[t], self.z[t], self.first[t] = action, eps, z, first
+    def record(self, t: int, step: Trajectory) -> None:
+        """Write the one-step record `step` (`transition`) at time `t`."""
+        jax.tree_util.tree_map(lambda buf, value: buf.__setitem__(t, value), self.steps, step)
 
     def trajectory(self, carry0: Any) -> Trajectory:
-        return Trajectory(
-            obs=self.obs,
-            next_obs=self.next_obs,
-            reward_terms=self.rewards,
-            terminated=self.terminated,
-            truncated=self.truncated,
-            action=self.action,
-            latent_noise=self.eps,
-            latent=self.z,
-            first=self.first,
-            carry=carry0,
+        return self.steps._replace(carry=carry0)
+
+
+# ---------------------------------------------------------------------------------------------
+# The unroll on a device: tasks whose arrays are JAX arrays there (the warp tracking task).
+# ---------------------------------------------------------------------------------------------
+
+
+def on_device(task: BatchedTask) -> bool:
+    """Whether `task` takes and returns JAX arrays on a device (its `on_device` attribute)."""
+    return bool(getattr(task, "on_device", False))
+
+
+def make_actor(networks: Networks, tasks: BatchedTask | dict[str, BatchedTask]) -> Actor:
+    """A `DeviceActor` where every task's arrays live on a device, else an `Actor`."""
+    every = tasks.values() if isinstance(tasks, dict) else [tasks]
+    cls = DeviceActor if all(on_device(t) for t in every) else Actor
+    return cls(networks, tasks)
+
+
+class DeviceSums(NamedTuple):
+    """A device unroll's running figures (JAX scalars on the device)."""
+
+    reward: Any
+    terms: dict[str, Any]
+    """`term_key` -> the term's sum."""
+    episodes: Any
+    """Episodes that ended."""
+    episode_return: Any
+    """Sum of their returns."""
+    episode_length: Any
+    """Sum of their lengths."""
+
+
+class DeviceActor(Actor):
+    """`Actor` for tasks whose arrays are JAX arrays on a device: the unroll stays there. The
+    observations go to the jitted policy step and its actions to the tasks without leaving the
+    device, each step's record (`transition`) and the episode bookkeeping are one jitted function,
+    the trajectory is their records stacked (device arrays, which the learner takes as they are),
+    and the episode figures are summed on the device (`UnrollStats.episode_totals`), read once per
+    metrics row. What goes to the host per step is only what the tasks themselves read (the warp
+    tracking task: whether any environment restarts). The state's arrays are device arrays too."""
+
+    def __init__(self, networks: Networks, tasks: BatchedTask | dict[str, BatchedTask]):
+        super().__init__(networks, tasks)
+        if not all(on_device(t) for t in self.tasks.values()):
+            raise ValueError("a DeviceActor's tasks must all be on a device (on_device)")
+        cuts = [int(c) for c in np.cumsum(list(self.rows.values()))[:-1]]
+        step = self._step
+
+        def act(params: Params, obs_stats: ObsStats, obs: dict, carry: Any, first: Any, key: Any):
+            """The policy step, and each task's rows of the clipped action."""
+            action, eps, z, carry, key = step(params, obs_stats, obs, carry, first, key)
+            return action, eps, z, carry, key, jnp.split(jnp.clip(action, -1.0, 1.0), cuts)
+
+        self._act = jax.jit(act)
+        self._record = jax.jit(self._record_step)
+        self._no_sums = jax.jit(
+            lambda: DeviceSums(
+                jnp.zeros(()), {k: jnp.zeros(()) for k in self.term_keys},
+                jnp.zeros((), jnp.int32), jnp.zeros(()), jnp.zeros((), jnp.int32),
+            )
+        )  # fmt: skip
+
+    def initial_state(self, seed: int) -> ActorState:
+        s = super().initial_state(seed)
+        ret, length = s.episode_return.astype(np.float32), s.episode_length.astype(np.int32)
+        return self.to_device(dataclasses.replace(s, episode_return=ret, episode_length=length))
+
+    def to_device(self, state: ActorState) -> ActorState:
+        """`state` with its arrays on the device (one restored from a checkpoint is numpy; one
+        already there stays as it is)."""
+        return ActorState(**{k: jax.device_put(v) for k, v in vars(state).items()})
+
+    def _record_step(
+        self,
+        obs: dict[str, dict[str, Any]],
+        nts: dict[str, TimeStep],
+        action: Any,
+        eps: Any,
+        z: Any,
+        first: Any,
+        episodes: tuple[Any, Any],
+        sums: DeviceSums,
+    ) -> tuple[Trajectory, tuple[Any, Any], DeviceSums, Any]:
+        """The step's record, the episodes' running (return, length) [B], the unroll's sums and
+        the next step's `first` [B] (jitted; `Actor.unroll`'s bookkeeping)."""
+        record = transition(self, obs, nts, action, eps, z, first, jnp)
+        done, reward = done_and_reward(nts, jnp)
+        ret, length = episodes[0] + reward, episodes[1] + 1
+        term_sums = jnp.concatenate([record.reward_terms[n].sum(0) for n in self.tasks])
+        sums = DeviceSums(
+            reward=sums.reward + reward.sum(),
+            terms={k: sums.terms[k] + term_sums[i] for i, k in enumerate(self.term_keys)},
+            episodes=sums.episodes + done.sum(),
+            episode_return=sums.episode_return + jnp.where(done, ret, 0.0).sum(),
+            episode_length=sums.episode_length + jnp.where(done, length, 0).sum(),
         )
+        episodes = (jnp.where(done, 0.0, ret), jnp.where(done, 0, length))
+        return record, episodes, sums, done
+
+    def unroll(
+        self, params: Params, obs_stats: ObsStats, state: ActorState, length: int
+    ) -> tuple[Trajectory, ActorState, UnrollStats]:
+        """Step all environments `length` times; the trajectory's leaves, the new state's and the
+        figures' sums are JAX arrays on the device."""
+        state = self.to_device(state)
+        key = jax.random.wrap_key_data(state.key)
+        carry, ts, first = state.carry, dict(state.timestep), state.first
+        episodes = (state.episode_return, state.episode_length)
+        sums = self._no_sums()
+        records = []
+        physics_s = inference_s = 0.0
+        for _ in range(length):
+            obs = {n: flatten_obs(ts[n].obs, self.shapes[n]) for n in self.tasks}
+            policy_obs = {n: {g: obs[n][g] for g in self.groups[n]} for n in self.tasks}
+            t0 = time.perf_counter()
+            action, eps, z, carry, key, actions = self._act(
+                params, obs_stats, policy_obs, carry, first, key
+            )
+            jax.block_until_ready(actions)  # a wait, not a copy: times the policy apart
+            t1 = time.perf_counter()
+            nts = {
+                n: task.step(a) for (n, task), a in zip(self.tasks.items(), actions, strict=True)
+            }
+            t2 = time.perf_counter()
+            inference_s += t1 - t0
+            physics_s += t2 - t1
+            steps = {n: s._replace(obs={}, info={}) for n, s in nts.items()}  # what is recorded
+            record, episodes, sums, first = self._record(
+                obs, steps, action, eps, z, first, episodes, sums
+            )
+            records.append(record)
+            ts = nts
+        traj = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *records)
+        stats = UnrollStats(
+            reward_sum=sums.reward,
+            steps=length * self.num_envs,
+            term_sums=dict(sums.terms),
+            physics_s=physics_s,
+            inference_s=inference_s,
+            episode_totals=(sums.episodes, sums.episode_return, sums.episode_length),
+        )
+        new_state = ActorState(
+            key=jax.random.key_data(key),
+            carry=carry,
+            timestep=ts,
+            first=first,
+            episode_return=episodes[0],
+            episode_length=episodes[1],
+        )
+        return traj._replace(carry=state.carry), new_state, stats

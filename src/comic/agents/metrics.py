@@ -4,12 +4,14 @@ their queues (`comic.agents.distributed`)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import jax
 import numpy as np
 
 from comic.agents.actor import UnrollStats
@@ -85,6 +87,31 @@ def accumulate(
         window["source"].append(source or {})
 
 
+def read_figures(stats: list[UnrollStats]) -> list[UnrollStats]:
+    """`stats` with their figures as host floats: a device unroll's sums (JAX scalars on the
+    device, `DeviceActor`) are read here, all of a window's in one transfer; a host unroll's are
+    floats already and stay as they are."""
+    read = jax.device_get([(s.reward_sum, s.term_sums, s.episode_totals) for s in stats])
+    out = []
+    for s, (reward, terms, totals) in zip(stats, read, strict=True):
+        if totals is not None:
+            count, returns, lengths = (float(x) for x in totals)
+            totals = (count, returns, lengths)
+        terms = {k: float(v) for k, v in terms.items()}
+        out.append(
+            dataclasses.replace(s, reward_sum=float(reward), term_sums=terms, episode_totals=totals)
+        )
+    return out
+
+
+def _episode_mean(listed: list[float], total: float, counted: float) -> float:
+    """The mean over the episodes a host unroll listed and those a device unroll only counted
+    (`counted` of them, summing to `total`); NaN for none."""
+    if not counted:  # the host path's figure, exactly as it always was
+        return float(np.mean(listed)) if listed else math.nan
+    return (sum(listed) + total) / (len(listed) + counted)
+
+
 def window_row(
     window: dict[str, Any],
     terms: tuple[str, ...],
@@ -96,10 +123,12 @@ def window_row(
     summarise: Summarise | None = None,
 ) -> dict[str, Any]:
     """One row of metrics.csv from the updates of `window`."""
-    stats: list[UnrollStats] = window["stats"]
+    stats = read_figures(window["stats"])
     steps = sum(s.steps for s in stats)
     lengths = [x for s in stats for x in s.episode_lengths]
     returns = [x for s in stats for x in s.episode_returns]
+    totals = [s.episode_totals for s in stats if s.episode_totals is not None]
+    counted = sum(t[0] for t in totals)
     elapsed = max(time.perf_counter() - window["t0"], 1e-9)
     physics, inference = sum(s.physics_s for s in stats), sum(s.inference_s for s in stats)
     row: dict[str, Any] = {
@@ -108,9 +137,9 @@ def window_row(
         "wall_s": wall,
         "steps_per_s": steps / elapsed,
         "reward_per_step": sum(s.reward_sum for s in stats) / max(steps, 1),
-        "episode_length": float(np.mean(lengths)) if lengths else math.nan,
-        "episode_return": float(np.mean(returns)) if returns else math.nan,
-        "episodes": len(lengths),
+        "episode_length": _episode_mean(lengths, sum(t[2] for t in totals), counted),
+        "episode_return": _episode_mean(returns, sum(t[1] for t in totals), counted),
+        "episodes": len(lengths) + int(counted),
         "time/physics_frac": physics / elapsed,
         "time/inference_frac": inference / elapsed,
         "time/learn_frac": window["learn_s"] / elapsed,

@@ -35,11 +35,11 @@ import numpy as np
 from flax import serialization
 
 from comic.agents.actor import (
-    Actor,
     Actors,
     AgentFunctions,
     LocalActors,
     agent_functions,
+    make_actor,
     restore_actor,
 )
 from comic.agents.checkpoints import (
@@ -321,7 +321,7 @@ def _local(
     if total != config.num_envs:
         raise ValueError(f"task has {total} environments, config.num_envs is {config.num_envs}")
     fns, state, progress = _learner(config, spec_from_tasks(tasks), ck, where)
-    actor = Actor(fns.networks, tasks)
+    actor = make_actor(fns.networks, tasks)  # on the device where the tasks are (warp)
     if ck is not None:
         actor_state = restore_actor(ck, actor, config.seed, str(where))
     else:

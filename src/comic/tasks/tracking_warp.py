@@ -9,7 +9,9 @@ draws). The math is the CPU task's own functions (`comic.tasks.reference`, `comi
 observables table, `comic.tasks.rewards`) called on float32 JAX arrays inside `jax.jit`; the
 observation spec, layout and clip bookkeeping come from a one-environment CPU twin, so the two
 backends cannot drift apart. Steps return JAX arrays on the device: nothing is copied to the host
-but one boolean per step (whether any environment resets).
+but one count per step (whether any environment restarts), so `comic.agents.actor.DeviceActor`
+keeps a training unroll on the device. `get_state`/`set_state` snapshot the worlds, the episodes
+and the key for checkpoints: a resumed run continues exactly.
 """
 
 from __future__ import annotations
@@ -49,6 +51,8 @@ class WarpTrackingTask:
 
     name = "tracking"
     backend = "warp"
+    on_device = True
+    """Steps take and return JAX arrays on the device (`comic.agents.actor.on_device`)."""
     reward_terms: tuple[str, ...] = rewards.REWARD_TERMS
 
     def __init__(
@@ -173,6 +177,50 @@ class WarpTrackingTask:
         self.sim.reset(mask, qpos, qvel)
         return self._after_reset(ep, self.sim.state(), mask)
 
+    # ------------------------------------------------------------------------------ snapshots
+
+    def get_state(self) -> dict:
+        """Everything the next steps depend on, as numpy arrays: the worlds' physics (qpos, qvel,
+        act, time and the solver warm-start), the episodes (clip, step, start, previous-step
+        features, observations) and the JAX key of the restarts. `set_state` on a task built from
+        the same config continues exactly."""
+        if self._ep is None:
+            raise RuntimeError("call reset(seed) first")
+        s, ep = self.sim.state(), self._ep
+        pos, quat, joints = ep.prev
+        physics = {"qpos": s.qpos, "qvel": s.qvel, "act": s.act, "time": s.time,
+                   "warmstart": self.sim.warmstart()}  # fmt: skip
+        episodes = {"clip_index": ep.clip_index, "time_step": ep.time_step,
+                    "start_step": ep.start_step, "prev_root_pos": pos, "prev_root_quat": quat,
+                    "prev_joints": joints, "key": jax.random.key_data(ep.key)}  # fmt: skip
+        return {
+            "physics": jax.device_get(physics),
+            "episodes": jax.device_get(episodes),
+            "obs": jax.device_get(ep.obs),
+            "faults_total": self.faults_total,
+        }
+
+    def set_state(self, state: dict) -> None:
+        """Continue from a `get_state` snapshot."""
+        physics, episodes = state["physics"], state["episodes"]
+        if np.shape(physics["qpos"]) != (self.num_envs, self.body.nq):
+            raise ValueError(
+                f"snapshot holds {np.shape(physics['qpos'])[0]} environments; this task has "
+                f"{self.num_envs}"
+            )
+        p = {k: jnp.asarray(v) for k, v in physics.items()}
+        self.sim.set_state(p["qpos"], p["qvel"], p["act"], p["time"], p["warmstart"])
+        e = {k: jnp.asarray(v) for k, v in episodes.items()}
+        self._ep = Episodes(
+            clip_index=e["clip_index"],
+            time_step=e["time_step"],
+            start_step=e["start_step"],
+            prev=(e["prev_root_pos"], e["prev_root_quat"], e["prev_joints"]),
+            obs={g: jnp.asarray(v) for g, v in state["obs"].items()},
+            key=jax.random.wrap_key_data(e["key"]),
+        )
+        self.faults_total = int(state["faults_total"])
+
     # ---------------------------------------------------------------------------------- steps
 
     def step(self, action: Any) -> TimeStep:
@@ -187,7 +235,9 @@ class WarpTrackingTask:
         self.sim.step(action, self.n_substeps)
         ep, out, restart = self._after_step(self._ep, self.sim.state(), self.sim.overflow())
         done, qpos, qvel, counts = restart
-        n_done, n_faults = np.asarray(counts)  # the only values read on the host
+        # the only values read on the host (allowed where a test forbids every other transfer)
+        with jax.transfer_guard_device_to_host("allow"):
+            n_done, n_faults = np.asarray(counts)
         if n_done:
             ep = self._restart(ep, done, qpos, qvel)
         self._ep = ep
