@@ -53,9 +53,8 @@ def test_device_actor_records_the_host_actors_trajectories(warp_task, policy):
     """Same seed, same parameters: the same policy step on the same observations draws the same
     actions, so the two actors' trajectories and episode figures agree (float32)."""
     nets, params, stats0 = policy
-    host, device = ac.make_actor(nets, {"tracking": warp_task}), ac.DeviceActor(nets, warp_task)
-    assert type(host) is ac.DeviceActor  # the warp task's rows are on the device
-    host = ac.Actor(nets, warp_task)
+    assert type(ac.make_actor(nets, warp_task)) is ac.DeviceActor  # what `comic train` picks
+    host, device = ac.Actor(nets, warp_task), ac.DeviceActor(nets, warp_task)
     h_traj, _, h_stats = host.unroll(params, stats0, host.initial_state(5), T)
     d_traj, d_state, d_stats = device.unroll(params, stats0, device.initial_state(5), T)
     done = h_traj.terminated["tracking"] + h_traj.truncated["tracking"]

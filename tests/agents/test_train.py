@@ -364,6 +364,31 @@ def test_episode_figures_by_hand():
     )
 
 
+def test_metrics_row_of_device_sums_by_hand():
+    """A device unroll's figures (JAX scalars: ended episodes counted and summed, not listed) give
+    the row a host unroll's lists would: means over the window's episodes, per-step sums."""
+    import jax.numpy as jnp
+
+    from comic.agents.metrics import metric_columns, new_window, window_row
+    from comic.agents.vmpo import Diagnostics
+
+    f = jnp.float32
+    device = ac.UnrollStats(
+        reward_sum=f(6.0), steps=8, term_sums={"a": f(2.0)}, episode_totals=(2, f(3.0), 10)
+    )
+    host = ac.UnrollStats(
+        reward_sum=2.0, steps=8, term_sums={"a": 1.0}, episode_returns=[3.0], episode_lengths=[4]
+    )
+    columns = metric_columns(("a",), [])
+    window = new_window() | {
+        "stats": [device, host],
+        "diag": [Diagnostics(*[0.0] * len(Diagnostics._fields))],
+    }
+    row = window_row(window, ("a",), columns, 16, 2, 1.0, {})
+    assert (row["episodes"], row["episode_length"], row["episode_return"]) == (3, 14 / 3, 2.0)
+    assert (row["reward_per_step"], row["reward/a"]) == (0.5, 3 / 16)
+
+
 def test_run_episodes_counts_each_env_until_its_episode_ends():
     """Toy episodes end at the step limit of the task; per env, the return is the sum of the
     rewards of its own steps and nothing after its end."""
