@@ -8,7 +8,9 @@ Figures, each named in the last line's JSON:
   qpos, reward, termination error);
 - env steps/s of the warp tracking task (physics, observations, rewards and resets on the device)
   and of its physics alone, at each of `--sizes` worlds, beside the CPU task at `--cpu-sizes`;
-- end-to-end `comic train --backend warp` env steps/s (`--train-envs`, `--train-steps`);
+- end-to-end `comic train --backend warp` env steps/s (`--train-envs`, `--train-steps`), with the
+  device actor (the unroll on the device, as `comic train` runs) and, with `--host-actor` too, the
+  host actor (numpy buffers, the actions and observations copied each step);
 - with `--run RUN`: that run's mean policy on whole clips (the fraction of each clip tracked), on the
   exact CPU task, on the CPU task with noslip off and on the warp backend.
 
@@ -26,6 +28,7 @@ import json
 import statistics
 import tempfile
 import time
+from contextlib import nullcontext
 
 import numpy as np
 
@@ -109,10 +112,14 @@ def env_figures(sizes, cpu_sizes, steps: int, device: str | None) -> dict[str, f
     return out
 
 
-def train_figures(num_envs: int, steps: int) -> dict[str, float]:
-    """End-to-end `comic train --backend warp` env steps/s (metrics.csv after the first rows)."""
+def train_figures(num_envs: int, steps: int, host_actor: bool = False) -> dict[str, float]:
+    """End-to-end `comic train --backend warp` env steps/s (metrics.csv after the first rows), with
+    the device actor `comic train` picks, or with `host_actor` the host one."""
     import csv
+    from unittest import mock
 
+    from comic.agents import train as train_module
+    from comic.agents.actor import Actor
     from comic.agents.config import TrainConfig
     from comic.agents.train import train
     from comic.tasks.tracking import TrackingTaskConfig
@@ -128,12 +135,14 @@ def train_figures(num_envs: int, steps: int) -> dict[str, float]:
             progress=False,
         )
         t0 = time.perf_counter()
-        train(config)
+        with mock.patch.object(train_module, "make_actor", Actor) if host_actor else nullcontext():
+            train(config)
         wall = time.perf_counter() - t0
         with open(f"{d}/metrics.csv") as f:
             rows = list(csv.DictReader(f))[1:]  # the first row holds the compiles
     sps = [float(r["steps_per_s"]) for r in rows] or [float("nan")]
-    return {"train/warp_steps_per_s": statistics.median(sps), "train/wall_s": wall}
+    name = "train/warp_host_actor" if host_actor else "train/warp"
+    return {f"{name}_steps_per_s": statistics.median(sps), f"{name}_wall_s": wall}
 
 
 def policy_figures(run: str) -> dict[str, float]:
@@ -167,6 +176,9 @@ def main() -> None:
     p.add_argument("--fidelity-steps", type=int, default=5)
     p.add_argument("--train-envs", type=int, default=4096)
     p.add_argument("--train-steps", type=int, default=0, help="0: no end-to-end training figure")
+    p.add_argument(
+        "--host-actor", action="store_true", help="also train with the host actor (the old one)"
+    )
     p.add_argument("--run", default=None, help="a run directory whose policy to evaluate")
     a = p.parse_args()
     from comic.sim import mjwarp
@@ -181,6 +193,8 @@ def main() -> None:
     figures |= env_figures(sizes, a.cpu_sizes, a.steps, device)
     if a.train_steps:
         figures |= train_figures(a.train_envs, a.train_steps)
+        if a.host_actor:
+            figures |= train_figures(a.train_envs, a.train_steps, host_actor=True)
     if a.run:
         figures |= policy_figures(a.run)
     for k, v in figures.items():
