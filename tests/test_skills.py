@@ -54,8 +54,7 @@ def test_transfer_runs_over_the_pretrained_skills(tmp_path, capsys):
     ours = ckpt.load_checkpoint(ckpt.latest_checkpoint(run))["train_state"].params["low_level"]
     (shipped,) = ckpt.checkpoint_files(skills.PRETRAINED)
     theirs = ckpt.load_checkpoint(shipped)["train_state"].params["low_level"]
-    same = jax.tree_util.tree_map(np.array_equal, ours, theirs)
-    assert all(jax.tree_util.tree_leaves(same))
+    jax.tree_util.tree_map(np.testing.assert_array_equal, ours, theirs)
 
 
 @pytest.fixture(scope="module")
@@ -104,8 +103,6 @@ def test_exported_skills_act_as_the_run_does(exported):
     assert ckpt.latest_checkpoint(out).stat().st_size < ckpt.latest_checkpoint(run).stat().st_size
     # a fresh run whose low level comes from the exported skills gets the run's low level
     import dataclasses
-
-    import jax
 
     from comic.agents.actor import agent_functions
     from comic.agents.spec import init_obs_stats, spec_from_task
