@@ -13,7 +13,9 @@
   minutes of wall clock each: over RUN's frozen skills, over untrained skills, and from scratch
   (`--variants` picks some); the evaluation's return per episode against wall-clock time, a PNG and
   the final figures. A run directory that exists is resumed, so a comparison can be lengthened
-  sitting by sitting: M more minutes each time.
+  sitting by sitting: M more minutes each time;
+- `curves [--task go_to_target|gaps]`: the same figures and PNG from the run directories as they
+  are, training nothing (after variants were run by separate commands, e.g. side by side).
 
 The last printed line is a JSON object of the figures.
 """
@@ -266,7 +268,8 @@ def _at(curve: list[tuple[float, float, float]], wall: float) -> float:
     return before[-1] if before else float("nan")
 
 
-def run_learning(args) -> dict[str, float]:
+def run_learning(args, train: bool = True) -> dict[str, float]:
+    """Train each variant for `args.minutes` (unless not `train`), then its figures and the PNG."""
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     figures: dict[str, float] = {}
@@ -274,13 +277,16 @@ def run_learning(args) -> dict[str, float]:
     for name in args.variants:
         extra = VARIANTS[name]
         runs = [out / f"{args.task}_{name}_seed{s}" for s in args.seeds]
-        cmds = [_command(r, args, extra, s) for r, s in zip(runs, args.seeds, strict=True)]
-        _run_for(cmds, [out / f"{r.name}.log" for r in runs], args.minutes)
+        if train:
+            cmds = [_command(r, args, extra, s) for r, s in zip(runs, args.seeds, strict=True)]
+            _run_for(cmds, [out / f"{r.name}.log" for r in runs], args.minutes)
         curves[name] = [_curve(r) for r in runs]
         wall = min((c[-1][0] for c in curves[name] if c), default=0.0)
         finals = np.array([_at(c, wall) for c in curves[name]])
-        mean = float(np.nanmean(finals)) if np.isfinite(finals).any() else float("nan")
-        se = float(np.nanstd(finals, ddof=1) / np.sqrt(len(finals))) if len(finals) > 1 else 0.0
+        finite = finals[np.isfinite(finals)]
+        mean = float(finite.mean()) if finite.size else float("nan")
+        # over the seeds evaluated by then; undefined (nan) for fewer than two
+        se = float(finite.std(ddof=1) / np.sqrt(finite.size)) if finite.size > 1 else float("nan")
         print(f"{name:10s} return at {wall:.0f} s: {mean:.3f} +- {se:.3f} "
               f"(seeds {list(args.seeds)}: {np.round(finals, 3).tolist()})", flush=True)  # fmt: skip
         figures |= {f"{name}_eval_return": mean, f"{name}_eval_return_se": se}
@@ -312,7 +318,7 @@ def _plot(curves: dict, path: Path, task: str) -> None:
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument(
-        "part", choices=("speed", "explore", "learning", "all"), nargs="?", default="all"
+        "part", choices=("speed", "explore", "learning", "curves", "all"), nargs="?", default="all"
     )
     p.add_argument("--skills", default=None, help="a run of comic train (explore, learning)")
     p.add_argument("--num-envs", type=int, default=64)
@@ -335,6 +341,8 @@ def main(argv: list[str] | None = None) -> None:
         figures |= run_explore(args)
     if args.part == "learning" or (args.part == "all" and args.skills):
         figures |= run_learning(args)
+    if args.part == "curves":
+        figures |= run_learning(args, train=False)
     print_figures(figures)
 
 
