@@ -12,7 +12,8 @@
 - `learning --skills RUN --minutes M [--task go_to_target|gaps]`: `comic transfer` on the task for M
   minutes of wall clock each: over RUN's frozen skills, over untrained skills, and from scratch
   (`--variants` picks some); the evaluation's return per episode against wall-clock time, a PNG and
-  the final figures. A run directory that exists is resumed, so a comparison can be lengthened
+  the final figures: for each variant, the mean return of each seed's evaluations in the second
+  half of the wall clock all its seeds reached, then the mean and standard error over seeds. A run directory that exists is resumed, so a comparison can be lengthened
   sitting by sitting: M more minutes each time;
 - `curves [--task go_to_target|gaps]`: the same figures and PNG from the run directories as they
   are, training nothing (after variants were run by separate commands, e.g. side by side).
@@ -262,10 +263,11 @@ def _run_for(cmds: list[list[str]], logs: list[Path], minutes: float) -> None:
         proc.wait()
 
 
-def _at(curve: list[tuple[float, float, float]], wall: float) -> float:
-    """The return of the last evaluation at or before `wall` seconds (nan if none)."""
-    before = [c[1] for c in curve if c[0] <= wall]
-    return before[-1] if before else float("nan")
+def _late_mean(curve: list[tuple[float, float, float]], wall: float) -> float:
+    """The mean return of the evaluations in the second half of the first `wall` seconds (nan if
+    none): one evaluation of 16 episodes is noisy, and the second half is where runs compare."""
+    late = [c[1] for c in curve if wall / 2 <= c[0] <= wall]
+    return float(np.mean(late)) if late else float("nan")
 
 
 def run_learning(args, train: bool = True) -> dict[str, float]:
@@ -282,12 +284,12 @@ def run_learning(args, train: bool = True) -> dict[str, float]:
             _run_for(cmds, [out / f"{r.name}.log" for r in runs], args.minutes)
         curves[name] = [_curve(r) for r in runs]
         wall = min((c[-1][0] for c in curves[name] if c), default=0.0)
-        finals = np.array([_at(c, wall) for c in curves[name]])
+        finals = np.array([_late_mean(c, wall) for c in curves[name]])
         finite = finals[np.isfinite(finals)]
         mean = float(finite.mean()) if finite.size else float("nan")
         # over the seeds evaluated by then; undefined (nan) for fewer than two
         se = float(finite.std(ddof=1) / np.sqrt(finite.size)) if finite.size > 1 else float("nan")
-        print(f"{name:10s} return at {wall:.0f} s: {mean:.3f} +- {se:.3f} "
+        print(f"{name:10s} return over {wall / 2:.0f}-{wall:.0f} s: {mean:.3f} +- {se:.3f} "
               f"(seeds {list(args.seeds)}: {np.round(finals, 3).tolist()})", flush=True)  # fmt: skip
         figures |= {f"{name}_eval_return": mean, f"{name}_eval_return_se": se}
         figures[f"{name}_wall_s"] = wall
