@@ -12,6 +12,7 @@ could go further).
 
     comic bench planner                                   # all 15 bundled clips, ~7 min on one core
     comic bench planner --clips deepmimic_walk --horizon 12
+    comic bench planner --data deepmimic_loops --clips deepmimic_walk_loop
 """
 
 from __future__ import annotations
@@ -117,12 +118,14 @@ def plan_bundled_clips(
     config: PlannerConfig = PlannerConfig(),
     seed: int = 0,
     verbose: bool = False,
+    data: str = "deepmimic",
 ) -> dict[str, float]:
-    """`plan_clip` on the bundled deepmimic clips `names` (default: all), with 'mean' over them."""
+    """`plan_clip` on the clips `names` (default: all) of `data` (a bundled set or a path), with
+    'mean' over them."""
     from comic.mocap.data import open_library
     from comic.tasks.tracking import TrackingConfig
 
-    lib = open_library("deepmimic")
+    lib = open_library(data)
     names = names or list(lib.names)
     task = TrackingTask(lib, TrackingConfig(num_envs=samples, reference_action=True))
     out: dict[str, float] = {}
@@ -145,9 +148,10 @@ def main() -> None:
     p.add_argument("--horizon", type=int, default=PlannerConfig.horizon)
     p.add_argument("--sigma", type=float, default=PlannerConfig.sigma)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--data", default="deepmimic", help="the clips' data set (e.g. deepmimic_loops)")
     args = p.parse_args()
     config = PlannerConfig(horizon=args.horizon, sigma=args.sigma)
-    out = plan_bundled_clips(args.clips, args.samples, config, args.seed, verbose=True)
+    out = plan_bundled_clips(args.clips, args.samples, config, args.seed, True, args.data)
     print(f"{'mean over clips':28s} tracked {out['mean']:.3f}")
     print_figures(out)
 
