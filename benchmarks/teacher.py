@@ -53,7 +53,8 @@ def trace(clip: str, data: str) -> dict[str, float]:
     import mujoco
 
     from comic.mocap.data import open_library
-    from comic.mocap.rotations import quat_conj, quat_mul, quat_to_rotvec
+    from comic.mocap.rotations import quat_to_rotvec
+    from comic.tasks.rewards import quat_diff
     from comic.tasks.tracking import TrackingConfig, TrackingTask, whole_clip_task
 
     config = TrackingConfig(num_envs=1, nthread=1, reference_action=True)
@@ -63,7 +64,7 @@ def trace(clip: str, data: str) -> dict[str, float]:
     name = {m.actuator(k).name.split("/")[-1]: k for k in range(m.nu)}
     feet = [m.body(f"walker/{side}foot").id for side in "lr"]
     toes = [m.body(f"walker/{side}toes").id for side in "lr"]
-    floor = [g for g in range(m.ngeom) if m.geom_bodyid[g] == 0]
+    floor = {g for g in range(m.ngeom) if m.geom_bodyid[g] == 0}
     ts = task.reset(0)
     rows = []
     print(f"{clip}: step, root height - reference (cm), pitch and roll from the reference (deg), "
@@ -75,7 +76,7 @@ def trace(clip: str, data: str) -> dict[str, float]:
         d.qpos[:], d.qvel[:] = task.sim.qpos[0, : m.nq], task.sim.qvel[0, : m.nv]
         d.act[:] = task.sim.act[0]
         mujoco.mj_forward(m, d)
-        err = np.degrees(quat_to_rotvec(quat_mul(quat_conj(ref[3:7]), d.qpos[3:7])))
+        err = np.degrees(quat_to_rotvec(quat_diff(ref[3:7], d.qpos[3:7])))
         leg = int(d.xpos[feet[1], 2] < d.xpos[feet[0], 2])  # the lower foot's
         side = "lr"[leg]
         k = name[f"{side}tibiarx"]
@@ -86,7 +87,7 @@ def trace(clip: str, data: str) -> dict[str, float]:
         touching = set()
         for c in d.contact[: d.ncon]:
             b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
-            if {c.geom1, c.geom2} & set(floor) and ({b1, b2} & stance):
+            if {c.geom1, c.geom2} & floor and {b1, b2} & stance:
                 continue
             touching.add("-".join(m.body(b).name.split("/")[-1] or "floor" for b in (b1, b2)))
         force = -d.actuator_force[k]

@@ -13,8 +13,9 @@
   minutes of wall clock each: over RUN's frozen skills, over untrained skills, and from scratch
   (`--variants` picks some); the evaluation's return per episode against wall-clock time, a PNG and
   the final figures: for each variant, the mean return of each seed's evaluations in the second
-  half of the wall clock all its seeds reached, then the mean and standard error over seeds. A run directory that exists is resumed, so a comparison can be lengthened
-  sitting by sitting: M more minutes each time;
+  half of the wall clock all its seeds reached, then the mean and standard error over seeds. A
+  run directory that exists is resumed, so a comparison can be lengthened sitting by sitting: M
+  more minutes each time;
 - `curves [--task go_to_target|gaps]`: the same figures and PNG from the run directories as they
   are, training nothing (after variants were run by separate commands, e.g. side by side).
 
