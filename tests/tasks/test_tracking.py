@@ -389,3 +389,31 @@ def test_solver_warmstart_can_be_disabled(lib2020):
     task.reset(seed=0)
     ts = task.step(pd_actions(task))
     assert not ts.info["faults"].any() and np.isfinite(ts.reward).all()
+
+
+def test_hold_start_pose_activations_hold_the_start_pose(lib2020):
+    """With `hold_start_pose` each position actuator's target is its joint's start angle, so by
+    MuJoCo's own force law it pushes with zero force there (dm_control's zero activations pull
+    toward the middle of each joint's range instead); the observation shows the activations."""
+    import mujoco
+
+    held = TrackingTask(lib2020, TrackingConfig(num_envs=4, nthread=1, hold_start_pose=True))
+    plain = TrackingTask(lib2020, TrackingConfig(num_envs=4, nthread=1))
+    ts, ts0 = held.reset(seed=1), plain.reset(seed=1)
+    np.testing.assert_array_equal(held.sim.qpos, plain.sim.qpos)
+    assert (plain.sim.act == 0).all() and not (held.sim.act == 0).all()
+    m = held.tm.model
+    d = mujoco.MjData(m)
+    for row in range(held.num_envs):
+        forces = {}
+        for name, sim in (("held", held.sim), ("plain", plain.sim)):
+            d.qpos[:], d.qvel[:], d.act[:] = sim.qpos[row], 0.0, sim.act[row]
+            mujoco.mj_forward(m, d)
+            forces[name] = d.actuator_force.copy()
+        inside = np.abs(held.sim.act[row]) < 1.0  # targets the actuator can reach
+        assert inside.sum() > 40
+        np.testing.assert_allclose(forces["held"][inside], 0.0, atol=1e-6)
+        assert np.abs(forces["plain"]).max() > 50.0  # Nm: the jolt it removes
+    act = dict(held.obs_layout["proprio"])["actuator_activation"]
+    np.testing.assert_allclose(ts.obs["proprio"][:, act], held.sim.act, atol=1e-6)
+    assert (ts0.obs["proprio"][:, act] == 0).all()

@@ -173,10 +173,11 @@ class WarpSim:
 
         return jnp.array(self._wp.to_jax(self.d.overflow))
 
-    def reset(self, mask: Any, qpos: Any, qvel: Any) -> None:
+    def reset(self, mask: Any, qpos: Any, qvel: Any, act: Any = None) -> None:
         """Start the worlds where `mask` [B] (JAX bool) is set afresh at qpos [B, nq], qvel [B, nv]
         (JAX; rows elsewhere are ignored): `mj_resetData` (time, activations, controls and the
-        solver warm-start zeroed), then every stage with actuation disabled, as dm_control's
+        solver warm-start zeroed; the activations then set to `act` [B, na] where given), then
+        every stage with actuation disabled, as dm_control's
         `after_reset`. The other worlds keep their state (qpos, qvel, act, time, warm-start), but
         their sensors and derived fields are recomputed with actuation off too: read `state()`
         before a reset for theirs."""
@@ -188,6 +189,8 @@ class WarpSim:
         keep = self.state()
         self._write(self.qpos, jnp.where(mask[:, None], qpos, keep.qpos).astype(jnp.float32))
         self._write(self.qvel, jnp.where(mask[:, None], qvel, keep.qvel).astype(jnp.float32))
+        if act is not None:
+            self._write(self.act, jnp.where(mask[:, None], act, keep.act).astype(jnp.float32))
         flags = self.m.opt.disableflags
         self.m.opt.disableflags = flags | int(mujoco.mjtDisableBit.mjDSBL_ACTUATION)
         try:

@@ -16,11 +16,10 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from comic.arrays import namespace
 from comic.mocap.library import ClipLibrary
 from comic.tasks import rewards
 from comic.tasks.rewards import quat_diff
-from comic.tasks.walker import WalkerFeatures, to_ego
+from comic.tasks.walker import WalkerFeatures, position_actions, to_ego
 
 
 @dataclass(frozen=True, eq=False)
@@ -75,15 +74,6 @@ class Reference:
             return jnp.asarray(a, jnp.int32 if a.dtype.kind in "iu" else jnp.float32)
 
         return Reference(**{f.name: put(getattr(self, f.name)) for f in dataclasses.fields(self)})
-
-
-def position_actions(model: mujoco.MjModel, target: np.ndarray) -> np.ndarray:
-    """Actions [n, nu] whose position targets are the angles `target` [n, nu] of the actuated
-    joints, clipped to [-1, 1]: the inverse of the position actuators' force law
-    gain * u + b0 - kp * q = 0."""
-    gain, bias0 = model.actuator_gainprm[:, 0], model.actuator_biasprm[:, 0]
-    kp = -model.actuator_biasprm[:, 1]
-    return namespace(target).clip((kp * target - bias0) / gain, -1.0, 1.0)
 
 
 def teacher_actions(

@@ -30,7 +30,14 @@ from comic.tasks import rewards
 from comic.tasks.reference import reference_observables, teacher_actions, tracking_terms
 from comic.tasks.tracking import TrackingConfig, TrackingTask
 from comic.tasks.types import TimeStep
-from comic.tasks.walker import Inputs, PreviousStep, WalkerFeatures, proprioception, walker_model
+from comic.tasks.walker import (
+    Inputs,
+    PreviousStep,
+    WalkerFeatures,
+    position_actions,
+    proprioception,
+    walker_model,
+)
 
 
 class Episodes(NamedTuple):
@@ -174,7 +181,11 @@ class WarpTrackingTask:
 
     def _restart(self, ep: Episodes, mask: Any, qpos: Any, qvel: Any) -> Episodes:
         """Reset the physics of the worlds in `mask` and observe them."""
-        self.sim.reset(mask, qpos, qvel)
+        act = None
+        if self.config.hold_start_pose:
+            m = self.twin.tm.model
+            act = position_actions(m, qpos[:, m.jnt_qposadr[m.actuator_trnid[:, 0]]])
+        self.sim.reset(mask, qpos, qvel, act)
         return self._after_reset(ep, self.sim.state(), mask)
 
     # ------------------------------------------------------------------------------ snapshots

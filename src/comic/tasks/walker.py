@@ -202,6 +202,15 @@ def substeps(control_timestep: float, physics_timestep: float) -> int:
     return int(round(n_sub))
 
 
+def position_actions(model: mujoco.MjModel, target: np.ndarray) -> np.ndarray:
+    """Actions [n, nu] whose position targets are the angles `target` [n, nu] of the actuated
+    joints, clipped to [-1, 1]: the inverse of the position actuators' force law
+    gain * u + b0 - kp * q = 0."""
+    gain, bias0 = model.actuator_gainprm[:, 0], model.actuator_biasprm[:, 0]
+    kp = -model.actuator_biasprm[:, 1]
+    return namespace(target).clip((kp * target - bias0) / gain, -1.0, 1.0)
+
+
 # ---------------------------------------------------------------------------------------------
 # The shared task machinery.
 # ---------------------------------------------------------------------------------------------
@@ -236,6 +245,11 @@ class WalkerConfig:
     acc_sensors_at_new_state: bool = True
     """Accelerometer, touch and torque read at the new state under the applied control (one
     `mj_forward` per control step, as dm_control); False: from the last substep (~8% faster)."""
+    hold_start_pose: bool = False
+    """Start each episode with the actuators' activations holding the pose the body is placed in
+    (their position targets at its joint angles). False leaves them at MuJoCo's reset value, 0, as
+    dm_control does: every position actuator then pulls toward the middle of its joint's range for
+    the first steps (the stance knee flexes at its full 160 Nm), a jolt each episode starts with."""
 
     def __post_init__(self) -> None:
         if self.num_envs < 1:
@@ -353,6 +367,9 @@ class WalkerTask:
     def _place(self, envs: np.ndarray, qpos: np.ndarray, qvel: np.ndarray) -> None:
         """Set environments `envs` [n] (sorted) to qpos [n, nq] and qvel [n, nv] and observe them."""
         self.sim.reset_to(envs, qpos, qvel)
+        if self.config.hold_start_pose:
+            m = self.tm.model
+            self.sim.act[envs] = position_actions(m, qpos[:, m.jnt_qposadr[m.actuator_trnid[:, 0]]])
         f = WalkerFeatures(self.sim, self.tm, envs)
         self.prev.set(f, envs)
         obs = self._observe(f, envs)
