@@ -181,11 +181,18 @@ def test_config_json_round_trip_and_validation(tmp_path):
     # a config of this format missing a field names it and the version
     current = config_to_dict(cfg)
     del current["vmpo"]["beta"]
-    with pytest.raises(ValueError, match=r"format version 4\) lacks VMPOConfig fields \['beta'\]"):
+    with pytest.raises(ValueError, match=r"format version 5\) lacks VMPOConfig fields \['beta'\]"):
         config_from_dict(current)
-    # formats 2 (before start_priority) and 3 (before the cluster options): the fields added
-    # since take their defaults, the old behaviour
+    # formats 2 (before start_priority), 3 (before the cluster options) and 4 (before
+    # hold_start_pose): the fields added since take the values of the old behaviour
+    v4 = {**config_to_dict(tracking), "version": 4}
+    held = dataclasses.replace(tracking.task.tracking, hold_start_pose=True)
+    v4["task"] = {**v4["task"], "tracking": dataclasses.asdict(held)}
+    assert config_from_dict(v4).task.tracking.hold_start_pose is True  # given: kept
+    del v4["task"]["tracking"]["hold_start_pose"]
+    assert config_from_dict(v4).task.tracking.hold_start_pose is False  # missing: as v4 ran
     v3 = {**config_to_dict(tracking), "version": 3}
+    del v3["task"]["tracking"]["hold_start_pose"]
     del v3["cluster"]
     assert config_from_dict(v3) == tracking
     v2 = {**v3, "version": 2}
