@@ -418,3 +418,19 @@ def test_run_episodes_counts_each_env_until_its_episode_ends():
     np.testing.assert_allclose(eps.reward_sum, np.sum(rewards, axis=0))
     assert eps.finished.all()
     assert ev.evaluate_actions(task, act, seed=1) == pytest.approx(eps.figures(), nan_ok=True)
+
+
+def test_replace_walker_options_reaches_every_task_layout():
+    """`comic eval --hold-start-pose` overrides the walker option wherever a task keeps it: as
+    a field (tracking, get-up) or as the options themselves (go-to-target); a task without a
+    walker is an error naming the option."""
+    from comic.tasks.get_up import GetUpConfig
+    from comic.tasks.go_to_target import GoToTargetConfig
+
+    tracking = ev.replace_walker_options(TrackingTaskConfig(subset="x"), hold_start_pose=True)
+    assert tracking.tracking.hold_start_pose is True and tracking.subset == "x"
+    assert ev.replace_walker_options(GetUpConfig(), hold_start_pose=True).walker.hold_start_pose
+    assert ev.replace_walker_options(GoToTargetConfig(), hold_start_pose=True).hold_start_pose
+    assert TrackingTaskConfig().tracking.hold_start_pose is False  # dm_control's start
+    with pytest.raises(OptionError, match="hold_start_pose.*ToyTaskConfig has no walker"):
+        ev.replace_walker_options(ToyTaskConfig(), hold_start_pose=True)

@@ -122,6 +122,7 @@ def eval_cli(
     num_envs: int | None = None,
     seed: int = 12345,
     per_clip: bool = True,
+    hold_start_pose: bool | None = None,
 ) -> None:
     """Evaluate a run's mean policy; the last line printed is a JSON object of the figures.
 
@@ -132,10 +133,20 @@ def eval_cli(
       seed: seed of the evaluation episodes' starts.
       per_clip: also each clip's tracked fraction and reward per step from its first frame
         (the task's fixed evaluations, environment by environment: clip/<name>/...).
+      hold_start_pose: evaluate with the walker's start activations holding the start pose
+        (True) or at zero, as dm_control (False), whatever the run trained with (default: as it
+        trained).
     """
     if num_envs is not None and num_envs < 1:
         raise OptionError("num_envs", num_envs, "must be >= 1")
-    out = evaluate(run, checkpoint=checkpoint, num_envs=num_envs, seed=seed, per_clip=per_clip)
+    out = evaluate(
+        run,
+        checkpoint=checkpoint,
+        num_envs=num_envs,
+        seed=seed,
+        per_clip=per_clip,
+        hold_start_pose=hold_start_pose,
+    )
     for k, v in out.items():
         print(f"{k:32s} {v:.4f}")
     print(json.dumps(json_safe(out)))

@@ -16,6 +16,7 @@ import numpy as np
 from comic.agents.actor import AgentFunctions, agent_functions, policy_groups
 from comic.agents.networks import Networks, Params
 from comic.agents.spec import ObsStats, flatten_obs, spec_from_task
+from comic.errors import OptionError
 from comic.tasks import registry
 from comic.tasks.types import BatchedTask, obs_shapes
 
@@ -222,6 +223,29 @@ def evaluate_agent(
     return out
 
 
+def replace_walker_options(options: Any, **changes: Any) -> Any:
+    """A task's options dataclass with `changes` made to every `WalkerConfig` in it (the options
+    themselves or a field of them); an error naming the task where it has none."""
+    from comic.tasks.walker import WalkerConfig
+
+    def walk(o: Any) -> tuple[Any, bool]:
+        if isinstance(o, WalkerConfig):
+            return dataclasses.replace(o, **changes), True
+        if not dataclasses.is_dataclass(o) or isinstance(o, type):
+            return o, False
+        found, new = False, {}
+        for f in dataclasses.fields(o):
+            v, hit = walk(getattr(o, f.name))
+            if hit:
+                new[f.name], found = v, True
+        return (dataclasses.replace(o, **new) if found else o), found
+
+    out, found = walk(options)
+    if not found:
+        raise OptionError(next(iter(changes)), changes, f"{type(options).__name__} has no walker")
+    return out
+
+
 def evaluate(
     run_dir: str | Path,
     checkpoint: str | Path | None = None,
@@ -229,16 +253,20 @@ def evaluate(
     seed: int = 12345,
     task: BatchedTask | None = None,
     per_clip: bool = False,
+    hold_start_pose: bool | None = None,
 ) -> dict[str, float]:
     """Evaluate the mean policy of a run's newest (or the given) checkpoint on its task and the
-    task's fixed evaluations (`evaluate_task`; `per_clip` adds them environment by environment)."""
+    task's fixed evaluations (`evaluate_task`; `per_clip` adds them environment by environment).
+    `hold_start_pose` (True or False) overrides the walker option of that name in the run's task,
+    to compare runs trained with and without it under one rule."""
     from comic.agents.checkpoints import load_run, policy_of
 
     config, ck = load_run(run_dir, checkpoint)
     entry = registry.entry_of(config.task)
-    task = (
-        task if task is not None else entry.build(config.task, num_envs or config.eval_envs, False)
-    )
+    options = config.task
+    if hold_start_pose is not None:
+        options = replace_walker_options(options, hold_start_pose=hold_start_pose)
+    task = task if task is not None else entry.build(options, num_envs or config.eval_envs, False)
     fns = agent_functions(config.network, spec_from_task(task, entry.name), None)
     params, obs_stats = policy_of(ck, fns.networks)
     out = evaluate_task(fns, params, obs_stats, task, entry.evaluations(task), seed, per_clip)
