@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -70,17 +71,24 @@ def _score(task: TrackingTask, start: dict, offsets: np.ndarray) -> np.ndarray:
     return score
 
 
+class Plan(NamedTuple):
+    """The planner's episode on one clip from its first frame."""
+
+    tracked: float
+    """Steps of the episode, the last one included, over the steps it could have lasted."""
+    reward_per_step: float
+    """The task's tracking reward, averaged over the episode's steps."""
+    offsets: np.ndarray
+    """[steps, nu]: what it added to the teacher's actions at each step (frame t: row t)."""
+
+
 def plan_clip(task: TrackingTask, clip: int, config: PlannerConfig, seed: int = 0) -> float:
-    """The fraction of clip `clip` the planner tracks from its first frame (steps of its episode,
-    the last one included, over the steps it could have lasted)."""
-    return plan_offsets(task, clip, config, seed)[0]
+    """The fraction of clip `clip` the planner tracks from its first frame (`Plan.tracked`)."""
+    return plan_offsets(task, clip, config, seed).tracked
 
 
-def plan_offsets(
-    task: TrackingTask, clip: int, config: PlannerConfig, seed: int = 0
-) -> tuple[float, np.ndarray]:
-    """`plan_clip`'s fraction, and the offsets [steps, nu] it added to the teacher's actions at
-    each step of its episode (frame t of the clip: row t)."""
+def plan_offsets(task: TrackingTask, clip: int, config: PlannerConfig, seed: int = 0) -> Plan:
+    """The planner's episode on clip `clip` from its first frame."""
     if not task.config.reference_action:
         raise ValueError("the planner adds to the teacher: build the task with reference_action")
     b, nu = task.num_envs, task.action_size
@@ -89,7 +97,7 @@ def plan_offsets(
     bound = int(task.ref.num_frames[clip]) - task.max_ref_step - 1  # the episode's steps
     rng = np.random.default_rng(seed)
     mean = np.zeros((config.horizon, nu))
-    steps, kept = 0, []
+    steps, kept, reward = 0, [], 0.0
     while steps < bound:
         start = broadcast_state(task.get_state(), 0, b)
         h = min(config.horizon, bound - steps)
@@ -105,11 +113,12 @@ def plan_offsets(
             step = task.step(np.clip(task.obs["reference_action"] + best[t], -1.0, 1.0))
             steps += 1
             kept.append(best[t])
+            reward += float(step.reward[0])
             if step.terminated[0] or step.truncated[0]:
-                return steps / bound, np.array(kept)
+                return Plan(steps / bound, reward / steps, np.array(kept))
         mean = np.concatenate([best[config.commit :], np.zeros((config.commit, nu))])
         mean = np.pad(mean, ((0, max(0, config.horizon - len(mean))), (0, 0)))
-    return steps / bound, np.array(kept)
+    return Plan(steps / bound, reward / max(steps, 1), np.array(kept))
 
 
 def plan_bundled_clips(
@@ -120,8 +129,9 @@ def plan_bundled_clips(
     verbose: bool = False,
     data: str = "deepmimic",
 ) -> dict[str, float]:
-    """`plan_clip` on the clips `names` (default: all) of `data` (a bundled set or a path), with
-    'mean' over them."""
+    """`plan_offsets` on the clips `names` (default: all) of `data` (a bundled set or a path): each
+    name gives the fraction tracked and NAME/reward_per_step the reward per step, with 'mean' and
+    'mean/reward_per_step' over the clips."""
     from comic.mocap.data import open_library
     from comic.tasks.tracking import TrackingConfig
 
@@ -131,13 +141,16 @@ def plan_bundled_clips(
     out: dict[str, float] = {}
     for name in names:
         t0 = time.perf_counter()
-        out[name] = plan_clip(task, lib.index(name), config, seed)
+        plan = plan_offsets(task, lib.index(name), config, seed)
+        out[name], out[f"{name}/reward_per_step"] = plan.tracked, plan.reward_per_step
         if verbose:
             print(
-                f"{name:28s} tracked {out[name]:.2f}  ({time.perf_counter() - t0:.0f} s)",
+                f"{name:28s} tracked {plan.tracked:.2f}  reward per step {plan.reward_per_step:.3f}"
+                f"  ({time.perf_counter() - t0:.0f} s)",
                 flush=True,
             )
     out["mean"] = float(np.mean([out[n] for n in names]))
+    out["mean/reward_per_step"] = float(np.mean([out[f"{n}/reward_per_step"] for n in names]))
     return out
 
 
@@ -152,7 +165,10 @@ def main() -> None:
     args = p.parse_args()
     config = PlannerConfig(horizon=args.horizon, sigma=args.sigma)
     out = plan_bundled_clips(args.clips, args.samples, config, args.seed, True, args.data)
-    print(f"{'mean over clips':28s} tracked {out['mean']:.3f}")
+    print(
+        f"{'mean over clips':28s} tracked {out['mean']:.3f}  "
+        f"reward per step {out['mean/reward_per_step']:.3f}"
+    )
     print_figures(out)
 
 

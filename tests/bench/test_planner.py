@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from benchmarks.planner import PlannerConfig, broadcast_state, plan_clip
+from benchmarks.planner import PlannerConfig, broadcast_state, plan_clip, plan_offsets
 from comic.agents.evaluation import evaluate_actions
 from comic.tasks.tracking import TrackingConfig, TrackingTask, whole_clip_task
 
@@ -27,9 +27,15 @@ def test_planner_without_search_is_the_teacher_alone(strict_task):
         whole_clip_task(strict_task), lambda obs, first: obs["reference_action"], seed=0
     )
     plain = PlannerConfig(sigma=0.0, iterations=1)
-    tracked = [plan_clip(strict_task, c, plain) for c in range(2)]
+    plans = [plan_offsets(strict_task, c, plain) for c in range(2)]
+    tracked = [p.tracked for p in plans]
     assert min(tracked) < 0.5 < max(tracked)  # the threshold makes one clip hard
     assert np.mean(tracked) == pytest.approx(teacher["normalised_episode_length"])
+    # the evaluation pools the episodes' steps: its reward per step weights each by its length
+    lengths = [p.offsets.shape[0] for p in plans]
+    pooled = np.dot(lengths, [p.reward_per_step for p in plans]) / sum(lengths)
+    assert pooled == pytest.approx(teacher["reward_per_step"])
+    assert plan_clip(strict_task, 0, plain) == tracked[0]
     # with search the fractions are still fractions of the clip
     searched = [plan_clip(strict_task, c, PlannerConfig(iterations=1)) for c in range(2)]
     assert all(0.0 < f <= 1.0 for f in searched)
@@ -50,12 +56,10 @@ def test_broadcast_state_copies_one_environment_into_all(strict_task):
 
 
 def test_plan_offsets_are_the_steps_the_planner_took(strict_task):
-    from benchmarks.planner import plan_offsets
-
     bound = strict_task.ref.num_frames[0] - strict_task.max_ref_step - 1
-    tracked, offsets = plan_offsets(strict_task, 0, PlannerConfig(sigma=0.0, iterations=1))
+    tracked, _, offsets = plan_offsets(strict_task, 0, PlannerConfig(sigma=0.0, iterations=1))
     assert offsets.shape == (round(tracked * bound), strict_task.action_size)
     np.testing.assert_array_equal(offsets, 0.0)  # no spread: the teacher's own actions
     bound = strict_task.ref.num_frames[1] - strict_task.max_ref_step - 1
-    tracked, offsets = plan_offsets(strict_task, 1, PlannerConfig(iterations=2))
+    tracked, _, offsets = plan_offsets(strict_task, 1, PlannerConfig(iterations=2))
     assert len(offsets) == round(tracked * bound) and np.abs(offsets).max() > 0.0
