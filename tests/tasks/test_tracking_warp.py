@@ -198,3 +198,22 @@ def test_a_tracking_policy_follows_as_many_clips_on_both_backends():
     assert cpu.mean() > 0.4  # the teacher does track
     assert abs(cpu.mean() - warp.mean()) <= 0.1, (cpu, warp)
     assert np.mean(np.abs(cpu - warp) <= 0.25) >= 0.75, (cpu, warp)
+
+
+def test_held_start_pose_on_both_backends(lib2020):
+    """`hold_start_pose` sets the same start activations on the warp backend as on the CPU task,
+    and the first steps from them agree."""
+    from comic.tasks.tracking import TrackingConfig, TrackingTask
+    from comic.tasks.tracking_warp import WarpTrackingTask
+
+    mjwarp.init("cpu")
+    config = TrackingConfig(num_envs=4, nthread=1, noslip=False, hold_start_pose=True)
+    cpu, gpu = TrackingTask(lib2020, config), WarpTrackingTask(lib2020, config, device="cpu")
+    start_both((cpu, gpu), seed=4)
+    act = np.asarray(gpu.get_state()["physics"]["act"])
+    assert not (cpu.sim.act == 0).all()
+    np.testing.assert_allclose(act, cpu.sim.act, atol=1e-6)
+    hold = cpu.sim.act.copy()  # keep holding the start pose
+    for _ in range(3):
+        c, w = cpu.step(hold), gpu.step(hold)
+    assert_close(c.reward, w.reward, 1e-3, 0.05, "reward from held starts")
