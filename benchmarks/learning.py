@@ -27,6 +27,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 HERE = Path(__file__).resolve().parent
 
@@ -84,15 +85,16 @@ PEER_COLUMNS = ("seconds", "reward_per_step", "normalised_episode_length",
                 "clip_reward_per_step", "clip_normalised_episode_length")  # fmt: skip
 
 
-def teacher_figures(seed: int, num_envs: int = 32, **teacher: float) -> tuple[float, ...]:
+def teacher_figures(seed: int, num_envs: int = 32, **options: Any) -> tuple[float, ...]:
     """The FIGURES of the imitation teacher alone, no learning: PD position targets toward the
-    reference joint angles (`TrackingConfig.reference_action`; `teacher` overrides its
-    teacher_lookahead, teacher_kp, teacher_kd), the line a learner has to pass."""
+    reference joint angles (`TrackingConfig.reference_action`; `options` overrides its fields,
+    e.g. teacher_lookahead, teacher_kp, teacher_kd, hold_start_pose), the line a learner has to
+    pass."""
     from comic.agents.evaluation import evaluate_actions
     from comic.mocap.data import open_library
     from comic.tasks.tracking import TrackingConfig, TrackingTask, whole_clip_task
 
-    config = TrackingConfig(num_envs=num_envs, nthread=1, reference_action=True, **teacher)  # type: ignore[arg-type]
+    config = TrackingConfig(num_envs=num_envs, nthread=1, reference_action=True, **options)
     task = TrackingTask(open_library("deepmimic"), config)
     clip_task = whole_clip_task(task)
 

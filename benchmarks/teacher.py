@@ -8,6 +8,7 @@ open-loop teacher (1, 0, 0) is the baseline of the printed ratios.
     comic bench teacher                       # the default grid, about a minute on one core
     comic bench teacher --teachers 1,0,0 2,1,1
     comic bench teacher --trace deepmimic_walk_loop --data deepmimic_loops
+    comic bench teacher --teachers 2,1,1 --hold-start-pose  # episodes start without the jolt
 
 `--trace CLIP` follows the default teacher (2, 1, 1) on one clip from its first frame, step by
 step until the episode ends: how far the root sags below the reference and how far it pitches and
@@ -46,7 +47,7 @@ def parse_teacher(text: str) -> dict[str, float]:
     return fields
 
 
-def trace(clip: str, data: str) -> dict[str, float]:
+def trace(clip: str, data: str, hold_start_pose: bool = False) -> dict[str, float]:
     """Print the teacher's episode on `clip` step by step (the module's docstring); returns the
     episode's length and the steps at which the stance knee gave more force than it could have
     given at the reference angle (so it could not have held that angle)."""
@@ -57,7 +58,9 @@ def trace(clip: str, data: str) -> dict[str, float]:
     from comic.tasks.rewards import quat_diff
     from comic.tasks.tracking import TrackingConfig, TrackingTask, whole_clip_task
 
-    config = TrackingConfig(num_envs=1, nthread=1, reference_action=True)
+    config = TrackingConfig(
+        num_envs=1, nthread=1, reference_action=True, hold_start_pose=hold_start_pose
+    )
     task = whole_clip_task(TrackingTask(open_library(data, clip), config))
     m = task.tm.model
     d = mujoco.MjData(m)
@@ -109,11 +112,17 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--trace", metavar="CLIP", help="follow the default teacher on one clip")
     p.add_argument("--data", default="deepmimic", help="the data --trace takes its clip from")
+    p.add_argument(
+        "--hold-start-pose",
+        action="store_true",
+        help="start the episodes with the actuators holding the start pose (`WalkerConfig`)",
+    )
     args = p.parse_args()
     if args.trace:
-        print_figures(trace(args.trace, args.data))
+        print_figures(trace(args.trace, args.data, args.hold_start_pose))
         return
-    teachers = [(t, parse_teacher(t)) for t in args.teachers]
+    held = {"hold_start_pose": True} if args.hold_start_pose else {}
+    teachers = [(t, parse_teacher(t) | held) for t in args.teachers]
     print(f"{'teacher':>12} " + " ".join(f"{name:>24}" for name, _ in FIGURES))
     out: dict[str, float] = {}
     base = None
