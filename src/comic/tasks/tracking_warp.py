@@ -34,7 +34,7 @@ from comic.tasks.walker import (
     Inputs,
     PreviousStep,
     WalkerFeatures,
-    position_actions,
+    holding_actions,
     proprioception,
     walker_model,
 )
@@ -181,10 +181,7 @@ class WarpTrackingTask:
 
     def _restart(self, ep: Episodes, mask: Any, qpos: Any, qvel: Any) -> Episodes:
         """Reset the physics of the worlds in `mask` and observe them."""
-        act = None
-        if self.config.hold_start_pose:
-            m = self.twin.tm.model
-            act = position_actions(m, qpos[:, m.jnt_qposadr[m.actuator_trnid[:, 0]]])
+        act = holding_actions(self.twin.tm.model, qpos) if self.config.hold_start_pose else None
         self.sim.reset(mask, qpos, qvel, act)
         return self._after_reset(ep, self.sim.state(), mask)
 

@@ -211,6 +211,12 @@ def position_actions(model: mujoco.MjModel, target: np.ndarray) -> np.ndarray:
     return namespace(target).clip((kp * target - bias0) / gain, -1.0, 1.0)
 
 
+def holding_actions(model: mujoco.MjModel, qpos: np.ndarray) -> np.ndarray:
+    """Actions [n, nu] that hold the pose `qpos` [n, nq]: position targets at its actuated joints'
+    angles (`position_actions`)."""
+    return position_actions(model, qpos[:, model.jnt_qposadr[model.actuator_trnid[:, 0]]])
+
+
 # ---------------------------------------------------------------------------------------------
 # The shared task machinery.
 # ---------------------------------------------------------------------------------------------
@@ -368,8 +374,7 @@ class WalkerTask:
         """Set environments `envs` [n] (sorted) to qpos [n, nq] and qvel [n, nv] and observe them."""
         self.sim.reset_to(envs, qpos, qvel)
         if self.config.hold_start_pose:
-            m = self.tm.model
-            self.sim.act[envs] = position_actions(m, qpos[:, m.jnt_qposadr[m.actuator_trnid[:, 0]]])
+            self.sim.act[envs] = holding_actions(self.tm.model, qpos)
         f = WalkerFeatures(self.sim, self.tm, envs)
         self.prev.set(f, envs)
         obs = self._observe(f, envs)
