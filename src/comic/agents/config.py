@@ -29,13 +29,8 @@ T = TypeVar("T")
 CONFIG_VERSION = 5
 """The format of config.json: 1 (no 'version' key) before tasks had a registry, 2 since, 3 since
 tracking's `start_priority`, 4 since the cluster options (`--ray`), 5 since the walker's
-`hold_start_pose`. A config of an earlier version gives each field added since the value that
-reproduces the comic that wrote it: `ADDED_FIELDS` where a default differs from it, else the
-default."""
-
-ADDED_FIELDS: dict[int, dict[str, Any]] = {5: {"hold_start_pose": False}}
-"""By format version, fields added then whose value in the runs of earlier versions (what they
-resume with) may differ from the field's default."""
+`hold_start_pose`. A config of an earlier version gives each field added since its default,
+which is the behaviour of the comic that wrote it."""
 
 
 def _default_task_options() -> Any:
@@ -284,13 +279,7 @@ def _build(
             f"config.json (format version {version}) lacks {cls.__name__} fields {missing}"
         )
     hints = typing.get_type_hints(cls)
-    kwargs = {
-        n: old[n]
-        for added, old in ADDED_FIELDS.items()
-        if version < added
-        for n in missing
-        if n in old
-    }
+    kwargs = {}
     for k, v in values.items():
         hint = hints[k]
         if k in built:
