@@ -1,5 +1,5 @@
-"""The `comic` command: `comic train | transfer | eval | render | view | data | checkpoint | skills |
-bench`.
+"""The `comic` command: `comic train | transfer | eval | render | view | report | data | checkpoint |
+skills | bench`.
 
 Each subcommand is a function whose typed, documented arguments tyro turns into options; the functions
 live beside the code they drive (`comic.mocap.commands`, ...), this module only lists them.
@@ -129,6 +129,7 @@ COMMANDS = {
     "eval": None,
     "render": None,
     "view": None,
+    "report": None,
     "data": ("list", "import", "show", "export"),
     "checkpoint": ("convert",),
     "skills": ("show", "export"),
@@ -148,6 +149,10 @@ def _command(name: str) -> object:
         return render
     if name == "view":
         return view
+    if name == "report":
+        from comic.agents.report import report
+
+        return report
     if name == "checkpoint":
         from comic.agents.checkpoints import convert_checkpoints
 

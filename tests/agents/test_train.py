@@ -84,6 +84,30 @@ def test_learns_toy_tracking(tmp_path):
     assert out["eval/body_pos_error_cm"] < 6.0, out
 
 
+@pytest.mark.slow
+def test_toy_keeps_what_it_learns(tmp_path):
+    """The README's toy run at its defaults (the learner's included) for 1.5M env steps (about 3
+    minutes on one core): the defaults before 2026-12-22 (learning rate 1e-3, target period 3)
+    peaked at 0.89 reward per step by 0.3M and fell to 0.50 by 1.5M (0.56 of the best); now every
+    evaluation from the best on keeps at least 0.95 of it, and the mean's KL holds its bound."""
+    from comic.agents.report import eval_summary, kl_summaries, read_run
+
+    cfg = TrainConfig(
+        task=ToyTaskConfig(),
+        total_steps=1_500_000,
+        eval_every_steps=100_000,
+        run_dir=str(tmp_path / "toy"),
+        progress=False,
+    )
+    tr.train(cfg)
+    config, rows = read_run(tmp_path / "toy")
+    e = eval_summary(rows, "eval/reward_per_step")
+    assert e is not None and e.best > 0.85, e
+    assert e.held_fraction >= 0.95, e
+    mean_kl = kl_summaries(config, rows)[0]
+    assert mean_kl.mean_ratio <= 2.0 and mean_kl.max_ratio <= 10.0, mean_kl
+
+
 def test_same_seed_same_parameters(tmp_path):
     a = _config(tmp_path, "a")
     tr.train(a)
@@ -181,10 +205,14 @@ def test_config_json_round_trip_and_validation(tmp_path):
     # a config of this format missing a field names it and the version
     current = config_to_dict(cfg)
     del current["vmpo"]["beta"]
-    with pytest.raises(ValueError, match=r"format version 5\) lacks VMPOConfig fields \['beta'\]"):
+    with pytest.raises(ValueError, match=r"format version 6\) lacks VMPOConfig fields \['beta'\]"):
         config_from_dict(current)
-    # formats 2 (before start_priority), 3 (before the cluster options) and 4 (before
-    # hold_start_pose): the fields added since take the values of the old behaviour
+    # formats 2 (before start_priority), 3 (before the cluster options), 4 (before
+    # hold_start_pose) and 5 (before value_learning_rate): the fields added since take the
+    # values of the old behaviour
+    v5 = config_to_dict(tracking) | {"version": 5}
+    v5["vmpo"] = {k: v for k, v in v5["vmpo"].items() if k != "value_learning_rate"}
+    assert config_from_dict(v5).vmpo.value_learning_rate is None  # the policy's step size
     v4 = {**config_to_dict(tracking), "version": 4}
     held = dataclasses.replace(tracking.task.tracking, hold_start_pose=True)
     v4["task"] = {**v4["task"], "tracking": dataclasses.asdict(held)}

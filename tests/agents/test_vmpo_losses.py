@@ -221,3 +221,49 @@ def test_imitation_loss_is_the_squared_distance_of_the_mode_to_the_teacher():
     no_teacher = traj._replace(obs={"task": obs})
     _, diag = vmpo.agent_loss(params, duals, params, no_teacher, n, cfg, 3.0)
     assert np.isnan(diag.imitation_loss)
+
+
+def test_dual_update_moves_each_multiplier_toward_its_bound_by_hand():
+    """One step of the dual optimiser (Adam, whose first step is lr * sign(gradient)) on the
+    unconstrained duals: the mean's KL above its bound raises alpha_mean to softplus(x + lr), the
+    covariance's under its bound lowers alpha_cov to softplus(x - lr)."""
+    from comic.agents.learner import make_optimizers
+
+    cfg = vmpo.VMPOConfig(epsilon_mean=0.01, epsilon_cov=1e-3, dual_learning_rate=0.1)
+    kl = d.DecoupledKL(jnp.full((1, 4), 0.03), jnp.full((1, 4), 1e-4), jnp.zeros((1, 4)))
+    adv = jnp.zeros((1, 4))
+
+    def loss(duals):
+        return losses.vmpo_policy_loss(jnp.zeros((1, 4)), adv, kl, duals, cfg, False)[0]
+
+    duals = _duals(1.0, 2.0)
+    _, dual_opt = make_optimizers(cfg)
+    updates, _ = dual_opt.update(jax.grad(loss)(duals), dual_opt.init(duals), duals)
+    after = losses.dual_values(jax.tree_util.tree_map(lambda x, u: x + u, duals, updates))
+    softplus = lambda x: math.log1p(math.exp(x))  # noqa: E731
+    assert float(after.alpha_mean) == pytest.approx(softplus(float(duals.alpha_mean) + 0.1), 1e-5)
+    assert float(after.alpha_cov) == pytest.approx(softplus(float(duals.alpha_cov) - 0.1), 1e-5)
+    assert float(after.alpha_weights) == pytest.approx(2.0, 1e-5)  # unconstrained: no gradient
+
+
+@pytest.mark.parametrize("value_lr", [None, 1e-2])
+@pytest.mark.parametrize("train_low_level", [True, False])
+def test_value_heads_step_at_their_own_learning_rate(value_lr, train_low_level):
+    """Adam's first step is lr per parameter: the policy's levels move by `learning_rate`, the
+    value heads by `value_learning_rate` (or `learning_rate`), a frozen low level not at all."""
+    from comic.agents.learner import make_optimizers
+
+    cfg = vmpo.VMPOConfig(learning_rate=1e-3, value_learning_rate=value_lr)
+    params = {
+        "high_level": {"t": jnp.ones(3)},
+        "low_level": jnp.ones(2),
+        "value": {"t": jnp.ones(2)},
+    }
+    opt, _ = make_optimizers(cfg, train_low_level)
+    grads = jax.tree_util.tree_map(jnp.ones_like, params)
+    step, _ = opt.update(grads, opt.init(params), params)
+    np.testing.assert_allclose(step["high_level"]["t"], -1e-3, rtol=1e-4)
+    np.testing.assert_allclose(step["low_level"], -1e-3 if train_low_level else 0.0, rtol=1e-4)
+    np.testing.assert_allclose(step["value"]["t"], -(value_lr or 1e-3), rtol=1e-4)
+    with pytest.raises(OptionError, match="value_learning_rate"):
+        vmpo.VMPOConfig(value_learning_rate=0.0)

@@ -26,11 +26,12 @@ from comic.tasks import registry
 
 T = TypeVar("T")
 
-CONFIG_VERSION = 5
+CONFIG_VERSION = 6
 """The format of config.json: 1 (no 'version' key) before tasks had a registry, 2 since, 3 since
 tracking's `start_priority`, 4 since the cluster options (`--ray`), 5 since the walker's
-`hold_start_pose`. A config of an earlier version gives each field added since its default,
-which is the behaviour of the comic that wrote it."""
+`hold_start_pose`, 6 since the value heads' own `value_learning_rate`. A config of an earlier
+version gives each field added since its default, which is the behaviour of the comic that wrote
+it."""
 
 
 def _default_task_options() -> Any:

@@ -38,23 +38,33 @@ FROZEN_LEVELS = ("low_level",)
 def make_optimizers(
     config: VMPOConfig, train_low_level: bool = True
 ) -> tuple[optax.GradientTransformation, optax.GradientTransformation]:
-    """(network optimiser: clipped Adam, dual optimiser: Adam). With `train_low_level=False` the
-    low level's updates are zero (`optax.multi_transform`), so its parameters stay bit-identical."""
-    adam = optax.chain(
-        optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.learning_rate)
-    )
+    """(network optimiser, dual optimiser: Adam). The networks' is clipped Adam per part of the
+    parameters (`Params`' top-level keys): the value heads at `value_learning_rate`, the policy's
+    levels at `learning_rate`; with `train_low_level=False` the low level's updates are zero, so
+    its parameters stay bit-identical."""
+
+    def adam(lr: float) -> optax.GradientTransformation:
+        return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(lr))
+
+    # The labels name the optimiser state's parts: "train" and "frozen" are those of runs saved
+    # before the value heads had a step size of their own, so their checkpoints still load.
+    value_lr = config.value_learning_rate
+    parts = {"train": adam(config.learning_rate)}
     if not train_low_level:
+        parts["frozen"] = optax.set_to_zero()
+    if value_lr is not None:
+        parts["value"] = adam(value_lr)
 
-        def labels(params: Params) -> Params:
-            return {
-                k: jax.tree_util.tree_map(
-                    lambda _, k=k: "frozen" if k in FROZEN_LEVELS else "train", v
-                )
-                for k, v in params.items()
-            }
+    def part(key: str) -> str:
+        if key in FROZEN_LEVELS and not train_low_level:
+            return "frozen"
+        return "value" if key == "value" and value_lr is not None else "train"
 
-        adam = optax.multi_transform({"train": adam, "frozen": optax.set_to_zero()}, labels)
-    return adam, optax.adam(config.dual_learning_rate)
+    def labels(params: Params) -> Params:
+        return {k: jax.tree_util.tree_map(lambda _, k=k: part(k), v) for k, v in params.items()}
+
+    networks = parts["train"] if len(parts) == 1 else optax.multi_transform(parts, labels)
+    return networks, optax.adam(config.dual_learning_rate)
 
 
 def init_duals(config: VMPOConfig, names: tuple[str, ...]) -> dict[str, Duals]:

@@ -492,11 +492,15 @@ class _Loop:
             for k, v in row.items():
                 if k not in ("env_steps", "updates") and v != "" and np.isfinite(v):
                     writer.add_scalar(k, v, p.env_steps)
+            vmpo = config.vmpo
             bar.set_postfix(
                 {
                     "r/step": f"{row['reward_per_step']:.3f}",
                     "ep_len": f"{row['episode_length']:.1f}",
                     "sps": f"{row['steps_per_s']:.0f}",
+                    # each KL in multiples of its bound: above 1 the trust region is not held
+                    "kl_mean/bound": f"{row['learner/kl_mean'] / vmpo.epsilon_mean:.2f}",
+                    "kl_cov/bound": f"{row['learner/kl_cov'] / vmpo.epsilon_cov:.2f}",
                 }
             )
             window = new_window(bool(self.actors.columns))

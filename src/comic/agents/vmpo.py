@@ -89,14 +89,25 @@ class VMPOConfig:
     """Initial temperature eta."""
     init_alpha: float = 5.0
     """Initial KL multipliers alpha."""
-    learning_rate: float = 1e-3
-    """Adam step size of the networks."""
+    learning_rate: float = 3e-4
+    """Adam step size of the policy's networks (high and low level). With one gradient step per
+    batch, Adam moves every parameter by about this much whatever the multipliers say, so it
+    sets how far each update goes: at 1e-3 (the default before 2026-12-22) the toy task's mean KL
+    ran at 12x its bound on average and 100x at worst, and its evaluation fell to 0.56 of its
+    best within 1.5M steps; at 3e-4 (target period 10) 1.0x and 4x, and it kept 0.98 of its best
+    (BENCHMARKS.md, "The learner's trust region")."""
+    value_learning_rate: float | None = None
+    """Adam step size of the value heads (None: `learning_rate`)."""
     dual_learning_rate: float = 1e-2
     """Adam step size of the dual variables (temperature and KL multipliers)."""
     max_grad_norm: float = 40.0
     """Global gradient-norm clip of the network gradients."""
-    target_period: int = 3
-    """Learner steps (batches) between copies of the online parameters into the target network."""
+    target_period: int = 10
+    """Learner steps (batches) between copies of the online parameters into the target network.
+    The KL penalty pulls only on the steps after the first one of a period (right after a copy the
+    KL and its gradient are zero), so a short period leaves the bounds nearly unenforced: at 3
+    (the default before 2026-12-22) the toy task's worst row of the mean's KL was 16x its bound
+    even at learning rate 3e-4, at 10 it was 4x."""
     epochs: int = 1
     """Passes over each batch; with `minibatches`, the gradient steps taken per batch are
     epochs * minibatches (more learning per environment step, as on-policy methods on a CPU want)."""
@@ -144,6 +155,8 @@ class VMPOConfig:
         for name in ("target_period", "epochs", "minibatches"):
             if getattr(self, name) < 1:
                 raise OptionError(name, getattr(self, name), "must be >= 1")
+        if self.value_learning_rate is not None and not self.value_learning_rate > 0:
+            raise OptionError("value_learning_rate", self.value_learning_rate, "must be > 0")
         if self.imitation_updates < 0:
             raise OptionError("imitation_updates", self.imitation_updates, "must be >= 0")
 
