@@ -1,5 +1,5 @@
-"""The `comic` command: `comic train | transfer | eval | render | view | report | data | checkpoint |
-skills | bench`.
+"""The `comic` command: `comic train | transfer | eval | render | view | report | plan | data |
+checkpoint | skills | bench`.
 
 Each subcommand is a function whose typed, documented arguments tyro turns into options; the functions
 live beside the code they drive (`comic.mocap.commands`, ...), this module only lists them.
@@ -130,6 +130,7 @@ COMMANDS = {
     "render": None,
     "view": None,
     "report": None,
+    "plan": None,
     "data": ("list", "import", "show", "export"),
     "checkpoint": ("convert",),
     "skills": ("show", "export"),
@@ -149,6 +150,10 @@ def _command(name: str) -> object:
         return render
     if name == "view":
         return view
+    if name == "plan":
+        from comic.experts.commands import plan
+
+        return plan
     if name == "report":
         from comic.agents.report import report
 

@@ -28,6 +28,7 @@ from comic.agents.vmpo import (
     VMPOConfig,
     _softplus_inverse,
     agent_loss,
+    policy_kl_ratio,
 )
 from comic.tasks.types import LOW
 
@@ -140,6 +141,10 @@ def _minibatch_indices(
     return out
 
 
+def _scaled(tree: Any, scale: chex.Array) -> Any:
+    return jax.tree_util.tree_map(lambda u: u * scale, tree)
+
+
 def make_update(networks: Networks, config: VMPOConfig, train_low_level: bool = True) -> Any:
     """The jitted learner step `update(state, traj) -> (state, Diagnostics)`: merge the batch into
     the observation statistics, normalise, `epochs * minibatches` gradient steps on the networks
@@ -161,10 +166,18 @@ def make_update(networks: Networks, config: VMPOConfig, train_low_level: bool = 
             train_low_level,
         )  # fmt: skip
         updates, opt_state = opt.update(g_params, opt_state, params)
+        scale = jnp.ones(())
+        if config.kl_guard > 0:
+            ratio = policy_kl_ratio(
+                optax.apply_updates(params, updates), target_params, minibatch, networks, config,
+                train_low_level,
+            )  # fmt: skip
+            scale = jnp.where(ratio > config.kl_guard, jnp.sqrt(config.kl_guard / ratio), 1.0)
+            updates = {k: v if k == "value" else _scaled(v, scale) for k, v in updates.items()}
         params = optax.apply_updates(params, updates)
         dual_updates, dual_opt_state = dual_opt.update(g_duals, dual_opt_state, duals)
         duals = optax.apply_updates(duals, dual_updates)
-        diag = diag._replace(grad_norm=optax.tree.norm(g_params))
+        diag = diag._replace(grad_norm=optax.tree.norm(g_params), step_scale=scale)
         return (params, duals, opt_state, dual_opt_state), diag
 
     def update(state: TrainState, traj: Trajectory) -> tuple[TrainState, Diagnostics]:

@@ -110,9 +110,11 @@ class PolicyLossOutputs(NamedTuple):
     """[T, B] E-step weights (zero outside the top k)."""
 
 
-def dual_values(duals: Duals) -> Duals:
-    """Positive multipliers from the unconstrained duals (softplus)."""
-    return Duals(*(jax.nn.softplus(x) + _DUAL_FLOOR for x in duals))
+def dual_values(duals: Duals, min_alpha: float = 0.0) -> Duals:
+    """Positive multipliers from the unconstrained duals: softplus, the KL multipliers at least
+    `min_alpha`."""
+    t, *alphas = (jax.nn.softplus(x) + _DUAL_FLOOR for x in duals)
+    return Duals(t, *(a + min_alpha for a in alphas))
 
 
 def vmpo_policy_loss(
@@ -146,19 +148,22 @@ def vmpo_policy_loss(
 
     chex.assert_equal_shape([log_probs, advantages, kl.mean, kl.cov, kl.weights])
     chex.assert_rank(log_probs, 2)
+    # rlax receives the multipliers already positive (its projection is the identity), so the KL
+    # multipliers can have a floor the temperature has not
+    values = dual_values(duals, config.min_alpha)
     penalty = lambda alpha, eps: rlax.LagrangePenalty(alpha=alpha, epsilon=jnp.float32(eps))  # noqa: E731
     constraints = [
-        (kl.mean, penalty(duals.alpha_mean, config.epsilon_mean)),
-        (kl.cov, penalty(duals.alpha_cov, config.epsilon_cov)),
+        (kl.mean, penalty(values.alpha_mean, config.epsilon_mean)),
+        (kl.cov, penalty(values.alpha_cov, config.epsilon_cov)),
     ]
     if constrain_weights:
-        constraints.append((kl.weights, penalty(duals.alpha_weights, config.epsilon_weights)))
+        constraints.append((kl.weights, penalty(values.alpha_weights, config.epsilon_weights)))
     loss, out = rlax.vmpo_loss(
         sample_log_probs=log_probs,
         advantages=jax.lax.stop_gradient(advantages),
-        temperature_constraint=penalty(duals.temperature, config.epsilon_temperature),
+        temperature_constraint=penalty(values.temperature, config.epsilon_temperature),
         kl_constraints=constraints,
-        projection_operator=lambda x: jax.nn.softplus(x) + _DUAL_FLOOR,
+        projection_operator=lambda x: x,
         top_k_fraction=config.top_k_fraction,
     )
     return jnp.mean(loss), PolicyLossOutputs(

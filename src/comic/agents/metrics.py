@@ -44,11 +44,22 @@ def metric_columns(
 
 
 def truncate_csv(path: Path, rows: int, columns: list[str]) -> None:
-    """Keep the header and the first `rows` rows (those the checkpoint had seen); a fresh file gets
-    the header."""
-    lines = path.read_text().splitlines(keepends=True) if path.exists() else []
-    header = ",".join(columns) + "\n"
-    atomic_write(path, (header + "".join(lines[1 : 1 + rows])).encode())
+    """Keep the first `rows` rows (those the checkpoint had seen) under the header `columns`; a
+    fresh file gets the header. Rows are kept by column name, so a run written before a column
+    was added resumes with that column empty in its earlier rows."""
+    import csv
+    import io
+    from itertools import islice
+
+    kept: list[dict[str, str]] = []
+    if path.exists():
+        with open(path, newline="") as f:
+            kept = list(islice(csv.DictReader(f), rows))
+    out = io.StringIO()
+    writer = csv.DictWriter(out, fieldnames=columns, restval="", extrasaction="ignore")
+    writer.writeheader()
+    writer.writerows(kept)
+    atomic_write(path, out.getvalue().encode())
 
 
 def new_window(with_source: bool = False) -> dict[str, Any]:

@@ -57,12 +57,12 @@ def _softplus_inverse(y: float) -> float:
 class VMPOConfig:
     """Hyperparameters of the V-MPO learner.
 
-    The defaults suit one learner step per small [8, 64] batch on CPU. On the deepmimic data (cpu
-    preset, one core, 10-minute trials) progress per environment step followed the number of
-    target syncs: [32, 64] batches with a target period of 5 learnt at half the speed of [8, 64]
-    with 3 or [4, 64] with 2-5; 16 gradient steps per batch or 4x wider KL bounds did not help, and
-    a target period of 1 (no active KL bound) collapsed. Earlier, lr 3e-4, bounds (0.01, 1e-4) and a
-    target period of 10 did not move in 430k steps. Paper-scale batches may want V-MPO's values.
+    The defaults suit one learner step per small [8, 64] batch on CPU, and keep each update
+    inside the trust region the bounds define (since 2026-12-22: learning rate 3e-4, target
+    period 30, `kl_guard` 4; before, 1e-3 and 3, under which the KLs ran 12x their bounds on
+    average and the toy task forgot what it had learnt). Before that change, on the deepmimic
+    data (10-minute trials at 1e-3), progress per environment step followed the number of
+    target syncs, and a target period of 1 (no active KL bound) collapsed.
     """
 
     discount: float = 0.99
@@ -94,20 +94,38 @@ class VMPOConfig:
     batch, Adam moves every parameter by about this much whatever the multipliers say, so it
     sets how far each update goes: at 1e-3 (the default before 2026-12-22) the toy task's mean KL
     ran at 12x its bound on average and 100x at worst, and its evaluation fell to 0.56 of its
-    best within 1.5M steps; at 3e-4 (target period 10) 1.0x and 4x, and it kept 0.98 of its best
-    (BENCHMARKS.md, "The learner's trust region")."""
+    best within 1.5M steps; at 3e-4 0.8x and 4.6x (target period 30), and it kept 0.98 of its
+    best. At 1e-4 the value heads did not keep up (explained variance 0.75) and the toy's
+    evaluation fell from 0.96 to 0.44 with the KLs far under their bounds."""
     value_learning_rate: float | None = None
     """Adam step size of the value heads (None: `learning_rate`)."""
     dual_learning_rate: float = 1e-2
     """Adam step size of the dual variables (temperature and KL multipliers)."""
+    kl_guard: float = 4.0
+    """Hold every update under this many times each KL bound: where the step Adam proposes would
+    take the policy's KL to the target past it (measured on the batch after the step), the
+    policy's part of the step is scaled by sqrt(kl_guard / ratio), the KL being about quadratic
+    in the step (0: no guard; the Lagrange multipliers alone hold the bounds, on average). The
+    multipliers react late: one whose KL stayed under its bound for long sinks toward 0 and
+    needs hundreds of updates to grow back, and in that time a KL can run hundreds of times over
+    its bound (the toy task, target period 10). The guard costs one more forward pass of the
+    policy per update."""
+    min_alpha: float = 0.0
+    """Floor on the KL multipliers alpha (each is softplus(dual) + min_alpha), so that a penalty
+    stays in place while a KL sits under its bound. A floor of 1 did not help on the toy task
+    (the mean's KL reached 16x its bound, the run kept 0.83 of its best): `kl_guard` does."""
     max_grad_norm: float = 40.0
     """Global gradient-norm clip of the network gradients."""
-    target_period: int = 10
+    target_period: int = 30
     """Learner steps (batches) between copies of the online parameters into the target network.
     The KL penalty pulls only on the steps after the first one of a period (right after a copy the
-    KL and its gradient are zero), so a short period leaves the bounds nearly unenforced: at 3
-    (the default before 2026-12-22) the toy task's worst row of the mean's KL was 16x its bound
-    even at learning rate 3e-4, at 10 it was 4x."""
+    KL and its gradient are zero), so a short period leaves the bounds nearly unenforced. On the
+    toy task at learning rate 3e-4, 10M env steps: at 3 (the default before 2026-12-22) the worst
+    row of the mean's KL was 16x its bound within 1.5M steps; at 10, on three seeds, the
+    covariance's KL spiked to 22x, 356x and 1532x its bound once its multiplier had sunk to 0.01
+    (the std near its floor) and the seeds kept 0.90-0.98 of their best; at 30 two seeds' worst
+    rows were 8.1x and 9.0x and they kept 0.986 and 0.987 (BENCHMARKS.md, "The learner's trust
+    region")."""
     epochs: int = 1
     """Passes over each batch; with `minibatches`, the gradient steps taken per batch are
     epochs * minibatches (more learning per environment step, as on-policy methods on a CPU want)."""
@@ -149,7 +167,13 @@ class VMPOConfig:
         ):
             if not getattr(self, name) > 0:
                 raise OptionError(name, getattr(self, name), "must be > 0")
-        for name in ("beta", "product_kl_weight", "value_loss_weight", "imitation_weight"):
+        for name in (
+            "beta",
+            "product_kl_weight",
+            "value_loss_weight",
+            "imitation_weight",
+            "min_alpha",
+        ):
             if getattr(self, name) < 0:
                 raise OptionError(name, getattr(self, name), "must be >= 0")
         for name in ("target_period", "epochs", "minibatches"):
@@ -238,6 +262,8 @@ class Diagnostics(NamedTuple):
     entropy: chex.Array
     num_top_k: chex.Array
     grad_norm: chex.Array
+    step_scale: chex.Array | float = 1.0
+    """The factor `VMPOConfig.kl_guard` scaled the policy's step by (1: not held back)."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -300,6 +326,90 @@ def _mean(xs: list[chex.Array]) -> chex.Array:
     return xs[0] if len(xs) == 1 else jnp.mean(jnp.stack(xs))
 
 
+class _PolicyParts(NamedTuple):
+    """What the policy loss needs of the online and target policies on one unroll."""
+
+    log_probs: list[chex.Array]
+    """Per task [T, B_k]: log pi of the taken action (the low level's, or the high level's z)."""
+    kls: list[dists.DecoupledKL]
+    """Per task: the decoupled KL(pi_target || pi), fields [T, B_k]."""
+    entropy: chex.Array
+    dist: dists.Distribution | None
+    """The low level's action distribution [T, B] (None with a frozen low level)."""
+    target_dist: dists.Distribution | None
+
+
+def _policy(
+    params: Params,
+    target_params: Params,
+    traj: Trajectory,
+    networks: Networks,
+    posteriors: list[tuple[dists.Gaussian, dists.Gaussian]],
+    train_low_level: bool,
+) -> _PolicyParts:
+    """The online and target policies on `traj`, given each task's (online, target) posterior
+    over z. With a trained low level the policy is pi_LL(a | s, z), z rebuilt from the stored
+    noise under each network's high level; with a frozen one it is the high level's pi_HL(z | o)."""
+    names = networks.spec.names
+    rows = [traj.terminated[n].shape[1] for n in names]
+    if not train_low_level:
+        taken = split_rows(traj.latent, rows, axis=1)
+        return _PolicyParts(
+            log_probs=[dists.log_prob(p, x) for (p, _), x in zip(posteriors, taken, strict=True)],
+            kls=[dists.decoupled_kl(jax.lax.stop_gradient(t), p) for p, t in posteriors],
+            entropy=_mean([jnp.mean(dists.entropy_estimate(p)) for p, _ in posteriors]),
+            dist=None,
+            target_dist=None,
+        )
+    noise = split_rows(traj.latent_noise, rows, axis=1)
+    z, z_target = (
+        concat_rows([g[i].mean + g[i].std * e for g, e in zip(posteriors, noise, strict=True)], 1)
+        for i in (0, 1)
+    )
+    low = concat_rows([networks.inputs(n, LOW, traj.obs[n]) for n in names], 1)
+    dist = networks.low_level_unroll(params, low, z, traj.first, traj.carry)
+    target_dist = jax.lax.stop_gradient(
+        networks.low_level_unroll(target_params, low, z_target, traj.first, traj.carry)
+    )
+    kl_all = dists.decoupled_kl(target_dist, dist)
+    return _PolicyParts(
+        log_probs=split_rows(dists.log_prob(dist, traj.action), rows, axis=1),
+        kls=[
+            dists.DecoupledKL(*x)
+            for x in zip(*(split_rows(f, rows, 1) for f in kl_all), strict=True)
+        ],
+        entropy=jnp.mean(dists.entropy_estimate(dist)),
+        dist=dist,
+        target_dist=target_dist,
+    )
+
+
+def policy_kl_ratio(
+    params: Params,
+    target_params: Params,
+    traj: Trajectory,
+    networks: Networks,
+    config: VMPOConfig,
+    train_low_level: bool = True,
+) -> chex.Array:
+    """The largest of the policy's KLs to the target on `traj` in multiples of their bounds: the
+    mean's, the covariance's and (mixture low level) the weights', each averaged over the samples
+    and the tasks. What `VMPOConfig.kl_guard` holds each update under."""
+    names = networks.spec.names
+    posteriors = [
+        (networks.encode(params, n, traj.obs[n]), networks.encode(target_params, n, traj.obs[n]))
+        for n in names
+    ]
+    kls = _policy(params, target_params, traj, networks, posteriors, train_low_level).kls
+    ratios = [
+        _mean([jnp.mean(k.mean) for k in kls]) / config.epsilon_mean,
+        _mean([jnp.mean(k.cov) for k in kls]) / config.epsilon_cov,
+    ]
+    if networks.config.architecture == "mixture" and train_low_level:
+        ratios.append(_mean([jnp.mean(k.weights) for k in kls]) / config.epsilon_weights)
+    return jnp.max(jnp.stack(ratios))
+
+
 def agent_loss(
     params: Params,
     duals: dict[str, Duals],
@@ -321,39 +431,11 @@ def agent_loss(
     arch = networks.config.architecture
     parts = [_task_loss(params, target_params, traj, n, networks, config) for n in names]
     rows = [traj.terminated[n].shape[1] for n in names]
-    noise = split_rows(traj.latent_noise, rows, axis=1)
-    if train_low_level:
-        z = concat_rows(
-            [p.posterior.mean + p.posterior.std * e for p, e in zip(parts, noise, strict=True)], 1
-        )
-        z_target = concat_rows(
-            [
-                p.target_posterior.mean + p.target_posterior.std * e
-                for p, e in zip(parts, noise, strict=True)
-            ],
-            1,
-        )
-        low = concat_rows([networks.inputs(n, LOW, traj.obs[n]) for n in names], 1)
-        dist = networks.low_level_unroll(params, low, z, traj.first, traj.carry)
-        target_dist = jax.lax.stop_gradient(
-            networks.low_level_unroll(target_params, low, z_target, traj.first, traj.carry)
-        )
-        log_probs = split_rows(dists.log_prob(dist, traj.action), rows, axis=1)
-        kl_all = dists.decoupled_kl(target_dist, dist)
-        kls = [
-            dists.DecoupledKL(*x)
-            for x in zip(*(split_rows(f, rows, 1) for f in kl_all), strict=True)
-        ]
-        entropy = jnp.mean(dists.entropy_estimate(dist))
-    else:
-        taken = split_rows(traj.latent, rows, axis=1)
-        log_probs = [dists.log_prob(p.posterior, x) for p, x in zip(parts, taken, strict=True)]
-        kls = [
-            dists.decoupled_kl(jax.lax.stop_gradient(p.target_posterior), p.posterior)
-            for p in parts
-        ]
-        entropy = _mean([jnp.mean(dists.entropy_estimate(p.posterior)) for p in parts])
-
+    pi = _policy(
+        params, target_params, traj, networks,
+        [(p.posterior, p.target_posterior) for p in parts], train_low_level,
+    )  # fmt: skip
+    log_probs, kls, entropy, dist, target_dist = pi
     loss = jnp.zeros(())
     policy: list[tuple[chex.Array, PolicyLossOutputs]] = []
     for n, p, lp, kl in zip(names, parts, log_probs, kls, strict=True):
@@ -374,13 +456,13 @@ def agent_loss(
     else:
         product_kl = jnp.zeros(())
     loss = loss + config.product_kl_weight * product_kl
-    imitation = _imitation(dist, traj, names, rows) if train_low_level else None
+    imitation = _imitation(dist, traj, names, rows) if dist is not None else None
     if imitation is not None:
         loss = loss + imitation_weight * imitation
     else:
         imitation = jnp.full((), jnp.nan)
     return loss, _diagnostics(
-        loss, names, parts, policy, duals, kls, product_kl, imitation, entropy
+        loss, names, parts, policy, duals, kls, product_kl, imitation, entropy, config.min_alpha
     )
 
 
@@ -407,6 +489,7 @@ def _diagnostics(
     product_kl: chex.Array,
     imitation: chex.Array,
     entropy: chex.Array,
+    min_alpha: float,
 ) -> Diagnostics:
     """The logged scalars; figures of each task averaged over the tasks."""
 
@@ -417,7 +500,7 @@ def _diagnostics(
         ret, val = jnp.sum(parts[i].returns, axis=-1), jnp.sum(parts[i].values, axis=-1)
         return 1.0 - jnp.var(ret - val) / (jnp.var(ret) + 1e-8)
 
-    pos = [dual_values(duals[n]) for n in names]
+    pos = [dual_values(duals[n], min_alpha) for n in names]
     out = [o for _, o in policy]
     return Diagnostics(
         loss=loss,

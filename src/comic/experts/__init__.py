@@ -1,0 +1,1 @@
+"""Experts that track clips by search with the simulator in hand, for two-stage skills."""

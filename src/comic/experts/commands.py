@@ -1,0 +1,187 @@
+"""`comic plan`: the tracking expert of every clip of a data set, written as an expert set.
+
+An expert set is a directory: `manifest.json` (the data, the search's options, and per clip its
+figures) and `plans/CLIP.npz` per clip (the expert's offsets to the teacher's actions and its
+rewards, step by step from the clip's first frame; `comic.experts.planner.Plan`). Clips are
+independent, so they are planned in `--workers` processes, and a stopped set resumes: a clip
+whose plan is written is not planned again.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tyro.conf import OmitArgPrefixes
+
+from comic.errors import OptionError, UserError, check_output_dir
+from comic.experts.planner import Plan, PlannerConfig, plan_clip
+from comic.mocap.data import DEFAULT_DATA
+
+MANIFEST = "manifest.json"
+PLANS = "plans"
+
+
+@dataclass(frozen=True)
+class PlanConfig:
+    """What `comic plan` plans, where it writes, and the search."""
+
+    data: str = DEFAULT_DATA
+    """The clips: a bundled set name, a clip directory, a dm_control .h5 or one .npz."""
+    clips: tuple[str, ...] = ()
+    """Clip names in --data to plan (default: all)."""
+    out: str = "experts/default"
+    """The expert set's directory (made if missing; a stopped set in it resumes)."""
+    samples: int = 128
+    """CEM samples: environments stepped together by each search."""
+    seed: int = 0
+    """Seed of every clip's search."""
+    workers: int = 1
+    """Processes planning clips side by side (one core each)."""
+    search: PlannerConfig = field(default_factory=PlannerConfig)
+    """The search and its backtracking."""
+
+    def __post_init__(self) -> None:
+        for name in ("samples", "workers"):
+            if getattr(self, name) < 1:
+                raise OptionError(name, getattr(self, name), "must be >= 1")
+        if self.samples <= self.search.elites:
+            raise OptionError(
+                "samples", self.samples, f"must exceed --elites ({self.search.elites})"
+            )
+
+
+def _identity(config: PlanConfig) -> dict[str, Any]:
+    """What makes two plans of a clip the same: the data, samples, seed and search."""
+    return {
+        "data": config.data,
+        "samples": config.samples,
+        "seed": config.seed,
+        "search": dataclasses.asdict(config.search),
+    }
+
+
+def _plan_one(config: PlanConfig, name: str) -> dict[str, Any]:
+    """Plan clip `name` in this process and write its file; its manifest entry."""
+    from comic.mocap.data import open_library
+    from comic.tasks.tracking import TrackingConfig, TrackingTask
+
+    lib = open_library(config.data)
+    task = TrackingTask(
+        lib, TrackingConfig(num_envs=config.samples, nthread=1, reference_action=True)
+    )
+    t0, c0 = time.perf_counter(), time.process_time()
+    plan = plan_clip(task, lib.index(name), config.search, config.seed)
+    core_s = time.process_time() - c0
+    clip_s = len(plan.rewards) * float(lib.dt)
+    entry = {
+        "tracked": plan.tracked,
+        "reward_per_step": plan.reward_per_step,
+        "steps": len(plan.rewards),
+        "retries": plan.retries,
+        "core_seconds": core_s,
+        "wall_seconds": time.perf_counter() - t0,
+        "core_seconds_per_clip_second": core_s / clip_s if clip_s else float("nan"),
+    }
+    write_plan(Path(config.out) / PLANS / f"{name}.npz", plan, entry)
+    return entry
+
+
+def write_plan(path: Path, plan: Plan, entry: dict[str, Any]) -> None:
+    """One clip's plan, written whole or not at all (a temporary file renamed into place)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, offsets=plan.offsets, rewards=plan.rewards, figures=json.dumps(entry))
+    os.replace(tmp, path)
+
+
+def read_plan(path: Path) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """(offsets [steps, nu], rewards [steps], figures) of a clip's plan file."""
+    with np.load(path, allow_pickle=False) as f:
+        return f["offsets"], f["rewards"], json.loads(str(f["figures"]))
+
+
+def _write_manifest(out: Path, config: PlanConfig, names: list[str], done: dict) -> None:
+    figures = [done[n] for n in names if n in done]
+    summary = {
+        k: float(np.mean([f[k] for f in figures])) if figures else None
+        for k in ("tracked", "reward_per_step", "core_seconds_per_clip_second")
+    }
+    manifest = {
+        **_identity(config),
+        "clips": {n: done.get(n) for n in names},
+        "planned": len(figures),
+        "mean": summary,
+    }
+    tmp = out / (MANIFEST + ".tmp")
+    tmp.write_text(json.dumps(manifest, indent=1))
+    os.replace(tmp, out / MANIFEST)
+
+
+def plan(config: OmitArgPrefixes[PlanConfig]) -> None:  # type: ignore[valid-type]
+    """Plan the tracking expert of every clip (the first stage of two-stage skills): a search
+    with the simulator in hand, from each clip's first frame, adding offsets to the feedback
+    teacher's actions, backtracking where the body falls. Writes an expert set (OUT/manifest.json,
+    OUT/plans/CLIP.npz); a stopped set resumes clip by clip.
+    """
+    from comic.mocap.data import open_library
+
+    lib = open_library(config.data)
+    names = list(config.clips) or list(lib.names)
+    for n in names:
+        lib.index(n)  # an unknown name is an error before anything is written
+    out = Path(config.out)
+    check_output_dir(out, "--out")
+    out.mkdir(parents=True, exist_ok=True)
+    done: dict[str, Any] = {}
+    if (out / MANIFEST).is_file():
+        old = json.loads((out / MANIFEST).read_text())
+        if {k: old.get(k) for k in _identity(config)} != _identity(config):
+            raise UserError(
+                f"--out {out}",
+                "holds an expert set planned with other options (its manifest.json): use "
+                "another --out, or the same options to resume it",
+            )
+        done = {n: e for n, e in old.get("clips", {}).items() if e is not None}
+    done = {n: e for n, e in done.items() if (out / PLANS / f"{n}.npz").is_file()}
+    todo = [n for n in names if n not in done]
+    print(
+        f"comic plan: {len(names)} clips of {config.data} into {out} "
+        f"({len(done)} planned before, {len(todo)} to plan, {config.workers} workers)",
+        flush=True,
+    )
+    _write_manifest(out, config, names, done)
+
+    def report(name: str, e: dict[str, Any]) -> None:
+        done[name] = e
+        _write_manifest(out, config, names, done)
+        print(
+            f"  {name:28s} tracked {e['tracked']:.3f}  reward per step {e['reward_per_step']:.3f}"
+            f"  retries {e['retries']:3d}  {e['core_seconds_per_clip_second']:.0f} core-s per "
+            f"clip-s  ({len(done)}/{len(names)})",
+            flush=True,
+        )
+
+    if config.workers == 1:
+        for n in todo:
+            report(n, _plan_one(config, n))
+    else:
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(config.workers, mp_context=ctx) as pool:
+            futures = {pool.submit(_plan_one, config, n): n for n in todo}
+            for fut in as_completed(futures):
+                report(futures[fut], fut.result())
+    mean = {n: done[n] for n in names}
+    print(
+        f"  {'mean over clips':28s} tracked {np.mean([e['tracked'] for e in mean.values()]):.3f}"
+        f"  reward per step {np.mean([e['reward_per_step'] for e in mean.values()]):.3f}"
+    )

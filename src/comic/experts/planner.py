@@ -1,0 +1,207 @@
+"""A tracking expert by search with the simulator in hand (the first stage of two-stage skills:
+Merel et al. 2019, "Neural probabilistic motor primitives"; MoCapAct, 2022).
+
+No policy can use what this search uses: it copies the simulation state into all B environments of
+a `TrackingTask` and tries action sequences from it. At every `commit`-th frame of a clip, from
+its first frame on, a cross-entropy search (CEM) looks for offsets that, added to the feedback
+teacher's actions (`TrackingConfig.reference_action`), score the most tracking reward over the
+next `horizon` control steps (plus one per step survived); the first `commit` steps of the best
+sequence are kept, and the search goes on from the state they reach, warm-started from the rest
+of the sequence. Where the kept steps end the episode (the tracking error passes the task's
+threshold), the search backtracks: it returns to the state `backtrack` steps earlier (then twice,
+three times as far) and searches again from there with more iterations, up to `retries` times at
+one place, and the episode is the longest one found.
+
+The expert is the teacher plus the offsets: a_t = clip(teacher(s_t, t) + offset_t, -1, 1). Its
+teacher part is feedback on the body's state (PD on the joint error a few frames ahead), so the
+expert can be asked for an action at states near its own trajectory without searching again,
+which is what noisy rollouts of the expert (the data the distillation learns from) need.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from comic.errors import OptionError
+from comic.tasks.tracking import TrackingTask
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """The cross-entropy search (its samples are the task's environments) and its backtracking."""
+
+    horizon: int = 6
+    """Control steps each candidate sequence is scored over."""
+    commit: int = 2
+    """Steps of the best sequence kept before searching again."""
+    iterations: int = 4
+    """CEM iterations per search."""
+    elites: int = 8
+    """Best samples the next iteration's mean and std are fitted to."""
+    sigma: float = 0.3
+    """Initial std of the offsets (actions are in [-1, 1])."""
+    backtrack: int = 0
+    """Steps back from where the episode fell that the first retry starts from; the k-th retry
+    after a fall at the same place goes back k times as far (0: no backtracking, the search as
+    `comic bench planner` measured it)."""
+    retries: int = 0
+    """Retries after falls at one place (the furthest step reached) before the longest episode
+    found is accepted; the k-th searches with (1 + k) times the iterations until it passes that
+    place."""
+
+    def __post_init__(self) -> None:
+        for name in ("horizon", "commit", "iterations", "elites"):
+            if getattr(self, name) < 1:
+                raise OptionError(name, getattr(self, name), "must be >= 1")
+        if self.commit > self.horizon:
+            raise OptionError("commit", self.commit, f"must be <= horizon ({self.horizon})")
+        for name in ("backtrack", "retries"):
+            if getattr(self, name) < 0:
+                raise OptionError(name, getattr(self, name), "must be >= 0")
+        if not self.sigma >= 0:
+            raise OptionError("sigma", self.sigma, "must be >= 0")
+
+
+def _map_rows(state: dict, num_envs: int, fn) -> dict:
+    """`state` with `fn` applied to every array whose first axis is the `num_envs` environments."""
+
+    def go(v):
+        if isinstance(v, dict):
+            return {k: go(x) for k, x in v.items()}
+        if isinstance(v, np.ndarray) and v.ndim >= 1 and v.shape[0] == num_envs:
+            return fn(v)
+        return v
+
+    return go(state)
+
+
+def take_row(state: dict, row: int, num_envs: int) -> dict:
+    """Environment `row` of a `TrackingTask.get_state` snapshot, as a snapshot of one row."""
+    return _map_rows(state, num_envs, lambda v: v[row : row + 1].copy())
+
+
+def broadcast_row(state: dict, num_envs: int) -> dict:
+    """A one-row snapshot (`take_row`) repeated into `num_envs` environments."""
+    return _map_rows(state, 1, lambda v: np.repeat(v, num_envs, axis=0))
+
+
+def broadcast_state(state: dict, row: int, num_envs: int) -> dict:
+    """A `TrackingTask.get_state` snapshot with environment `row` copied into every environment."""
+    return broadcast_row(take_row(state, row, num_envs), num_envs)
+
+
+def expert_action(task: TrackingTask, offsets: np.ndarray) -> np.ndarray:
+    """The expert's action [B, nu]: the task's teacher action plus `offsets` [B, nu], clipped."""
+    return np.clip(task.obs["reference_action"] + offsets, -1.0, 1.0)
+
+
+def _score(task: TrackingTask, start: dict, offsets: np.ndarray) -> np.ndarray:
+    """[B] reward plus steps survived of each environment's offset sequence [B, h, nu] from `start`."""
+    task.set_state(start)
+    alive = np.ones(task.num_envs, bool)
+    score = np.zeros(task.num_envs)
+    for t in range(offsets.shape[1]):
+        step = task.step(expert_action(task, offsets[:, t]))
+        score += np.where(alive, step.reward + 1.0, 0.0)
+        alive &= ~np.asarray(step.terminated)
+        if np.asarray(step.truncated).any():  # all rows share the frame: the clip ends for all
+            break
+    return score
+
+
+class Plan(NamedTuple):
+    """The expert's episode on one clip from its first frame."""
+
+    tracked: float
+    """Steps of the episode, the last one included, over the steps it could have lasted."""
+    reward_per_step: float
+    """The task's tracking reward, averaged over the episode's steps."""
+    offsets: np.ndarray
+    """[steps, nu]: what it added to the teacher's actions at each step (frame t: row t)."""
+    rewards: np.ndarray
+    """[steps] the task's reward at each step."""
+    retries: int
+    """Backtracking searches it ran."""
+
+
+def _search(
+    task: TrackingTask, start: dict, mean: np.ndarray, config: PlannerConfig, rng, iterations: int
+) -> np.ndarray:
+    """The best offset sequence [h, nu] that CEM finds from `start` around `mean` [h, nu]."""
+    b = task.num_envs
+    std = np.full(mean.shape, config.sigma)
+    for _ in range(iterations):
+        offsets = mean + std * rng.standard_normal((b, *mean.shape))
+        offsets[0] = mean
+        elite = offsets[np.argsort(-_score(task, start, offsets))[: config.elites]]
+        mean, std = elite.mean(axis=0), np.maximum(elite.std(axis=0), 0.02)
+    return elite[0]
+
+
+def plan_clip(task: TrackingTask, clip: int, config: PlannerConfig, seed: int = 0) -> Plan:
+    """The expert's episode on clip `clip` from its first frame: the longest one its searches and
+    retries found (the more rewarded of equally long ones)."""
+    if not task.config.reference_action:
+        raise ValueError("the planner adds to the teacher: build the task with reference_action")
+    b, nu = task.num_envs, task.action_size
+    task.reset(seed)
+    task.reset_to(np.arange(b), np.full(b, clip), np.zeros(b, np.int64))
+    bound = int(task.ref.num_frames[clip]) - task.max_ref_step - 1  # the episode's steps
+    rng = np.random.default_rng(seed)
+    # before each kept step: the state (row 0) and the search's warm start there, so a retry can
+    # go back to any of them
+    states: list[dict] = []
+    warm: list[np.ndarray] = []
+    kept: list[np.ndarray] = []
+    rewards: list[float] = []
+    best: tuple[list[np.ndarray], list[float]] = ([], [])
+    frontier, level, retries = 0, 0, 0
+    mean = np.zeros((config.horizon, nu))
+    while len(kept) < bound:
+        start = broadcast_state(task.get_state(), 0, b)
+        h = min(config.horizon, bound - len(kept))
+        # a retry searches harder until it is past where the last try fell
+        effort = config.iterations * (1 + (level if len(kept) < frontier else 0))
+        seq = _search(task, start, mean[:h], config, rng, effort)
+        task.set_state(start)
+        terminated = False
+        for t in range(min(config.commit, h)):
+            states.append(take_row(task.get_state(), 0, b))
+            warm.append(np.pad(seq[t:], ((0, t), (0, 0))))
+            step = task.step(expert_action(task, seq[t]))
+            kept.append(seq[t])
+            rewards.append(float(step.reward[0]))
+            terminated = bool(step.terminated[0])
+            if terminated or step.truncated[0]:
+                break
+        if not terminated:
+            if len(kept) >= bound or step.truncated[0]:
+                best = (kept, rewards)
+                break
+            mean = np.concatenate([seq[config.commit :], np.zeros((config.commit, nu))])
+            mean = np.pad(mean, ((0, max(0, config.horizon - len(mean))), (0, 0)))
+            continue
+        if (len(kept), sum(rewards)) > (len(best[0]), sum(best[1])):
+            best = (list(kept), list(rewards))
+        if len(kept) > frontier:
+            frontier, level = len(kept), 0
+        level += 1
+        if level > config.retries or config.backtrack == 0:
+            break
+        # the k-th retry from one frontier goes back k * backtrack steps from where it fell
+        back = max(0, len(kept) - 1 - level * config.backtrack)
+        retries += 1
+        task.set_state(broadcast_row(states[back], b))
+        mean = warm[back]
+        del states[back:], warm[back:], kept[back:], rewards[back:]
+    offsets, step_rewards = best
+    return Plan(
+        tracked=len(offsets) / bound,
+        reward_per_step=float(np.sum(step_rewards)) / max(len(offsets), 1),
+        offsets=np.asarray(offsets).reshape(-1, nu),
+        rewards=np.asarray(step_rewards),
+        retries=retries,
+    )

@@ -1,0 +1,56 @@
+"""`comic plan`: an expert set written clip by clip, resumed without planning a finished clip
+again, refused when its options differ."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from comic.errors import UserError
+from comic.experts import commands as cmd
+from comic.experts.planner import PlannerConfig
+
+SEARCH = PlannerConfig(horizon=2, commit=1, iterations=1, elites=2)
+
+
+def test_plan_writes_and_resumes_an_expert_set(tmp_path, lib2020, monkeypatch):
+    lib2020.save(tmp_path / "clips")
+    config = cmd.PlanConfig(
+        data=str(tmp_path / "clips"), out=str(tmp_path / "set"), samples=4, search=SEARCH
+    )
+    cmd.plan(config)
+    manifest = json.loads((tmp_path / "set" / cmd.MANIFEST).read_text())
+    assert manifest["planned"] == 2 and set(manifest["clips"]) == set(lib2020.names)
+    for name in lib2020.names:
+        offsets, rewards, figures = cmd.read_plan(tmp_path / "set" / cmd.PLANS / f"{name}.npz")
+        assert offsets.shape == (figures["steps"], 56) and rewards.shape == (figures["steps"],)
+        assert figures == manifest["clips"][name]
+        assert figures["reward_per_step"] == pytest.approx(float(np.mean(rewards)))
+        assert figures["core_seconds_per_clip_second"] > 0
+    # a stop after the first clip: the second's plan is missing; a resume plans it alone
+    first, second = lib2020.names
+    (tmp_path / "set" / cmd.PLANS / f"{second}.npz").unlink()
+    planned = []
+    real = cmd.plan_clip
+    monkeypatch.setattr(
+        cmd, "plan_clip", lambda task, c, *a: planned.append(c) or real(task, c, *a)
+    )
+    cmd.plan(config)
+    assert planned == [lib2020.index(second)]
+    assert json.loads((tmp_path / "set" / cmd.MANIFEST).read_text())["planned"] == 2
+    # other options on the same set are refused, and nothing is written
+    before = (tmp_path / "set" / cmd.MANIFEST).read_text()
+    with pytest.raises(UserError, match="other options"):
+        cmd.plan(cmd.PlanConfig(data=config.data, out=config.out, samples=5, search=SEARCH))
+    assert (tmp_path / "set" / cmd.MANIFEST).read_text() == before
+
+
+def test_plan_refuses_an_unknown_clip_before_writing(tmp_path, lib2020):
+    lib2020.save(tmp_path / "clips")
+    with pytest.raises(Exception, match="nope"):
+        cmd.plan(
+            cmd.PlanConfig(data=str(tmp_path / "clips"), clips=("nope",), out=str(tmp_path / "s"))
+        )
+    assert not (tmp_path / "s").exists()

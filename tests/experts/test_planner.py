@@ -1,0 +1,111 @@
+"""The tracking expert's search (`comic.experts.planner`, also behind `comic bench planner`)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from comic.agents.evaluation import evaluate_actions
+from comic.errors import OptionError
+from comic.experts.planner import PlannerConfig, broadcast_state, plan_clip
+from comic.tasks.tracking import TrackingConfig, TrackingTask, whole_clip_task
+
+
+@pytest.fixture(scope="module")
+def strict_task(lib2020):
+    """The test clips under a tight termination threshold, so the teacher alone loses track of
+    one of them within a few steps."""
+    config = TrackingConfig(
+        num_envs=8, nthread=1, reference_action=True, termination_threshold=0.05
+    )
+    return TrackingTask(lib2020, config)
+
+
+def test_planner_without_search_is_the_teacher_alone(strict_task):
+    """With no spread (sigma 0) every sample is the teacher: the tracked fractions are the teacher's
+    whole-clip evaluation, clip for clip."""
+    teacher = evaluate_actions(
+        whole_clip_task(strict_task), lambda obs, first: obs["reference_action"], seed=0
+    )
+    plain = PlannerConfig(sigma=0.0, iterations=1)
+    plans = [plan_clip(strict_task, c, plain) for c in range(2)]
+    tracked = [p.tracked for p in plans]
+    assert min(tracked) < 0.5 < max(tracked)  # the threshold makes one clip hard
+    assert np.mean(tracked) == pytest.approx(teacher["normalised_episode_length"])
+    # the evaluation pools the episodes' steps: its reward per step weights each by its length
+    lengths = [p.offsets.shape[0] for p in plans]
+    pooled = np.dot(lengths, [p.reward_per_step for p in plans]) / sum(lengths)
+    assert pooled == pytest.approx(teacher["reward_per_step"])
+    assert plan_clip(strict_task, 0, plain).tracked == tracked[0]
+    # with search the fractions are still fractions of the clip
+    searched = [plan_clip(strict_task, c, PlannerConfig(iterations=1)).tracked for c in range(2)]
+    assert all(0.0 < f <= 1.0 for f in searched)
+
+
+def test_broadcast_state_copies_one_environment_into_all(strict_task):
+    task = strict_task
+    task.reset(3)
+    task.step(np.zeros((8, task.action_size)))
+    snap = task.get_state()
+    task.set_state(broadcast_state(snap, 5, 8))
+    for group, rows in task.obs.items():
+        np.testing.assert_array_equal(rows, np.repeat(snap["obs"][group][5:6], 8, 0), group)
+    np.testing.assert_array_equal(task.sim.state, np.repeat(snap["physics"][5:6], 8, 0))
+    assert task.get_state()["rng"] == snap["rng"]
+    step = task.step(np.zeros((8, task.action_size)))
+    np.testing.assert_array_equal(step.reward, step.reward[0])
+
+
+def test_plan_offsets_are_the_steps_the_planner_took(strict_task):
+    """One offset and one reward per step kept; no spread, no offsets."""
+    bound = strict_task.ref.num_frames[0] - strict_task.max_ref_step - 1
+    tracked, _, offsets, rewards, _ = plan_clip(
+        strict_task, 0, PlannerConfig(sigma=0.0, iterations=1)
+    )
+    assert offsets.shape == (round(tracked * bound), strict_task.action_size) == (len(rewards), 56)
+    np.testing.assert_array_equal(offsets, 0.0)  # no spread: the teacher's own actions
+    bound = strict_task.ref.num_frames[1] - strict_task.max_ref_step - 1
+    tracked, _, offsets, _, _ = plan_clip(strict_task, 1, PlannerConfig(iterations=2))
+    assert len(offsets) == round(tracked * bound) and np.abs(offsets).max() > 0.0
+
+
+def test_backtracking_keeps_the_longest_episode_and_replays_exactly(strict_task):
+    """Where the kept steps end the episode, the search goes back and tries again; the plan is the
+    longest episode found, so never shorter than the same search without retries (whose steps it
+    repeats until the first fall), and its offsets on the teacher replay its rewards exactly."""
+    plain = PlannerConfig(iterations=1, horizon=4)
+    clip = int(np.argmin([plan_clip(strict_task, c, plain).tracked for c in range(2)]))
+    once = plan_clip(strict_task, clip, plain)
+    again = plan_clip(strict_task, clip, dataclasses.replace(plain, backtrack=2, retries=2))
+    assert once.retries == 0 and again.retries > 0
+    assert (again.tracked, again.rewards.sum()) >= (once.tracked, once.rewards.sum())
+    task = strict_task
+    task.reset(0)
+    task.reset_to(np.arange(8), np.full(8, clip), np.zeros(8, np.int64))
+    rewards = []
+    for offset in again.offsets:
+        rewards.append(task.step(np.clip(task.obs["reference_action"] + offset, -1, 1)).reward[0])
+    np.testing.assert_allclose(rewards, again.rewards, rtol=1e-6)
+
+
+@pytest.mark.slow
+def test_the_expert_tracks_more_of_the_walk_than_the_teacher_alone():
+    """On the bundled walk the feedback teacher alone falls after 31 of its 37 steps; the search
+    over offsets to it (64 samples, its default options; about 20 s) goes further."""
+    from comic.mocap.data import open_library
+
+    lib = open_library("deepmimic").select(["deepmimic_walk"])
+    task = TrackingTask(lib, TrackingConfig(num_envs=64, nthread=1, reference_action=True))
+    teacher = plan_clip(task, 0, PlannerConfig(sigma=0.0, iterations=1))
+    expert = plan_clip(task, 0, PlannerConfig())
+    assert teacher.tracked < 0.9
+    assert expert.tracked > teacher.tracked, (teacher.tracked, expert.tracked)
+
+
+def test_planner_config_is_checked():
+    with pytest.raises(OptionError, match="commit"):
+        PlannerConfig(horizon=2, commit=3)
+    with pytest.raises(OptionError, match="retries"):
+        PlannerConfig(retries=-1)
