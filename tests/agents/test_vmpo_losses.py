@@ -267,3 +267,15 @@ def test_value_heads_step_at_their_own_learning_rate(value_lr, train_low_level):
     np.testing.assert_allclose(step["value"]["t"], -(value_lr or 1e-3), rtol=1e-4)
     with pytest.raises(OptionError, match="value_learning_rate"):
         vmpo.VMPOConfig(value_learning_rate=0.0)
+
+
+def test_min_alpha_floors_the_kl_multipliers_not_the_temperature():
+    """softplus(dual) + min_alpha for each KL multiplier: the penalty is (alpha + floor) * KL."""
+    cfg = vmpo.VMPOConfig(epsilon_mean=0.01, epsilon_cov=1e-3, min_alpha=0.5)
+    kl = d.DecoupledKL(jnp.full((1, 2), 0.02), jnp.full((1, 2), 1e-4), jnp.zeros((1, 2)))
+    duals = _duals(temperature=2.0, alpha=1.0)
+    _, out = losses.vmpo_policy_loss(jnp.zeros((1, 2)), jnp.zeros((1, 2)), kl, duals, cfg, False)
+    assert float(out.kl_penalty_loss) == pytest.approx(1.5 * (0.02 + 1e-4), rel=1e-4)
+    values = losses.dual_values(duals, cfg.min_alpha)
+    assert float(values.temperature) == pytest.approx(2.0, rel=1e-5)
+    assert float(values.alpha_mean) == pytest.approx(1.5, rel=1e-5)
