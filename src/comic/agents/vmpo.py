@@ -58,9 +58,9 @@ class VMPOConfig:
     """Hyperparameters of the V-MPO learner.
 
     The defaults suit one learner step per small [8, 64] batch on CPU, and keep each update
-    inside the trust region the bounds define (since 2026-12-22: learning rate 3e-4, target
-    period 30, `kl_guard` 4; before, 1e-3 and 3, under which the KLs ran 12x their bounds on
-    average and the toy task forgot what it had learnt). Before that change, on the deepmimic
+    inside the trust region the bounds define (since 2026-12-22: target period 30 and
+    `kl_guard` 4; before, period 3 and no guard, under which the toy task's mean KL ran 12x its
+    bound on average and the task forgot what it had learnt). Before that change, on the deepmimic
     data (10-minute trials at 1e-3), progress per environment step followed the number of
     target syncs, and a target period of 1 (no active KL bound) collapsed.
     """
@@ -89,13 +89,12 @@ class VMPOConfig:
     """Initial temperature eta."""
     init_alpha: float = 5.0
     """Initial KL multipliers alpha."""
-    learning_rate: float = 3e-4
+    learning_rate: float = 1e-3
     """Adam step size of the policy's networks (high and low level). With one gradient step per
-    batch, Adam moves every parameter by about this much whatever the multipliers say, so it
-    sets how far each update goes: at 1e-3 (the default before 2026-12-22) the toy task's mean KL
-    ran at 12x its bound on average and 100x at worst, and its evaluation fell to 0.56 of its
-    best within 1.5M steps; at 3e-4 0.8x and 4.6x (target period 30), and it kept 0.98 of its
-    best. At 1e-4 the value heads did not keep up (explained variance 0.75) and the toy's
+    batch Adam moves every parameter by about this much whatever the multipliers say; the target
+    period and `kl_guard` keep the steps inside the trust region. On the toy task (10M env steps,
+    period 30, guard 4) 3e-4 and 1e-3 both held it; 3e-4 reached its best later (7.4M against
+    4.4M steps). At 1e-4 the value heads did not keep up (explained variance 0.75) and the toy's
     evaluation fell from 0.96 to 0.44 with the KLs far under their bounds."""
     value_learning_rate: float | None = None
     """Adam step size of the value heads (None: `learning_rate`)."""
@@ -120,8 +119,9 @@ class VMPOConfig:
     """Learner steps (batches) between copies of the online parameters into the target network.
     The KL penalty pulls only on the steps after the first one of a period (right after a copy the
     KL and its gradient are zero), so a short period leaves the bounds nearly unenforced. On the
-    toy task at learning rate 3e-4, 10M env steps: at 3 (the default before 2026-12-22) the worst
-    row of the mean's KL was 16x its bound within 1.5M steps; at 10, on three seeds, the
+    toy task: at 3 (the default before 2026-12-22) and learning rate 1e-3 the mean's KL ran 12x
+    its bound on average and 100x at worst, and the evaluation fell to 0.56 of its best within
+    1.5M steps (at 3e-4 still 16x at worst). At 3e-4 for 10M steps: at 10, on three seeds, the
     covariance's KL spiked to 22x, 356x and 1532x its bound once its multiplier had sunk to 0.01
     (the std near its floor) and the seeds kept 0.90-0.98 of their best; at 30 two seeds' worst
     rows were 8.1x and 9.0x and they kept 0.986 and 0.987 (BENCHMARKS.md, "The learner's trust
