@@ -139,7 +139,15 @@ def report_lines(run: Path, config: dict, rows: list[dict[str, str]]) -> list[st
 
 
 PANELS = (
-    ("reward per step", ("reward_per_step", "eval/reward_per_step", "eval/clip/reward_per_step")),
+    (
+        "reward per step (and whole clips tracked)",
+        (
+            "reward_per_step",
+            "eval/reward_per_step",
+            "eval/clip/reward_per_step",
+            "eval/clip/normalised_episode_length",
+        ),
+    ),
     ("KL / its bound", ()),
     ("multipliers", ("learner/temperature", "learner/alpha_mean", "learner/alpha_cov")),
     ("policy entropy (nats)", ("learner/entropy",)),

@@ -25,6 +25,8 @@ from comic.errors import OptionError, UserError, check_output_dir
 from comic.experts.planner import Plan, PlannerConfig, plan_clip
 from comic.mocap.data import DEFAULT_DATA
 
+PROGRESS_SECONDS = 30.0
+"""Seconds between the progress lines of a clip being planned."""
 MANIFEST = "manifest.json"
 PLANS = "plans"
 
@@ -78,7 +80,17 @@ def _plan_one(config: PlanConfig, name: str) -> dict[str, Any]:
         lib, TrackingConfig(num_envs=config.samples, nthread=1, reference_action=True)
     )
     t0, c0 = time.perf_counter(), time.process_time()
-    plan = plan_clip(task, lib.index(name), config.search, config.seed)
+    shown = [t0]
+
+    def progress(steps: int, bound: int, retries: int) -> None:
+        if time.perf_counter() - shown[0] > PROGRESS_SECONDS:
+            shown[0] = time.perf_counter()
+            print(
+                f"  {name:28s} step {steps}/{bound}, {retries} retries, {shown[0] - t0:.0f} s",
+                flush=True,
+            )
+
+    plan = plan_clip(task, lib.index(name), config.search, config.seed, progress)
     core_s = time.process_time() - c0
     clip_s = len(plan.rewards) * float(lib.dt)
     entry = {

@@ -20,6 +20,7 @@ which is what noisy rollouts of the expert (the data the distillation learns fro
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -141,9 +142,16 @@ def _search(
     return elite[0]
 
 
-def plan_clip(task: TrackingTask, clip: int, config: PlannerConfig, seed: int = 0) -> Plan:
+def plan_clip(
+    task: TrackingTask,
+    clip: int,
+    config: PlannerConfig,
+    seed: int = 0,
+    progress: Callable[[int, int, int], None] | None = None,
+) -> Plan:
     """The expert's episode on clip `clip` from its first frame: the longest one its searches and
-    retries found (the more rewarded of equally long ones)."""
+    retries found (the more rewarded of equally long ones). `progress(steps kept, steps of the
+    clip, retries so far)` is called after each search."""
     if not task.config.reference_action:
         raise ValueError("the planner adds to the teacher: build the task with reference_action")
     b, nu = task.num_envs, task.action_size
@@ -166,6 +174,8 @@ def plan_clip(task: TrackingTask, clip: int, config: PlannerConfig, seed: int = 
         # a retry searches harder until it is past where the last try fell
         effort = config.iterations * (1 + (level if len(kept) < frontier else 0))
         seq = _search(task, start, mean[:h], config, rng, effort)
+        if progress is not None:
+            progress(len(kept), bound, retries)
         task.set_state(start)
         terminated = False
         for t in range(min(config.commit, h)):
