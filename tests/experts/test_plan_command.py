@@ -3,6 +3,7 @@ again, refused when its options differ."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -18,7 +19,11 @@ SEARCH = PlannerConfig(horizon=2, commit=1, iterations=1, elites=2)
 def test_plan_writes_and_resumes_an_expert_set(tmp_path, lib2020, monkeypatch):
     lib2020.save(tmp_path / "clips")
     config = cmd.PlanConfig(
-        data=str(tmp_path / "clips"), out=str(tmp_path / "set"), samples=4, search=SEARCH
+        data=str(tmp_path / "clips"),
+        out=str(tmp_path / "set"),
+        samples=4,
+        search=SEARCH,
+        rollouts=3,
     )
     cmd.plan(config)
     manifest = json.loads((tmp_path / "set" / cmd.MANIFEST).read_text())
@@ -29,6 +34,9 @@ def test_plan_writes_and_resumes_an_expert_set(tmp_path, lib2020, monkeypatch):
         assert figures == manifest["clips"][name]
         assert figures["reward_per_step"] == pytest.approx(float(np.mean(rewards)))
         assert figures["core_seconds_per_clip_second"] > 0
+        ro = cmd.read_rollouts(tmp_path / "set" / cmd.ROLLOUTS / f"{name}.npz")
+        assert ro.label.shape == (3, figures["steps"], 56) and "proprio" in ro.obs
+        np.testing.assert_allclose(ro.reward[0][ro.alive[0]], rewards, rtol=1e-5)
     # a stop after the first clip: the second's plan is missing; a resume plans it alone
     first, second = lib2020.names
     (tmp_path / "set" / cmd.PLANS / f"{second}.npz").unlink()
@@ -43,7 +51,7 @@ def test_plan_writes_and_resumes_an_expert_set(tmp_path, lib2020, monkeypatch):
     # other options on the same set are refused, and nothing is written
     before = (tmp_path / "set" / cmd.MANIFEST).read_text()
     with pytest.raises(UserError, match="other options"):
-        cmd.plan(cmd.PlanConfig(data=config.data, out=config.out, samples=5, search=SEARCH))
+        cmd.plan(dataclasses.replace(config, samples=5))
     assert (tmp_path / "set" / cmd.MANIFEST).read_text() == before
 
 

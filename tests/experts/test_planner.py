@@ -109,3 +109,24 @@ def test_planner_config_is_checked():
         PlannerConfig(horizon=2, commit=3)
     with pytest.raises(OptionError, match="retries"):
         PlannerConfig(retries=-1)
+
+
+def test_rollouts_label_the_clean_expert_action_at_each_rows_own_state(strict_task):
+    """Row 0 is the expert itself (its executed actions are its labels and it replays the plan's
+    rewards); the noisy rows execute other actions than their labels, and each label is the
+    teacher at that row's own state plus the plan's offset for the step."""
+    from comic.experts.planner import expert_rollouts
+
+    plan = plan_clip(strict_task, 1, PlannerConfig(iterations=1))
+    ro = expert_rollouts(strict_task, 1, plan.offsets, noise=0.2, seed=3)
+    steps = len(plan.offsets)
+    assert ro.label.shape == ro.executed.shape == (8, steps, 56) and ro.alive.shape == (8, steps)
+    np.testing.assert_array_equal(ro.executed[0], ro.label[0])
+    np.testing.assert_allclose(ro.reward[0][ro.alive[0]], plan.rewards, rtol=1e-6)
+    noisy = ro.alive[1:]
+    assert np.abs(ro.executed[1:] - ro.label[1:])[noisy].max() > 0.1
+    teacher = ro.obs["reference_action"]
+    expected = np.clip(teacher + plan.offsets[None], -1, 1)
+    np.testing.assert_allclose(ro.label[ro.alive], expected[ro.alive], atol=1e-6)
+    # the rows see their own states: the noisy rows' teachers differ from the expert's
+    assert np.abs(teacher[1:, 1:] - teacher[:1, 1:])[noisy[:, 1:]].max() > 0

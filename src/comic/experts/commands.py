@@ -1,8 +1,10 @@
 """`comic plan`: the tracking expert of every clip of a data set, written as an expert set.
 
 An expert set is a directory: `manifest.json` (the data, the search's options, and per clip its
-figures) and `plans/CLIP.npz` per clip (the expert's offsets to the teacher's actions and its
-rewards, step by step from the clip's first frame; `comic.experts.planner.Plan`). Clips are
+figures), `plans/CLIP.npz` per clip (the expert's offsets to the teacher's actions and its
+rewards, step by step from the clip's first frame; `comic.experts.planner.Plan`) and
+`rollouts/CLIP.npz` (the expert's episodes, noisy but one, with the observations the policy sees
+and the expert's clean action as the label; `comic.experts.planner.Rollouts`). Clips are
 independent, so they are planned in `--workers` processes, and a stopped set resumes: a clip
 whose plan is written is not planned again.
 """
@@ -22,13 +24,14 @@ import numpy as np
 from tyro.conf import OmitArgPrefixes
 
 from comic.errors import OptionError, UserError, check_output_dir
-from comic.experts.planner import Plan, PlannerConfig, plan_clip
+from comic.experts.planner import Plan, PlannerConfig, Rollouts, expert_rollouts, plan_clip
 from comic.mocap.data import DEFAULT_DATA
 
 PROGRESS_SECONDS = 30.0
 """Seconds between the progress lines of a clip being planned."""
 MANIFEST = "manifest.json"
 PLANS = "plans"
+ROLLOUTS = "rollouts"
 
 
 @dataclass(frozen=True)
@@ -47,6 +50,11 @@ class PlanConfig:
     """Seed of every clip's search."""
     workers: int = 1
     """Processes planning clips side by side (one core each)."""
+    rollouts: int = 8
+    """Episodes of each clip's expert written for distillation: the expert itself and, in the
+    others, its actions plus noise, each labelled with the expert's clean action (0: none)."""
+    noise: float = 0.1
+    """Std of the noise added to the executed actions of the noisy rollouts."""
     search: PlannerConfig = field(default_factory=PlannerConfig)
     """The search and its backtracking."""
 
@@ -54,6 +62,8 @@ class PlanConfig:
         for name in ("samples", "workers"):
             if getattr(self, name) < 1:
                 raise OptionError(name, getattr(self, name), "must be >= 1")
+        if self.rollouts < 0 or not self.noise >= 0:
+            raise OptionError("rollouts/noise", (self.rollouts, self.noise), "must be >= 0")
         if self.samples <= self.search.elites:
             raise OptionError(
                 "samples", self.samples, f"must exceed --elites ({self.search.elites})"
@@ -67,6 +77,8 @@ def _identity(config: PlanConfig) -> dict[str, Any]:
         "samples": config.samples,
         "seed": config.seed,
         "search": dataclasses.asdict(config.search),
+        "rollouts": config.rollouts,
+        "noise": config.noise,
     }
 
 
@@ -102,8 +114,35 @@ def _plan_one(config: PlanConfig, name: str) -> dict[str, Any]:
         "wall_seconds": time.perf_counter() - t0,
         "core_seconds_per_clip_second": core_s / clip_s if clip_s else float("nan"),
     }
+    if config.rollouts:
+        rows = TrackingTask(
+            lib, TrackingConfig(num_envs=config.rollouts, nthread=1, reference_action=True)
+        )
+        ro = expert_rollouts(rows, lib.index(name), plan.offsets, config.noise, config.seed)
+        clip = lib.index(name)
+        bound = int(rows.ref.num_frames[clip]) - rows.max_ref_step - 1  # the episode's steps
+        entry["rollouts_tracked"] = float(np.mean(ro.alive[1:].sum(axis=1) / bound))
+        entry["rollout_steps"] = int(ro.alive.sum())
+        write_rollouts(Path(config.out) / ROLLOUTS / f"{name}.npz", ro)
     write_plan(Path(config.out) / PLANS / f"{name}.npz", plan, entry)
     return entry
+
+
+def write_rollouts(path: Path, ro: Rollouts) -> None:
+    """A clip's expert rollouts (float32), written whole or not at all."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    arrays: dict[str, np.ndarray] = {f"obs/{k}": v.astype(np.float32) for k, v in ro.obs.items()}
+    arrays |= {"label": ro.label, "executed": ro.executed, "alive": ro.alive, "reward": ro.reward}
+    np.savez_compressed(tmp, **arrays)  # type: ignore[arg-type]
+    os.replace(tmp, path)
+
+
+def read_rollouts(path: Path) -> Rollouts:
+    """A clip's expert rollouts as `write_rollouts` wrote them."""
+    with np.load(path, allow_pickle=False) as f:
+        obs = {k.removeprefix("obs/"): f[k] for k in f.files if k.startswith("obs/")}
+        return Rollouts(obs, f["label"], f["executed"], f["alive"], f["reward"])
 
 
 def write_plan(path: Path, plan: Plan, entry: dict[str, Any]) -> None:
@@ -140,8 +179,9 @@ def _write_manifest(out: Path, config: PlanConfig, names: list[str], done: dict)
 def plan(config: OmitArgPrefixes[PlanConfig]) -> None:  # type: ignore[valid-type]
     """Plan the tracking expert of every clip (the first stage of two-stage skills): a search
     with the simulator in hand, from each clip's first frame, adding offsets to the feedback
-    teacher's actions, backtracking where the body falls. Writes an expert set (OUT/manifest.json,
-    OUT/plans/CLIP.npz); a stopped set resumes clip by clip.
+    teacher's actions, backtracking where the body falls; then the expert's rollouts, noisy but
+    one, labelled with its clean actions. Writes an expert set (OUT/manifest.json,
+    OUT/plans/CLIP.npz, OUT/rollouts/CLIP.npz); a stopped set resumes clip by clip.
     """
     from comic.mocap.data import open_library
 

@@ -215,3 +215,63 @@ def plan_clip(
         rewards=np.asarray(step_rewards),
         retries=retries,
     )
+
+
+class Rollouts(NamedTuple):
+    """Episodes of the expert from a clip's first frame, each step's executed action the expert's
+    plus noise: what the distillation learns from. Steps after a row's episode ended are masked."""
+
+    obs: dict[str, np.ndarray]
+    """Group -> [R, T, ...] the observations before each step ('proprio', 'reference', ...)."""
+    label: np.ndarray
+    """[R, T, nu] the expert's clean action at that state: clip(teacher + offset_t)."""
+    executed: np.ndarray
+    """[R, T, nu] the action taken: label plus Gaussian noise, clipped."""
+    alive: np.ndarray
+    """[R, T] bool: the row's episode was still running at this step."""
+    reward: np.ndarray
+    """[R, T] the task's reward of each step (0 where not alive)."""
+
+
+def expert_rollouts(
+    task: TrackingTask, clip: int, offsets: np.ndarray, noise: float, seed: int = 0
+) -> Rollouts:
+    """`task.num_envs` episodes of the expert (the teacher plus `offsets` [T, nu]) on clip `clip`
+    from its first frame, with N(0, noise^2) added to every executed action except in row 0,
+    which is the expert itself. The expert is asked at each row's own state: its teacher part is
+    feedback on that state, its offsets are those of the step."""
+    r, steps = task.num_envs, len(offsets)
+    rng = np.random.default_rng(seed)
+    task.reset(seed)
+    task.reset_to(np.arange(r), np.full(r, clip), np.zeros(r, np.int64))
+    obs: dict[str, list[np.ndarray]] = {k: [] for k in task.obs}
+    label = np.zeros((r, steps, task.action_size), np.float32)
+    executed = np.zeros_like(label)
+    alive = np.zeros((r, steps), bool)
+    reward = np.zeros((r, steps), np.float32)
+    running = np.ones(r, bool)
+    for t in range(steps):
+        for k, v in task.obs.items():
+            obs[k].append(v.copy())
+        label[:, t] = expert_action(task, np.broadcast_to(offsets[t], (r, task.action_size)))
+        scale = np.full((r, 1), noise)
+        scale[0] = 0.0
+        executed[:, t] = np.clip(
+            label[:, t] + scale * rng.standard_normal(label[:, t].shape), -1, 1
+        )
+        alive[:, t] = running
+        step = task.step(executed[:, t])
+        reward[:, t] = np.where(running, step.reward, 0.0)
+        running &= ~(np.asarray(step.terminated) | np.asarray(step.truncated))
+        if not running.any():
+            break
+    stacked = {k: np.stack(v, axis=1) for k, v in obs.items()}
+    t_end = len(obs[next(iter(obs))])
+    pad = lambda x: np.pad(x, [(0, 0), (0, steps - t_end)] + [(0, 0)] * (x.ndim - 2))  # noqa: E731
+    return Rollouts(
+        obs={k: pad(v) for k, v in stacked.items()},
+        label=label,
+        executed=executed,
+        alive=alive,
+        reward=reward,
+    )
