@@ -208,11 +208,15 @@ def test_config_json_round_trip_and_validation(tmp_path):
     with pytest.raises(ValueError, match=r"format version 6\) lacks VMPOConfig fields \['beta'\]"):
         config_from_dict(current)
     # formats 2 (before start_priority), 3 (before the cluster options), 4 (before
-    # hold_start_pose) and 5 (before value_learning_rate): the fields added since take the
+    # hold_start_pose) and 5 (before the learner's guard): the fields added since take the
     # values of the old behaviour
     v5 = config_to_dict(tracking) | {"version": 5}
-    v5["vmpo"] = {k: v for k, v in v5["vmpo"].items() if k != "value_learning_rate"}
-    assert config_from_dict(v5).vmpo.value_learning_rate is None  # the policy's step size
+    added = ("value_learning_rate", "kl_guard", "min_alpha")
+    v5["vmpo"] = {k: v for k, v in v5["vmpo"].items() if k not in added}
+    old_vmpo = config_from_dict(v5).vmpo
+    assert old_vmpo.value_learning_rate is None  # the policy's step size
+    assert old_vmpo.kl_guard == 0.0 and old_vmpo.min_alpha == 0.0  # no guard, no floor
+    assert VMPOConfig().kl_guard > 0  # though runs of this format have one by default
     v4 = {**config_to_dict(tracking), "version": 4}
     held = dataclasses.replace(tracking.task.tracking, hold_start_pose=True)
     v4["task"] = {**v4["task"], "tracking": dataclasses.asdict(held)}
@@ -222,10 +226,12 @@ def test_config_json_round_trip_and_validation(tmp_path):
     v3 = {**config_to_dict(tracking), "version": 3}
     del v3["task"]["tracking"]["hold_start_pose"]
     del v3["cluster"]
-    assert config_from_dict(v3) == tracking
+    v3["vmpo"] = {k: v for k, v in v3["vmpo"].items() if k != "kl_guard"}
+    unguarded = dataclasses.replace(tracking, vmpo=dataclasses.replace(tracking.vmpo, kl_guard=0.0))
+    assert config_from_dict(v3) == unguarded
     v2 = {**v3, "version": 2}
     del v2["task"]["tracking"]["start_priority"]
-    assert config_from_dict(v2) == tracking
+    assert config_from_dict(v2) == unguarded
     with pytest.raises(ValueError, match="format version 9"):
         config_from_dict({**config_to_dict(cfg), "version": 9})
     with pytest.raises(OptionError, match="num_envs"):

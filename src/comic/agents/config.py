@@ -29,9 +29,9 @@ T = TypeVar("T")
 CONFIG_VERSION = 6
 """The format of config.json: 1 (no 'version' key) before tasks had a registry, 2 since, 3 since
 tracking's `start_priority`, 4 since the cluster options (`--ray`), 5 since the walker's
-`hold_start_pose`, 6 since the value heads' own `value_learning_rate`. A config of an earlier
-version gives each field added since its default, which is the behaviour of the comic that wrote
-it."""
+`hold_start_pose`, 6 since the learner's `value_learning_rate`, `kl_guard` and `min_alpha`. A
+config of an earlier version gives each field added since the value that reproduces the
+behaviour of the comic that wrote it: its default, except `kl_guard`, 0 (no guard) there."""
 
 
 def _default_task_options() -> Any:
@@ -258,6 +258,8 @@ def config_from_dict(d: dict[str, Any]) -> TrainConfig:
         )
     if version == 1:
         d = _migrate_v1(d)
+    if version < 6:  # saved before the KL guard: they ran without one
+        d["vmpo"] = {"kl_guard": 0.0, **d.get("vmpo", {})}
     task = dict(d.pop("task", {}))
     entry = registry.get(task.pop("name", registry.DEFAULT_TASK))
     strict = version == CONFIG_VERSION  # earlier ones lack the fields added since: defaults

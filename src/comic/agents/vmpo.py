@@ -58,9 +58,9 @@ class VMPOConfig:
     """Hyperparameters of the V-MPO learner.
 
     The defaults suit one learner step per small [8, 64] batch on CPU, and keep each update
-    inside the trust region the bounds define (since 2026-12-22: target period 30 and
-    `kl_guard` 4; before, period 3 and no guard, under which the toy task's mean KL ran 12x its
-    bound on average and the task forgot what it had learnt). Before that change, on the deepmimic
+    inside the trust region the bounds define (since 2026-12-22: learning rate 3e-4, target
+    period 30 and `kl_guard` 4; before, 1e-3, period 3 and no guard, under which the toy task's
+    mean KL ran 12x its bound on average and the task forgot what it had learnt). Before that change, on the deepmimic
     data (10-minute trials at 1e-3), progress per environment step followed the number of
     target syncs, and a target period of 1 (no active KL bound) collapsed.
     """
@@ -89,13 +89,17 @@ class VMPOConfig:
     """Initial temperature eta."""
     init_alpha: float = 5.0
     """Initial KL multipliers alpha."""
-    learning_rate: float = 1e-3
+    learning_rate: float = 3e-4
     """Adam step size of the policy's networks (high and low level). With one gradient step per
     batch Adam moves every parameter by about this much whatever the multipliers say; the target
-    period and `kl_guard` keep the steps inside the trust region. On the toy task (10M env steps,
-    period 30, guard 4) 3e-4 and 1e-3 both held it; 3e-4 reached its best later (7.4M against
-    4.4M steps). At 1e-4 the value heads did not keep up (explained variance 0.75) and the toy's
-    evaluation fell from 0.96 to 0.44 with the KLs far under their bounds."""
+    period and `kl_guard` keep the steps inside the trust region. Measured with both (period 30,
+    guard 4; BENCHMARKS.md, "The learner's trust region"): on the toy task, 10M env steps, 3e-4
+    kept 0.986-0.996 of its best on three seeds with the covariance's worst row 5.7-10.5x its
+    bound, 1e-3 (the default before 2026-12-22) 0.985 on two with 10.9x and 13.6x; tracking
+    after 1M steps, 3e-4 followed 0.531 of the whole clips (imitation loss 2.4), 1e-3 0.501
+    (3.7), its steps held back by the guard. At 1e-4 the value heads did not keep up (explained
+    variance 0.75) and the toy's evaluation fell from 0.96 to 0.44 with the KLs far under their
+    bounds."""
     value_learning_rate: float | None = None
     """Adam step size of the value heads (None: `learning_rate`)."""
     dual_learning_rate: float = 1e-2
