@@ -131,7 +131,7 @@ COMMANDS = {
     "view": None,
     "report": None,
     "plan": None,
-    "data": ("list", "import", "show", "export"),
+    "data": ("list", "import", "show", "export", "experts"),
     "checkpoint": ("convert",),
     "skills": ("show", "export"),
     "bench": BENCHMARKS,
@@ -168,12 +168,14 @@ def _command(name: str) -> object:
         return {"show": commands.show, "export": commands.export}
     if name == "data":
         from comic import data_commands as data
+        from comic.experts.commands import show_set
 
         return {
             "list": data.list_clips,
             "import": data.import_clips,
             "show": data.show_clip,
             "export": data.export_clips,
+            "experts": show_set,
         }
     raise KeyError(name)
 

@@ -16,7 +16,7 @@ from comic.experts.planner import PlannerConfig
 SEARCH = PlannerConfig(horizon=2, commit=1, iterations=1, elites=2)
 
 
-def test_plan_writes_and_resumes_an_expert_set(tmp_path, lib2020, monkeypatch):
+def test_plan_writes_and_resumes_an_expert_set(tmp_path, lib2020, monkeypatch, capsys):
     lib2020.save(tmp_path / "clips")
     config = cmd.PlanConfig(
         data=str(tmp_path / "clips"),
@@ -48,6 +48,12 @@ def test_plan_writes_and_resumes_an_expert_set(tmp_path, lib2020, monkeypatch):
     cmd.plan(config)
     assert planned == [lib2020.index(second)]
     assert json.loads((tmp_path / "set" / cmd.MANIFEST).read_text())["planned"] == 2
+    # comic data experts SET shows each clip's figures
+    capsys.readouterr()
+    cmd.show_set(config.out)
+    shown = capsys.readouterr().out
+    assert "2 of 2 clips" in shown and all(n in shown for n in lib2020.names)
+    assert f"{manifest['clips'][first]['tracked']:.3f}" in shown
     # other options on the same set are refused, and nothing is written
     before = (tmp_path / "set" / cmd.MANIFEST).read_text()
     with pytest.raises(UserError, match="other options"):
@@ -62,3 +68,8 @@ def test_plan_refuses_an_unknown_clip_before_writing(tmp_path, lib2020):
             cmd.PlanConfig(data=str(tmp_path / "clips"), clips=("nope",), out=str(tmp_path / "s"))
         )
     assert not (tmp_path / "s").exists()
+
+
+def test_show_set_names_what_is_not_a_set(tmp_path):
+    with pytest.raises(UserError, match="not an expert set"):
+        cmd.show_set(str(tmp_path))

@@ -237,3 +237,46 @@ def plan(config: OmitArgPrefixes[PlanConfig]) -> None:  # type: ignore[valid-typ
         f"  {'mean over clips':28s} tracked {np.mean([e['tracked'] for e in mean.values()]):.3f}"
         f"  reward per step {np.mean([e['reward_per_step'] for e in mean.values()]):.3f}"
     )
+
+
+def show_set(directory: str, /) -> None:
+    """Show what an expert set of `comic plan` holds: its data and search, and per clip the
+    expert's figures (fraction tracked, reward per step, retries, core-seconds per clip-second),
+    its rollouts (noisy rows' fraction tracked, labelled steps) and the size on disk.
+
+    Args:
+        directory: The expert set (the --out of comic plan).
+    """
+    from comic.data_commands import format_table
+
+    out = Path(directory)
+    if not (out / MANIFEST).is_file():
+        raise UserError(out, f"no {MANIFEST}: not an expert set of comic plan")
+    m = json.loads((out / MANIFEST).read_text())
+    print(f"{out}: {m['planned']} of {len(m['clips'])} clips of {m['data']} planned")
+    print(
+        f"  search: {m['samples']} samples, "
+        + ", ".join(f"{k} {v}" for k, v in m["search"].items())
+    )
+    print(f"  rollouts: {m.get('rollouts', 0)} per clip, noise {m.get('noise', 0)}")
+    rows = []
+    for name, e in m["clips"].items():
+        files = [out / PLANS / f"{name}.npz", out / ROLLOUTS / f"{name}.npz"]
+        size = sum(f.stat().st_size for f in files if f.is_file()) / 1e6
+        if e is None:
+            rows.append([name, "not planned", "", "", "", "", "", ""])
+            continue
+        rows.append([
+            name, f"{e['tracked']:.3f}", f"{e['reward_per_step']:.3f}", str(e["retries"]),
+            f"{e['core_seconds_per_clip_second']:.0f}",
+            f"{e.get('rollouts_tracked', float('nan')):.3f}", str(e.get("rollout_steps", 0)),
+            f"{size:.1f}",
+        ])  # fmt: skip
+    header = ["clip", "tracked", "reward/step", "retries", "core-s/clip-s", "noisy tracked",
+              "labelled steps", "MB"]  # fmt: skip
+    print(format_table(rows, header))
+    if m["mean"]["tracked"] is not None:
+        print(
+            f"mean over the planned clips: tracked {m['mean']['tracked']:.3f}, reward per step "
+            f"{m['mean']['reward_per_step']:.3f}"
+        )
