@@ -126,6 +126,34 @@ def test_exported_skills_act_as_the_run_does(exported):
         skills.export_skills(run, out, "again")
 
 
+def test_overwrite_replaces_only_exported_skills_and_keeps_them_on_failure(exported, monkeypatch):
+    """--overwrite never deletes the run it exports or a directory holding others (it replaces
+    only a directory with skills.json), and a failure while exporting leaves the old skills whole."""
+    from comic.errors import RunError
+
+    run, out = exported
+    before = sorted(p.name for p in run.iterdir())
+    with pytest.raises(RunError, match="replaces only exported skills"):
+        skills.export_skills(run, run, "x", overwrite=True)
+    with pytest.raises(RunError, match="replaces only exported skills"):
+        skills.export_skills(run, run.parent, "x", overwrite=True)
+    assert sorted(p.name for p in run.iterdir()) == before
+    old = (out / skills.INFO).read_text()
+
+    def fail(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(skills, "check_figures", fail)
+    with pytest.raises(KeyboardInterrupt):
+        skills.export_skills(run, out, "again", overwrite=True)
+    assert (out / skills.INFO).read_text() == old
+    assert [p.name for p in out.parent.iterdir() if p.name.startswith(".")] == []
+    monkeypatch.undo()
+    skills.export_skills(run, out, "again", overwrite=True)
+    assert skills.info(out)["made_by"]["command"] == "again"
+    assert [p.name for p in out.parent.iterdir() if p.name.startswith(".")] == []
+
+
 def test_a_run_keeps_the_policy_of_its_best_evaluation(exported):
     """checkpoints/best.msgpack holds the policy of the evaluation with the most of the whole
     clips tracked, which evaluates to that figure again; resuming does not look at it."""

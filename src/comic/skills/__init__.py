@@ -14,8 +14,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import shutil
 import subprocess
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -145,19 +147,43 @@ def export_skills(
     """Write shipped skills made from run `run` (its newest or the given checkpoint) to `out`:
     config.json, checkpoints/step_N.msgpack (parameters and statistics only) and skills.json with
     `command`, this checkout's commit, the data, the run's figures per clip and `check_figures`."""
-    from comic.agents.checkpoints import SUFFIX, load_run, write_checkpoint_file
-    from comic.agents.config import config_to_dict
-    from comic.agents.evaluation import evaluate
-    from comic.mocap.data import DEFAULT_DATA
-    from comic.tasks import tracking
+    from comic.agents.checkpoints import load_run
 
     config, ck = load_run(run, checkpoint)
     if config.task_name != "tracking":
         raise RunError(run, f"a {config.task_name} run: shipped skills come from a tracking run")
     out = Path(out)
-    if out.exists() and not overwrite:
-        raise RunError(out, "exists: pass --overwrite to replace it")
-    shutil.rmtree(out, ignore_errors=True)
+    if out.exists():
+        if not overwrite:
+            raise RunError(out, "exists: pass --overwrite to replace it")
+        if not (out / INFO).is_file():
+            # --overwrite replaces shipped skills, never a run or a directory that holds others
+            raise RunError(out, f"has no {INFO}: --overwrite replaces only exported skills")
+    # everything is written beside `out` first and moved into place at the end, so a stop or an
+    # error leaves the old skills whole
+    out.parent.mkdir(parents=True, exist_ok=True)
+    new = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        record = _write_skills(new, config, ck, Path(run), command)
+        old = out.with_name(f".{out.name}.old")
+        shutil.rmtree(old, ignore_errors=True)
+        if out.exists():
+            os.replace(out, old)
+        os.replace(new, out)
+        shutil.rmtree(old, ignore_errors=True)
+    finally:
+        shutil.rmtree(new, ignore_errors=True)
+    return record
+
+
+def _write_skills(out: Path, config: Any, ck: dict, run: Path, command: str) -> dict[str, Any]:
+    """The files of shipped skills made from a run's config and checkpoint, into `out`."""
+    from comic.agents.checkpoints import SUFFIX, write_checkpoint_file
+    from comic.agents.config import config_to_dict
+    from comic.agents.evaluation import evaluate
+    from comic.mocap.data import DEFAULT_DATA
+    from comic.tasks import tracking
+
     (out / "checkpoints").mkdir(parents=True)
     saved = dataclasses.replace(config, run_dir=PRETRAINED)
     (out / "config.json").write_text(json.dumps(config_to_dict(saved), indent=2) + "\n")
@@ -169,7 +195,7 @@ def export_skills(
         alone = dataclasses.replace(config.task, data=DEFAULT_DATA)
         clips_alone = evaluate(out, task=tracking.build(alone, config.eval_envs))
         figures |= {f"{DEFAULT_DATA}/{k}": v for k, v in clips_alone.items() if k != "env_steps"}
-    wall = _run_hours(Path(run), int(ck["env_steps"]))
+    wall = _run_hours(run, int(ck["env_steps"]))
     made = {
         "command": command,
         "commit": _commit(),
