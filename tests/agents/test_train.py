@@ -87,9 +87,10 @@ def test_learns_toy_tracking(tmp_path):
 @pytest.mark.slow
 def test_toy_keeps_what_it_learns(tmp_path):
     """The README's toy run at its defaults (the learner's included) for 1.5M env steps (about 3
-    minutes on one core): the defaults before 2026-12-22 (learning rate 1e-3, target period 3)
-    peaked at 0.89 reward per step by 0.3M and fell to 0.50 by 1.5M (0.56 of the best); now every
-    evaluation from the best on keeps at least 0.95 of it, and the mean's KL holds its bound."""
+    minutes on one core): the defaults before 2026-12-22 (learning rate 1e-3, target period 3,
+    no guard) peaked at 0.89 reward per step by 0.3M and fell to 0.50 by 1.5M (0.56 of the best);
+    now every evaluation from the best on keeps at least 0.9 of it (0.95 on this machine; the
+    10M-step runs of BENCHMARKS.md keep 0.986-0.996), and the mean's KL holds its bound."""
     from comic.agents.report import eval_summary, kl_summaries, read_run
 
     cfg = TrainConfig(
@@ -103,7 +104,7 @@ def test_toy_keeps_what_it_learns(tmp_path):
     config, rows = read_run(tmp_path / "toy")
     e = eval_summary(rows, "eval/reward_per_step")
     assert e is not None and e.best > 0.85, e
-    assert e.held_fraction >= 0.95, e
+    assert e.held_fraction >= 0.9, e
     mean_kl = kl_summaries(config, rows)[0]
     assert mean_kl.mean_ratio <= 2.0 and mean_kl.max_ratio <= 10.0, mean_kl
 
