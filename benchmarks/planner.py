@@ -25,7 +25,7 @@ from comic.experts.planner import PlannerConfig, plan_clip
 def plan_bundled_clips(
     names: list[str] | None = None,
     samples: int = 64,
-    config: PlannerConfig = PlannerConfig(),
+    config: PlannerConfig | None = None,
     seed: int = 0,
     verbose: bool = False,
     data: str = "deepmimic",
@@ -36,6 +36,7 @@ def plan_bundled_clips(
     from comic.mocap.data import open_library
     from comic.tasks.tracking import TrackingConfig, TrackingTask
 
+    config = config or PlannerConfig()
     lib = open_library(data)
     names = names or list(lib.names)
     task = TrackingTask(lib, TrackingConfig(num_envs=samples, reference_action=True))
