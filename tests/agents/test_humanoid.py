@@ -113,7 +113,10 @@ def test_resume_on_humanoid_is_exact(tracking_tasks, tmp_path):
 
 def test_imitation_pulls_the_policy_to_the_reference_pose_teacher(tracking_tasks, tmp_path):
     """Same seed, same first batch: with the imitation loss the policy's mode nears the teacher's
-    action; without it (weight 0) the loss is still logged and stays put."""
+    action; without it (weight 0) the loss is still logged and stays put. The learner is the one
+    of before 2026-12-22 here (steps of 1e-3, target period 3, no guard): the defaults' trust
+    region bounds how fast any loss moves the policy, and this test is about the imitation
+    loss's pull alone."""
     task, eval_task = tracking_tasks
     losses = {}
     for weight in (0.0, 20.0):
@@ -121,7 +124,13 @@ def test_imitation_pulls_the_policy_to_the_reference_pose_teacher(tracking_tasks
             tmp_path / f"w{weight}",
             total_steps=30 * 32,
             log_every_updates=1,
-            vmpo=VMPOConfig(imitation_weight=weight, imitation_updates=0),
+            vmpo=VMPOConfig(
+                imitation_weight=weight,
+                imitation_updates=0,
+                learning_rate=1e-3,
+                target_period=3,
+                kl_guard=0.0,
+            ),  # fmt: skip
         )
         tr.train(cfg, task=task, eval_task=eval_task)
         with open(tmp_path / f"w{weight}" / "metrics.csv") as f:
