@@ -126,12 +126,18 @@ def test_exported_skills_act_as_the_run_does(exported):
         skills.export_skills(run, out, "again")
 
 
-def test_overwrite_replaces_only_exported_skills_and_keeps_them_on_failure(exported, monkeypatch):
+def test_overwrite_replaces_only_exported_skills_and_keeps_them_on_failure(
+    exported, monkeypatch, tmp_path
+):
     """--overwrite never deletes the run it exports or a directory holding others (it replaces
     only a directory with skills.json), and a failure while exporting leaves the old skills whole."""
+    import shutil
+
     from comic.errors import RunError
 
-    run, out = exported
+    run, shipped = exported
+    out = tmp_path / "skills"  # a copy: the module's other tests read the exported record
+    shutil.copytree(shipped, out)
     before = sorted(p.name for p in run.iterdir())
     with pytest.raises(RunError, match="replaces only exported skills"):
         skills.export_skills(run, run, "x", overwrite=True)

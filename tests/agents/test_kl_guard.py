@@ -41,7 +41,7 @@ def _ratio_after(nets, params, traj, config):
 def test_guard_scales_a_step_that_would_pass_it(batch):
     nets, params, traj = batch
     # a huge step (Adam moves every weight by 0.05): far past the bounds without the guard
-    big = VMPOConfig(learning_rate=0.05, target_period=100)
+    big = VMPOConfig(learning_rate=0.05, target_period=100, kl_guard=0.0)
     scale, free = _ratio_after(nets, params, traj, big)
     assert scale == 1.0 and free > 20.0
     scale, held = _ratio_after(nets, params, traj, VMPOConfig(**{**big.__dict__, "kl_guard": 4.0}))
@@ -52,7 +52,7 @@ def test_guard_scales_a_step_that_would_pass_it(batch):
 
 def test_guard_leaves_a_small_step_alone(batch):
     nets, params, traj = batch
-    small = VMPOConfig(learning_rate=1e-5, target_period=100)
+    small = VMPOConfig(learning_rate=1e-5, target_period=100, kl_guard=0.0)
     guarded = VMPOConfig(**{**small.__dict__, "kl_guard": 4.0})
     assert _ratio_after(nets, params, traj, guarded) == pytest.approx(
         _ratio_after(nets, params, traj, small)
