@@ -60,9 +60,10 @@ class VMPOConfig:
     The defaults suit one learner step per small [8, 64] batch on CPU, and keep each update
     inside the trust region the bounds define (since 2026-12-22: learning rate 3e-4, target
     period 30 and `kl_guard` 4; before, 1e-3, period 3 and no guard, under which the toy task's
-    mean KL ran 12x its bound on average and the task forgot what it had learnt). Before that change, on the deepmimic
-    data (10-minute trials at 1e-3), progress per environment step followed the number of
-    target syncs, and a target period of 1 (no active KL bound) collapsed.
+    mean KL ran 12x its bound on average and the task forgot what it had learnt). Before that
+    change, on the deepmimic data (10-minute trials at 1e-3), progress per environment step
+    followed the number of target syncs, and a target period of 1 (no active KL bound)
+    collapsed.
     """
 
     discount: float = 0.99

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -25,6 +24,7 @@ from tyro.conf import OmitArgPrefixes
 
 from comic.errors import OptionError, UserError, check_output_dir
 from comic.experts.planner import Plan, PlannerConfig, Rollouts, expert_rollouts, plan_clip
+from comic.mocap.clip import atomic_write
 from comic.mocap.data import DEFAULT_DATA
 
 PROGRESS_SECONDS = 30.0
@@ -130,12 +130,9 @@ def _plan_one(config: PlanConfig, name: str) -> dict[str, Any]:
 
 def write_rollouts(path: Path, ro: Rollouts) -> None:
     """A clip's expert rollouts (float32), written whole or not at all."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npz")
     arrays: dict[str, np.ndarray] = {f"obs/{k}": v.astype(np.float32) for k, v in ro.obs.items()}
     arrays |= {"label": ro.label, "executed": ro.executed, "alive": ro.alive, "reward": ro.reward}
-    np.savez_compressed(tmp, **arrays)  # type: ignore[arg-type]
-    os.replace(tmp, path)
+    atomic_write(path, lambda f: np.savez_compressed(f, **arrays))  # type: ignore[arg-type]
 
 
 def read_rollouts(path: Path) -> Rollouts:
@@ -147,10 +144,10 @@ def read_rollouts(path: Path) -> Rollouts:
 
 def write_plan(path: Path, plan: Plan, entry: dict[str, Any]) -> None:
     """One clip's plan, written whole or not at all (a temporary file renamed into place)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, offsets=plan.offsets, rewards=plan.rewards, figures=json.dumps(entry))
-    os.replace(tmp, path)
+    figures = json.dumps(entry)
+    atomic_write(
+        path, lambda f: np.savez(f, offsets=plan.offsets, rewards=plan.rewards, figures=figures)
+    )
 
 
 def read_plan(path: Path) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
@@ -171,9 +168,8 @@ def _write_manifest(out: Path, config: PlanConfig, names: list[str], done: dict)
         "planned": len(figures),
         "mean": summary,
     }
-    tmp = out / (MANIFEST + ".tmp")
-    tmp.write_text(json.dumps(manifest, indent=1))
-    os.replace(tmp, out / MANIFEST)
+    text = json.dumps(manifest, indent=1).encode()
+    atomic_write(out / MANIFEST, lambda f: f.write(text))
 
 
 def plan(config: OmitArgPrefixes[PlanConfig]) -> None:  # type: ignore[valid-type]
