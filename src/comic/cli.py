@@ -1,4 +1,5 @@
-"""The `comic` command: `comic train | transfer | eval | render | view | report | plan | data |
+"""The `comic` command: `comic train | transfer | eval | render | view | report | plan |
+distill | data |
 checkpoint | skills | bench`.
 
 Each subcommand is a function whose typed, documented arguments tyro turns into options; the functions
@@ -131,6 +132,7 @@ COMMANDS = {
     "view": None,
     "report": None,
     "plan": None,
+    "distill": None,
     "data": ("list", "import", "show", "export", "experts"),
     "checkpoint": ("convert",),
     "skills": ("show", "export"),
@@ -154,6 +156,10 @@ def _command(name: str) -> object:
         from comic.experts.commands import plan
 
         return plan
+    if name == "distill":
+        from comic.experts.distill import distill
+
+        return distill
     if name == "report":
         from comic.agents.report import report
 

@@ -35,7 +35,7 @@ from tyro.conf import Positional
 
 from comic.agents.config import TrainConfig, config_from_dict, config_to_dict
 from comic.errors import CheckpointError, RunError, RunExistsError, UserError
-from comic.skills import SKILLS_KIND, resolve_run
+from comic.skills import resolve_run
 from comic.tasks.types import BatchedTask
 
 FORMAT = 1
@@ -300,7 +300,7 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     ck = read_checkpoint_file(path)
     try:
         ts = ck["train_state"]
-        if ck.get("kind") == SKILLS_KIND:  # parameters and statistics only
+        if ck.get("kind") is not None:  # skills, distill: parameters and statistics only
             ts = {field: ts.get(field) for field in TrainState._fields}
         ck["train_state"] = TrainState(**{**ts, "obs_stats": ObsStats(**ts["obs_stats"])})
         ck["tasks"] = {n: tuple(s) for n, s in ck.get("tasks", {}).items()}

@@ -26,10 +26,11 @@ from comic.tasks import registry
 
 T = TypeVar("T")
 
-CONFIG_VERSION = 6
+CONFIG_VERSION = 7
 """The format of config.json: 1 (no 'version' key) before tasks had a registry, 2 since, 3 since
 tracking's `start_priority`, 4 since the cluster options (`--ray`), 5 since the walker's
-`hold_start_pose`, 6 since the learner's `value_learning_rate`, `kl_guard` and `min_alpha`. A
+`hold_start_pose`, 6 since the learner's `value_learning_rate`, `kl_guard` and `min_alpha`, 7
+since `init_from`. A
 config of an earlier version gives each field added since the value that reproduces the
 behaviour of the comic that wrote it: its default, except `kl_guard`, 0 (no guard) there."""
 
@@ -129,6 +130,10 @@ class TrainConfig(Generic[T]):
     freeze_low_level: bool = True
     """With `low_level_from`: keep the loaded low level fixed (transfer: V-MPO then improves the
     high level, whose action is z); False fine-tunes it."""
+    init_from: str | None = None
+    """A run directory (its newest checkpoint) or a checkpoint file, e.g. of `comic distill`, whose
+    whole policy (encoder, low level, the value heads where they fit) and observation statistics
+    this run starts from, to fine-tune it; its network options must be this run's."""
     joint: tuple[str, ...] = ()
     """Joint training (section 3): complementary tasks as NAME=FRACTION (e.g. get_up=0.1
     catch=0.2), each taking that fraction of the environments, with its own high level and value
@@ -161,6 +166,10 @@ class TrainConfig(Generic[T]):
             )
         if not self.run_dir:
             raise ValueError("run_dir must be set")
+        if self.init_from is not None and self.low_level_from is not None:
+            raise OptionError(
+                "init_from", self.init_from, "starts the whole policy: drop --low-level-from"
+            )
         registry.entry_of(self.task)  # an options type of a registered task
         self.joint_fractions()  # validates the entries
 

@@ -51,6 +51,7 @@ from comic.agents.checkpoints import (
     load_checkpoint,
     load_newest,
     load_run,
+    policy_of,
     restore_tree,
     run_config,
     save_best,
@@ -67,7 +68,7 @@ from comic.agents.metrics import (
     window_from,
     window_row,
 )
-from comic.agents.networks import Params, param_counts
+from comic.agents.networks import Networks, Params, param_counts
 from comic.agents.spec import AgentSpec, ObsStats, init_obs_stats, spec_from_tasks, stats_key
 from comic.agents.vmpo import TrainState
 from comic.errors import CheckpointError, RunError
@@ -158,10 +159,34 @@ def load_low_level(
     return params, stats
 
 
+def load_policy(config: TrainConfig, networks: Networks) -> tuple[Params, ObsStats]:
+    """The parameters and observation statistics of `config.init_from` (a run directory or one of
+    its checkpoint files), checked against this run's networks: its network options must be this
+    run's, and its inputs of the shapes this run's task gives (the value heads are fresh where
+    they do not fit, e.g. another clip count)."""
+    source = resolve_run(config.init_from or "")
+    where = f"--init-from {config.init_from}"
+    if source.is_dir():
+        saved, ck = load_run(source)
+    else:
+        saved, ck = run_config(source.parent.parent), load_checkpoint(source)
+    if saved.network != config.network:
+        a, b = dataclasses.asdict(saved.network), dataclasses.asdict(config.network)
+        diff = {k: (a[k], b[k]) for k in a if a[k] != b[k]}
+        raise RunError(where, f"its network options differ from this run's (theirs, ours): {diff}")
+    return policy_of(ck, networks)
+
+
 def _fresh_state(config: TrainConfig, fns: AgentFunctions) -> TrainState:
-    """The learner's initial state (with the loaded low level of `config.low_level_from`)."""
+    """The learner's initial state: fresh, the policy of `config.init_from`, or fresh with the
+    loaded low level of `config.low_level_from`."""
     key = jax.random.key(config.seed)
     networks = fns.networks
+    if config.init_from is not None:
+        params, stats = load_policy(config, networks)
+        return init_train_state(
+            networks, config.vmpo, key, config.train_low_level, params=params, obs_stats=stats
+        )
     if config.low_level_from is None:
         return init_train_state(networks, config.vmpo, key, config.train_low_level)
     params, stats = load_low_level(
@@ -179,6 +204,12 @@ def _restore_learner(
     of `config` has (the file's own structure is not trusted)."""
     if ck.get("kind") == SKILLS_KIND:
         raise RunError(what, "holds trained skills only (no optimiser state): it cannot be resumed")
+    if ck.get("kind") is not None:
+        raise RunError(
+            what,
+            f"is a checkpoint of comic {ck['kind']}, not of comic train: resume it with comic "
+            f"{ck['kind']} --resume, or start a training run from it with --init-from",
+        )
     key = jax.random.key(config.seed)
     template = init_train_state(fns.networks, config.vmpo, key, config.train_low_level)
     state = restore_tree(template, serialization.to_state_dict(ck["train_state"]), what)
@@ -249,9 +280,12 @@ def train(
     `config.cluster.ray` the actors are Ray actors that build their tasks from the config."""
     run_dir = Path(config.run_dir)
     check_run_dir(run_dir, config, resume)
-    if config.low_level_from is not None and not resolve_run(config.low_level_from).exists():
-        where = f"--low-level-from {config.low_level_from}"
-        raise RunError(where, "no such run directory or checkpoint file")
+    for flag, source in (
+        ("--low-level-from", config.low_level_from),
+        ("--init-from", config.init_from),
+    ):
+        if source is not None and not resolve_run(source).exists():
+            raise RunError(f"{flag} {source}", "no such run directory or checkpoint file")
     on_ray = config.cluster.ray is not None
     if on_ray and (task is not None or tasks is not None):
         raise ValueError("actors on Ray build their tasks from the config: pass no task objects")
@@ -371,7 +405,7 @@ class _Loop:
         self.terms = actors.term_keys
         self.columns = metric_columns(self.terms, self.eval_keys(), actors.columns)
         self.run_dir = Path(config.run_dir)
-        self.best_key = _best_key(config, fns.networks.spec, evaluations)
+        self.best_key = best_key(config, fns.networks.spec, evaluations)
         self.best = best_so_far(self.run_dir)
         self.elapsed0 = progress.wall_s
         self.start = time.perf_counter()
@@ -509,7 +543,7 @@ class _Loop:
         return window
 
 
-def _best_key(
+def best_key(
     config: TrainConfig, spec: AgentSpec, evaluations: dict[str, list[registry.Evaluation]]
 ) -> str:
     """The evaluation figure that picks the best policy: the main task's first fixed evaluation's

@@ -1,0 +1,478 @@
+"""`comic distill`: the skill space learnt from an expert set by supervised learning (the second
+stage of two-stage skills; Merel et al. 2019, MoCapAct 2022).
+
+The reference encoder and the low level of any of the four architectures are fitted to the
+expert's clean actions through the latent bottleneck: the loss on a sequence of labelled states is
+
+    -log pi_LL(a_expert | s, z) + beta KL(q(z | s, s_ref) || N(0, I)),    z ~ q(z | s, s_ref),
+
+the paper's KL term on z with its beta. The observation statistics are those of the whole set,
+computed once. The output is a run directory like `comic train`'s (config.json a `TrainConfig` of
+the tracking task on the set's clips, checkpoints of the policy), so `comic eval`, `render`,
+`view`, `transfer --skills`, `skills export` and `comic train --init-from` take it unchanged; its
+checkpoints also hold the optimiser's state, so `comic distill --resume` continues exactly.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import serialization
+from tyro.conf import OmitArgPrefixes
+
+from comic.agents import distributions as dists
+from comic.agents.actor import AgentFunctions, agent_functions, policy_groups
+from comic.agents.checkpoints import (
+    SUFFIX,
+    atomic_write,
+    checkpoint_files,
+    json_safe,
+    load_checkpoint,
+    restore_tree,
+    save_best,
+    write_checkpoint_file,
+)
+from comic.agents.config import TrainConfig, config_to_dict
+from comic.agents.losses import latent_kl_loss
+from comic.agents.networks import NetworkConfig, Networks
+from comic.agents.spec import (
+    AgentSpec,
+    ObsStats,
+    flatten_obs,
+    init_obs_stats,
+    normalize_obs,
+    update_obs_stats,
+)
+from comic.agents.train import Interrupted, best_key, stop_on_signals
+from comic.agents.vmpo import TrainState, VMPOConfig
+from comic.errors import OptionError, RunError, RunExistsError, UserError
+from comic.experts.commands import MANIFEST, ROLLOUTS, read_rollouts
+from comic.tasks import registry
+from comic.tasks.types import LOW, BatchedTask
+
+DISTILL_KIND = "distill"
+"""The 'kind' of a `comic distill` checkpoint: the policy, its statistics and the optimiser."""
+SETTINGS = "distill.json"
+"""The run's `DistillConfig`, beside the config.json that `comic eval` and the others read."""
+COLUMNS = ("step", "wall_s", "samples_per_s", "loss", "nll", "action_mse", "latent_kl")
+
+
+@dataclass(frozen=True)
+class DistillConfig:
+    """What `comic distill` learns from, the networks, the optimiser and the outputs."""
+
+    experts: str = "experts/default"
+    """The expert set (the --out of `comic plan`) whose rollouts are the labelled states."""
+    run_dir: str = "runs/distill"
+    """Where the run directory is written (config.json, distill.json, metrics.csv, checkpoints/)."""
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    """The architecture and sizes of the encoder and low level."""
+    beta: float = VMPOConfig.beta
+    """Weight of the KL of the encoder's z to N(0, I) (the paper's beta)."""
+    steps: int = 20_000
+    """Gradient steps."""
+    batch_size: int = 64
+    """Sequences per gradient step."""
+    sequence_length: int = 16
+    """Consecutive labelled states per sequence (an LSTM low level unrolls over them)."""
+    learning_rate: float = 3e-4
+    """Adam's step size."""
+    max_grad_norm: float = 10.0
+    """Gradients are clipped to this global norm."""
+    eval_every_steps: int = 5_000
+    """Evaluate the mean policy on the tracking task and every clip from its first frame (0: only
+    at the end)."""
+    eval_envs: int = 32
+    """Environments of the random-start evaluation."""
+    log_every_steps: int = 100
+    """Gradient steps per metrics.csv row."""
+    checkpoint_minutes: float = 5.0
+    """Minutes between checkpoints (and one at the end or on Ctrl-C)."""
+    seed: int = 0
+    """Seed of the parameters, the sequences drawn and z's noise."""
+    progress: bool = True
+    """Show a progress bar."""
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "sequence_length", "eval_envs", "log_every_steps"):
+            if getattr(self, name) < 1:
+                raise OptionError(name, getattr(self, name), "must be >= 1")
+        for name in ("beta", "eval_every_steps", "seed"):
+            if getattr(self, name) < 0:
+                raise OptionError(name, getattr(self, name), "must be >= 0")
+        for name in ("learning_rate", "max_grad_norm", "checkpoint_minutes"):
+            if not getattr(self, name) > 0:
+                raise OptionError(name, getattr(self, name), "must be > 0")
+
+
+CONTROL_FIELDS = ("steps", "progress", "checkpoint_minutes", "run_dir", "eval_every_steps")
+"""Options a resumed distillation may change."""
+
+
+class Demonstrations(NamedTuple):
+    """An expert set's labelled states, episode after episode: [N, ...] rows."""
+
+    obs: dict[str, np.ndarray]
+    """Group -> [N, size] flattened observations (the policy's groups only)."""
+    label: np.ndarray
+    """[N, A] the expert's clean action."""
+    first: np.ndarray
+    """[N] float 0/1: the row starts an episode."""
+
+
+def read_set(
+    directory: str | Path, spec: AgentSpec, shapes: dict[str, tuple[int, ...]]
+) -> Demonstrations:
+    """The labelled states of every rollout of an expert set, checked against the task's groups."""
+    out = Path(directory)
+    if not (out / MANIFEST).is_file():
+        raise UserError(f"--experts {out}", f"no {MANIFEST}: not an expert set of comic plan")
+    files = sorted((out / ROLLOUTS).glob("*.npz"))
+    if not files:
+        raise UserError(f"--experts {out}", "holds no rollouts (plan it with --rollouts 1 or more)")
+    groups = policy_groups(spec)[spec.names[0]]
+    obs: dict[str, list[np.ndarray]] = {g: [] for g in groups}
+    labels, firsts = [], []
+    for path in files:
+        ro = read_rollouts(path)
+        missing = [g for g in groups if g not in ro.obs]
+        if missing:
+            raise UserError(path, f"holds no observation group {missing} that the policy reads")
+        for r in range(ro.alive.shape[0]):
+            n = int(ro.alive[r].sum())
+            if n == 0:
+                continue
+            flat = flatten_obs({g: ro.obs[g][r, :n] for g in groups}, shapes)
+            for g in groups:
+                if flat[g].shape[1:] != (int(np.prod(shapes[g])),):
+                    raise UserError(
+                        path, f"its '{g}' is {flat[g].shape[1:]}, the task's {shapes[g]}"
+                    )
+                obs[g].append(flat[g].astype(np.float32))
+            labels.append(ro.label[r, :n].astype(np.float32))
+            firsts.append(np.eye(1, n, dtype=np.float32)[0])
+    return Demonstrations(
+        {g: np.concatenate(v) for g, v in obs.items()},
+        np.concatenate(labels),
+        np.concatenate(firsts),
+    )
+
+
+def sample_sequences(
+    demos: Demonstrations, rng: np.random.Generator, batch: int, length: int
+) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    """`batch` random windows of `length` consecutive rows, time first: (obs {g: [L, B, size]},
+    label [L, B, A], first [L, B]); each window starts a recurrent state afresh."""
+    n = len(demos.label)
+    length = min(length, n)
+    idx = rng.integers(0, n - length + 1, size=batch)[None] + np.arange(length)[:, None]
+    first = demos.first[idx].copy()
+    first[0] = 1.0
+    return {g: v[idx] for g, v in demos.obs.items()}, demos.label[idx], first
+
+
+def set_statistics(demos: Demonstrations, spec: AgentSpec) -> ObsStats:
+    """The observation statistics of the whole set."""
+    name = spec.names[0]
+    return update_obs_stats(init_obs_stats(spec), {name: demos.obs}, spec)
+
+
+def make_update(networks: Networks, optimizer: optax.GradientTransformation, beta: float) -> Any:
+    """Jitted `(params, opt_state, obs_stats, obs, label, first, key) -> (params, opt_state,
+    [loss, nll, action_mse, latent_kl])` on raw observations [L, B, size]."""
+    name = networks.spec.names[0]
+
+    def loss_fn(params: Any, obs: dict, label: Any, first: Any, key: Any) -> Any:
+        posterior = networks.encode(params, name, obs)
+        kl_loss, kl = latent_kl_loss(posterior, beta)
+        z = posterior.mean + posterior.std * jax.random.normal(key, posterior.mean.shape)
+        carry = networks.initial_carry(label.shape[1])
+        low = networks.inputs(name, LOW, obs)
+        dist = networks.low_level_unroll(params, low, z, first, carry)
+        nll = -jnp.mean(dists.log_prob(dist, label))
+        mse = jnp.mean(jnp.sum((dists.mode(dist) - label) ** 2, axis=-1))
+        return nll + kl_loss, (nll, mse, kl)
+
+    @jax.jit
+    def update(params, opt_state, obs_stats, obs, label, first, key):  # type: ignore[no-untyped-def]
+        obs = normalize_obs({name: obs}, obs_stats, networks.spec)[name]
+        grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+        (loss, (nll, mse, kl)), grads = grad_fn(params, obs, label, first, key)
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, jnp.stack([loss, nll, mse, kl])
+
+    return update
+
+
+def train_config(config: DistillConfig, data: str) -> TrainConfig:
+    """The config.json of the run: the tracking task on the set's clips, the networks, beta."""
+    from comic.tasks.tracking import TrackingTaskConfig
+
+    return TrainConfig(
+        task=TrackingTaskConfig(data=data),
+        network=config.network,
+        vmpo=VMPOConfig(beta=config.beta),
+        total_steps=1,
+        seed=config.seed,
+        run_dir=config.run_dir,
+        eval_envs=config.eval_envs,
+        progress=config.progress,
+    )
+
+
+def _check_run_dir(config: DistillConfig, resume: bool) -> None:
+    run_dir = Path(config.run_dir)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise RunError(f"--run-dir {run_dir}", "a file, not a directory")
+    saved = run_dir / SETTINGS
+    if not resume:
+        if checkpoint_files(run_dir):
+            raise RunExistsError(
+                f"--run-dir {run_dir}",
+                "already holds a run: continue it with --resume, or choose another --run-dir",
+            )
+        return
+    if not saved.is_file() or not checkpoint_files(run_dir):
+        raise RunError(
+            f"--resume {run_dir}", f"no distillation to resume (no {SETTINGS} or checkpoint)"
+        )
+    a = json.loads(saved.read_text())
+    b = json.loads(json.dumps(dataclasses.asdict(config)))
+    diff = sorted(k for k in a if k not in CONTROL_FIELDS and a.get(k) != b.get(k))
+    if diff:
+        raise RunError(f"--resume {run_dir}", f"options differ from the run's {SETTINGS} in {diff}")
+
+
+def distill(config: OmitArgPrefixes[DistillConfig], resume: bool = False) -> dict[str, float]:  # type: ignore[valid-type]
+    """Distill an expert set (`comic plan`) into the skill space: the reference encoder and low
+    level learnt by supervised learning of the expert's clean actions through the latent
+    bottleneck (with the KL term on z), for any of the four architectures. Writes a run directory
+    that `comic eval`, `render`, `view`, `transfer --skills`, `skills export` and `comic train
+    --init-from` read; Ctrl-C checkpoints, `--resume` continues.
+
+    Args:
+        config: The options.
+        resume: Continue the distillation in --run-dir from its newest checkpoint.
+    """
+    from comic.tasks.tracking import TrackingTask
+
+    assert isinstance(config, DistillConfig)
+    _check_run_dir(config, resume)
+    manifest = (
+        json.loads((Path(config.experts) / MANIFEST).read_text())
+        if (Path(config.experts) / MANIFEST).is_file()
+        else None
+    )
+    if manifest is None:
+        raise UserError(
+            f"--experts {config.experts}", f"no {MANIFEST}: not an expert set of comic plan"
+        )
+    tconfig = train_config(config, manifest["data"])
+    entry = registry.entry_of(tconfig.task)
+    task = entry.build(tconfig.task, config.eval_envs, False)
+    assert isinstance(task, TrackingTask)
+    from comic.agents.spec import spec_from_task
+
+    spec = spec_from_task(task, entry.name)
+    fns = agent_functions(config.network, spec, None)
+    demos = read_set(config.experts, spec, task.obs_shapes)
+    stats = jax.tree_util.tree_map(jnp.asarray, set_statistics(demos, spec))
+    loop = _Loop(config, tconfig, fns, task, entry.evaluations(task), demos, stats)
+    if resume:
+        loop.restore()
+    return loop.run()
+
+
+class _Loop:
+    """One `distill` call: gradient steps, metrics rows, evaluations and checkpoints."""
+
+    def __init__(
+        self,
+        config: DistillConfig,
+        tconfig: TrainConfig,
+        fns: AgentFunctions,
+        task: BatchedTask,
+        evaluations: list[registry.Evaluation],
+        demos: Demonstrations,
+        stats: ObsStats,
+    ):
+        self.config, self.tconfig, self.fns = config, tconfig, fns
+        self.task, self.evaluations, self.demos, self.stats = task, evaluations, demos, stats
+        optimizer = optax.chain(
+            optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.learning_rate)
+        )
+        self.params = fns.networks.init(jax.random.key(config.seed))
+        self.opt_state = optimizer.init(self.params)
+        self.update = make_update(fns.networks, optimizer, config.beta)
+        self.best_key = best_key(tconfig, fns.networks.spec, {tconfig.task_name: evaluations})
+        self.run_dir = Path(config.run_dir)
+        self.step, self.csv_rows, self.wall0 = 0, 0, 0.0
+        self.key = jax.random.key(config.seed + 1)
+        self.rng = np.random.default_rng(config.seed)
+        self.best: float | None = None
+        self.eval_keys = [f"eval/{k}" for k in self._evaluate_figures_keys()]
+
+    def _evaluate_figures_keys(self) -> list[str]:
+        from comic.agents.evaluation import EVAL_FIGURES
+
+        return [
+            *EVAL_FIGURES,
+            *(f"{ev.prefix}{k}" for ev in self.evaluations for k in EVAL_FIGURES),
+        ]
+
+    def restore(self) -> None:
+        path = checkpoint_files(self.run_dir)[-1]
+        ck = load_checkpoint(path)
+        if ck.get("kind") != DISTILL_KIND or "distill" not in ck:
+            raise RunError(
+                f"--resume {self.run_dir}", f"{path.name} is no comic distill checkpoint"
+            )
+        d = ck["distill"]
+        where = str(path)
+        self.params = jax.tree_util.tree_map(
+            jnp.asarray, restore_tree(self.params, ck["train_state"].params, where)
+        )
+        self.opt_state = jax.tree_util.tree_map(
+            jnp.asarray, restore_tree(self.opt_state, d["opt_state"], where)
+        )
+        self.key = jax.random.wrap_key_data(jnp.asarray(d["key"], jnp.uint32))
+        self.rng = np.random.default_rng()
+        self.rng.bit_generator.state = d["rng"]
+        self.step, self.csv_rows, self.wall0 = (
+            int(d["step"]),
+            int(d["csv_rows"]),
+            float(d["wall_s"]),
+        )
+        self.best = d.get("best")
+
+    def _policy_state(self) -> TrainState:
+        return TrainState(self.params, None, None, None, None, jnp.int32(self.step), self.stats)  # type: ignore[arg-type]
+
+    def checkpoint(self, wall: float) -> Path:
+        ckpt_dir = self.run_dir / "checkpoints"
+        ckpt_dir.mkdir(parents=True, exist_ok=True)
+        path = ckpt_dir / f"step_{self.step:012d}{SUFFIX}"
+        tree = {
+            "kind": DISTILL_KIND,
+            "env_steps": 0,
+            "updates": self.step,
+            "train_state": {
+                "params": jax.device_get(self.params),
+                "obs_stats": jax.device_get(self.stats)._asdict(),
+                "step": np.int32(self.step),
+            },
+            "distill": {
+                "opt_state": serialization.to_state_dict(jax.device_get(self.opt_state)),
+                "key": np.asarray(jax.random.key_data(self.key)),
+                "rng": self.rng.bit_generator.state,
+                "step": self.step,
+                "csv_rows": self.csv_rows,
+                "wall_s": wall,
+                "best": self.best,
+            },
+        }
+        write_checkpoint_file(path, tree)
+        for old in checkpoint_files(self.run_dir)[:-3]:
+            old.unlink()
+        return path
+
+    def evaluate(self, seed: int) -> dict[str, float]:
+        from comic.agents.evaluation import evaluate_task
+
+        return evaluate_task(self.fns, self.params, self.stats, self.task, self.evaluations, seed)
+
+    def _keep_best(self, figures: dict[str, float]) -> None:
+        value = figures.get(self.best_key, math.nan)
+        if np.isfinite(value) and (self.best is None or value > self.best):
+            self.best = float(value)
+            save_best(self.run_dir, self._policy_state(), 0, self.step, self.best_key, self.best)
+
+    def run(self) -> dict[str, float]:
+        from tqdm import tqdm
+
+        from comic.agents.metrics import truncate_csv
+
+        config = self.config
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write(
+            self.run_dir / "config.json",
+            json.dumps(config_to_dict(self.tconfig), indent=2).encode(),
+        )
+        atomic_write(
+            self.run_dir / SETTINGS, json.dumps(dataclasses.asdict(config), indent=2).encode()
+        )
+        columns = [*COLUMNS, *self.eval_keys]
+        csv_path = self.run_dir / "metrics.csv"
+        truncate_csv(csv_path, self.csv_rows, columns)
+        print(
+            f"comic distill: {len(self.demos.label)} labelled states of {config.experts}, "
+            f"{config.network.architecture} low level, D={config.network.latent_size}, beta={config.beta}",
+            file=sys.stderr,
+        )
+        start, last_ckpt = time.perf_counter(), time.perf_counter()
+        wall = lambda: self.wall0 + time.perf_counter() - start  # noqa: E731
+        bar = tqdm(total=config.steps, initial=self.step, unit="step", disable=not config.progress,
+                   dynamic_ncols=True, file=sys.stderr)  # fmt: skip
+        sums, t_row = np.zeros(4), time.perf_counter()
+        with open(csv_path, "a", newline="") as f, stop_on_signals() as stop:
+            rows = csv.DictWriter(f, fieldnames=columns, restval="")
+            try:
+                while self.step < config.steps:
+                    obs, label, first = sample_sequences(
+                        self.demos, self.rng, config.batch_size, config.sequence_length
+                    )
+                    self.key, k = jax.random.split(self.key)
+                    self.params, self.opt_state, figures = self.update(
+                        self.params, self.opt_state, self.stats, obs, label, first, k
+                    )
+                    sums += np.asarray(figures)
+                    self.step += 1
+                    bar.update(1)
+                    if self.step % config.log_every_steps == 0 or self.step == config.steps:
+                        n = self.step % config.log_every_steps or config.log_every_steps
+                        row: dict[str, Any] = dict(zip(COLUMNS[3:], sums / n, strict=True))
+                        elapsed = time.perf_counter() - t_row
+                        row |= {"step": self.step, "wall_s": wall(),
+                                "samples_per_s": n * label.size / label.shape[-1] / elapsed}  # fmt: skip
+                        due = config.eval_every_steps and self.step % config.eval_every_steps == 0
+                        if due or self.step == config.steps:
+                            figs = self.evaluate(config.seed + self.step)
+                            self._keep_best(figs)
+                            row |= {
+                                f"eval/{k}": v for k, v in figs.items() if f"eval/{k}" in columns
+                            }
+                        rows.writerow(row)
+                        f.flush()
+                        self.csv_rows += 1
+                        bar.set_postfix(nll=f"{row['nll']:.2f}", mse=f"{row['action_mse']:.3f}")
+                        sums, t_row = np.zeros(4), time.perf_counter()
+                    if stop.is_set():
+                        raise Interrupted(self.checkpoint(wall()))
+                    if time.perf_counter() - last_ckpt > 60.0 * config.checkpoint_minutes:
+                        self.checkpoint(wall())
+                        last_ckpt = time.perf_counter()
+                self.checkpoint(wall())
+            finally:
+                bar.close()
+        final = self.evaluate(config.seed + 104729)
+        summary = {
+            "steps": float(self.step),
+            "wall_s": wall(),
+            **{f"eval/{k}": v for k, v in final.items()},
+        }
+        atomic_write(
+            self.run_dir / "final_eval.json", json.dumps(json_safe(summary), indent=2).encode()
+        )
+        return summary

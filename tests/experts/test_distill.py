@@ -1,0 +1,134 @@
+"""`comic distill`: an expert set learnt by supervised learning into a run directory that `comic
+eval` reads and `comic train --init-from` starts from exactly; resumed, it continues exactly."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+from comic.agents.actor import agent_functions
+from comic.agents.checkpoints import checkpoint_files, load_checkpoint, load_run
+from comic.agents.config import TrainConfig
+from comic.agents.evaluation import evaluate
+from comic.agents.networks import NetworkConfig
+from comic.agents.spec import spec_from_task
+from comic.agents.train import _fresh_state, train
+from comic.errors import RunError, RunExistsError, UserError
+from comic.experts import commands as cmd
+from comic.experts import distill as ds
+from comic.experts.planner import PlannerConfig
+from comic.tasks import registry
+
+NETWORK = NetworkConfig(width=16, latent_size=4)
+
+
+@pytest.fixture(scope="module")
+def expert_set(tmp_path_factory, request):
+    """An expert set of the two test clips: a one-sample search, three rollouts per clip."""
+    lib = request.getfixturevalue("lib2020")
+    root = tmp_path_factory.mktemp("experts")
+    lib.save(root / "clips")
+    config = cmd.PlanConfig(
+        data=str(root / "clips"),
+        out=str(root / "set"),
+        samples=3,
+        search=PlannerConfig(horizon=2, commit=2, iterations=1, elites=2),
+        rollouts=3,
+    )
+    cmd.plan(config)
+    return config.out
+
+
+def _config(expert_set, run_dir, **changes):
+    base = ds.DistillConfig(
+        experts=expert_set,
+        run_dir=str(run_dir),
+        network=NETWORK,
+        steps=60,
+        batch_size=8,
+        sequence_length=4,
+        learning_rate=1e-3,
+        eval_every_steps=0,
+        eval_envs=2,
+        log_every_steps=20,
+        progress=False,
+    )
+    return dataclasses.replace(base, **changes)
+
+
+def _rows(run_dir):
+    with open(run_dir / "metrics.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def test_distillation_lowers_the_action_error_and_writes_a_run_eval_reads(expert_set, tmp_path):
+    run = tmp_path / "run"
+    summary = ds.distill(
+        _config(expert_set, run, steps=150, log_every_steps=50, learning_rate=3e-3)
+    )
+    rows = _rows(run)
+    assert [int(r["step"]) for r in rows] == [50, 100, 150]
+    mse = [float(r["action_mse"]) for r in rows]
+    print("action error by row", mse)
+    assert mse[-1] < 0.5 * mse[0]
+    assert np.isfinite(summary["eval/clip/normalised_episode_length"])
+    figures = evaluate(run, num_envs=2)
+    assert figures["env_steps"] == 0.0 and 0.0 <= figures["clip/normalised_episode_length"] <= 1
+    with pytest.raises(RunExistsError, match="already holds a run"):
+        ds.distill(_config(expert_set, run))
+
+
+def test_a_resumed_distillation_is_the_uninterrupted_one(expert_set, tmp_path):
+    ds.distill(_config(expert_set, tmp_path / "whole", steps=40))
+    ds.distill(_config(expert_set, tmp_path / "parts", steps=20))
+    with pytest.raises(RunError, match="differ"):
+        ds.distill(_config(expert_set, tmp_path / "parts", steps=40, beta=0.5), resume=True)
+    ds.distill(_config(expert_set, tmp_path / "parts", steps=40), resume=True)
+    whole, parts = (
+        load_checkpoint(checkpoint_files(tmp_path / d)[-1])["train_state"].params
+        for d in ("whole", "parts")
+    )
+    jax.tree_util.tree_map(np.testing.assert_array_equal, whole, parts)
+    assert [r["step"] for r in _rows(tmp_path / "parts")] == ["20", "40"]
+
+
+def test_init_from_starts_from_exactly_the_distilled_policy(expert_set, tmp_path):
+    run = tmp_path / "run"
+    ds.distill(_config(expert_set, run, steps=20))
+    saved, ck = load_run(run)
+    config = dataclasses.replace(
+        saved, init_from=str(run), run_dir=str(tmp_path / "tuned"), num_envs=4, unroll_length=4
+    )
+    task = registry.entry_of(config.task).build(config.task, 4, False)
+    fns = agent_functions(config.network, spec_from_task(task, "tracking"), config.vmpo)
+    state = _fresh_state(config, fns)
+    theirs = ck["train_state"]
+    for part in ("high_level", "low_level"):
+        jax.tree_util.tree_map(
+            np.testing.assert_array_equal, state.params[part], theirs.params[part]
+        )
+        jax.tree_util.tree_map(
+            np.testing.assert_array_equal, state.target_params[part], theirs.params[part]
+        )
+    jax.tree_util.tree_map(np.testing.assert_array_equal, state.obs_stats, theirs.obs_stats)
+    other = dataclasses.replace(config, network=dataclasses.replace(NETWORK, width=8))
+    with pytest.raises(RunError, match="network options differ"):
+        _fresh_state(other, agent_functions(other.network, fns.networks.spec, other.vmpo))
+    # comic train does not resume a distillation: it says how to start from one
+    with pytest.raises(RunError, match="--init-from"):
+        train(saved, resume=True)
+
+
+def test_distill_names_what_is_not_an_expert_set(tmp_path):
+    with pytest.raises(UserError, match="not an expert set"):
+        ds.distill(_config(str(tmp_path), tmp_path / "run"))
+    assert not (tmp_path / "run").exists()
+
+
+def test_init_from_and_low_level_from_exclude_each_other():
+    with pytest.raises(Exception, match="drop --low-level-from"):
+        TrainConfig(init_from="a", low_level_from="b")
