@@ -1,13 +1,13 @@
 """A planner that may reset the simulator: how much of each clip a search tracks (`comic bench planner`).
 
-The search is the expert of `comic plan` (`comic.experts.planner`: CEM over offsets to the
-feedback teacher's actions, with the simulator copied into every sample); here without
-backtracking by default, as it was measured before the expert had it. The fraction of the clip
+The search is the expert of `comic plan` (`comic.experts.planner`: a beam search, or with
+`--method cem` a cross-entropy search, over offsets to the feedback teacher's actions, with the
+simulator copied into every sample); here without backtracking by default. The fraction of the clip
 tracked is the whole-clip normalised episode length of the learning benchmark. It is a lower
 bound on what the body can track, not a ceiling: a wider search tracks more.
 
-    comic bench planner                                   # all 15 bundled clips, ~7 min on one core
-    comic bench planner --clips deepmimic_walk --horizon 12
+    comic bench planner                                   # all 15 bundled clips
+    comic bench planner --method cem --clips deepmimic_walk --horizon 12
     comic bench planner --data deepmimic_loops --clips deepmimic_walk_loop
 """
 
@@ -59,8 +59,13 @@ def plan_bundled_clips(
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--clips", nargs="+", default=None, help="clip names (default: all)")
-    p.add_argument("--samples", type=int, default=64, help="CEM samples (environments)")
-    p.add_argument("--horizon", type=int, default=PlannerConfig.horizon)
+    p.add_argument("--samples", type=int, default=64, help="samples (environments)")
+    p.add_argument("--method", default="beam", choices=("beam", "cem"), help="the search")
+    p.add_argument("--beams", type=int, default=PlannerConfig.beams)
+    p.add_argument("--window", type=int, default=PlannerConfig.window)
+    p.add_argument("--lookahead", type=int, default=PlannerConfig.lookahead)
+    p.add_argument("--error-weight", type=float, default=PlannerConfig.error_weight)
+    p.add_argument("--horizon", type=int, default=PlannerConfig.horizon, help="CEM's horizon")
     p.add_argument("--sigma", type=float, default=PlannerConfig.sigma)
     p.add_argument("--backtrack", type=int, default=0, help="steps a retry goes back (0: none)")
     p.add_argument("--retries", type=int, default=0, help="retries per backtracking point")
@@ -68,7 +73,15 @@ def main() -> None:
     p.add_argument("--data", default="deepmimic", help="the clips' data set (e.g. deepmimic_loops)")
     args = p.parse_args()
     config = PlannerConfig(
-        horizon=args.horizon, sigma=args.sigma, backtrack=args.backtrack, retries=args.retries
+        method=args.method,
+        beams=args.beams,
+        window=args.window,
+        lookahead=args.lookahead,
+        error_weight=args.error_weight,
+        horizon=args.horizon,
+        sigma=args.sigma,
+        backtrack=args.backtrack,
+        retries=args.retries,
     )
     out = plan_bundled_clips(args.clips, args.samples, config, args.seed, True, args.data)
     print(

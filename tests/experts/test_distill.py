@@ -36,7 +36,7 @@ def expert_set(tmp_path_factory, request):
         data=str(root / "clips"),
         out=str(root / "set"),
         samples=3,
-        search=PlannerConfig(horizon=2, commit=2, iterations=1, elites=2),
+        search=PlannerConfig(method="cem", horizon=2, commit=2, iterations=1, elites=2),
         rollouts=3,
     )
     cmd.plan(config)

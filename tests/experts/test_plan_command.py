@@ -13,7 +13,7 @@ from comic.errors import UserError
 from comic.experts import commands as cmd
 from comic.experts.planner import PlannerConfig
 
-SEARCH = PlannerConfig(horizon=2, commit=1, iterations=1, elites=2)
+SEARCH = PlannerConfig(method="cem", horizon=2, commit=1, iterations=1, elites=2)
 
 
 def test_plan_writes_and_resumes_an_expert_set(tmp_path, lib2020, monkeypatch, capsys):

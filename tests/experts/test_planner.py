@@ -29,7 +29,7 @@ def test_planner_without_search_is_the_teacher_alone(strict_task):
     teacher = evaluate_actions(
         whole_clip_task(strict_task), lambda obs, first: obs["reference_action"], seed=0
     )
-    plain = PlannerConfig(sigma=0.0, iterations=1)
+    plain = PlannerConfig(method="cem", sigma=0.0, iterations=1)
     plans = [plan_clip(strict_task, c, plain) for c in range(2)]
     tracked = [p.tracked for p in plans]
     assert min(tracked) < 0.5 < max(tracked)  # the threshold makes one clip hard
@@ -40,7 +40,10 @@ def test_planner_without_search_is_the_teacher_alone(strict_task):
     assert pooled == pytest.approx(teacher["reward_per_step"])
     assert plan_clip(strict_task, 0, plain).tracked == tracked[0]
     # with search the fractions are still fractions of the clip
-    searched = [plan_clip(strict_task, c, PlannerConfig(iterations=1)).tracked for c in range(2)]
+    searched = [
+        plan_clip(strict_task, c, PlannerConfig(method="cem", iterations=1)).tracked
+        for c in range(2)
+    ]
     assert all(0.0 < f <= 1.0 for f in searched)
 
 
@@ -62,12 +65,12 @@ def test_plan_offsets_are_the_steps_the_planner_took(strict_task):
     """One offset and one reward per step kept; no spread, no offsets."""
     bound = strict_task.ref.num_frames[0] - strict_task.max_ref_step - 1
     tracked, _, offsets, rewards, _ = plan_clip(
-        strict_task, 0, PlannerConfig(sigma=0.0, iterations=1)
+        strict_task, 0, PlannerConfig(method="cem", sigma=0.0, iterations=1)
     )
     assert offsets.shape == (round(tracked * bound), strict_task.action_size) == (len(rewards), 56)
     np.testing.assert_array_equal(offsets, 0.0)  # no spread: the teacher's own actions
     bound = strict_task.ref.num_frames[1] - strict_task.max_ref_step - 1
-    tracked, _, offsets, _, _ = plan_clip(strict_task, 1, PlannerConfig(iterations=2))
+    tracked, _, offsets, _, _ = plan_clip(strict_task, 1, PlannerConfig(method="cem", iterations=2))
     assert len(offsets) == round(tracked * bound) and np.abs(offsets).max() > 0.0
 
 
@@ -75,7 +78,7 @@ def test_backtracking_keeps_the_longest_episode_and_replays_exactly(strict_task)
     """Where the kept steps end the episode, the search goes back and tries again; the plan is the
     longest episode found, so never shorter than the same search without retries (whose steps it
     repeats until the first fall), and its offsets on the teacher replay its rewards exactly."""
-    plain = PlannerConfig(iterations=1, horizon=4)
+    plain = PlannerConfig(method="cem", iterations=1, horizon=4)
     clip = int(np.argmin([plan_clip(strict_task, c, plain).tracked for c in range(2)]))
     once = plan_clip(strict_task, clip, plain)
     again = plan_clip(strict_task, clip, dataclasses.replace(plain, backtrack=2, retries=2))
@@ -98,13 +101,57 @@ def test_the_expert_tracks_more_of_the_walk_than_the_teacher_alone():
 
     lib = open_library("deepmimic").select(["deepmimic_walk"])
     task = TrackingTask(lib, TrackingConfig(num_envs=64, nthread=1, reference_action=True))
-    teacher = plan_clip(task, 0, PlannerConfig(sigma=0.0, iterations=1))
-    expert = plan_clip(task, 0, PlannerConfig())
+    teacher = plan_clip(task, 0, PlannerConfig(method="cem", sigma=0.0, iterations=1))
     assert teacher.tracked < 0.9
-    assert expert.tracked > teacher.tracked, (teacher.tracked, expert.tracked)
+    for method in ("cem", "beam"):
+        expert = plan_clip(task, 0, PlannerConfig(method=method))  # type: ignore[arg-type]
+        assert expert.tracked > teacher.tracked, (method, teacher.tracked, expert.tracked)
+
+
+def _replay(task, clip, offsets):
+    """The rewards of row 0 stepping the teacher plus `offsets` from the clip's first frame."""
+    b = task.num_envs
+    task.reset(0)
+    task.reset_to(np.arange(b), np.full(b, clip), np.zeros(b, np.int64))
+    return [
+        task.step(np.clip(task.obs["reference_action"] + offset, -1, 1)).reward[0]
+        for offset in offsets
+    ]
+
+
+def test_beam_search_without_spread_is_the_teacher_alone(strict_task):
+    """With sigma 0 every branch is the teacher, so the beam tracks what the teacher does."""
+    cem = PlannerConfig(method="cem", sigma=0.0, iterations=1)
+    beam = PlannerConfig(method="beam", sigma=0.0, beams=2, window=2, lookahead=2)
+    for clip in range(2):
+        teacher, plan = plan_clip(strict_task, clip, cem), plan_clip(strict_task, clip, beam)
+        assert plan.tracked == teacher.tracked
+        np.testing.assert_allclose(plan.rewards, teacher.rewards, rtol=1e-6)
+        np.testing.assert_array_equal(plan.offsets, 0.0)
+
+
+def test_beam_search_tracks_further_than_the_teacher_and_replays_exactly(lib2020):
+    """Under a stricter threshold (0.03) the teacher loses the second test clip after 8 of its 31
+    steps; the beam (8 samples, 2 beams, small offsets) tracks it whole, its offsets on the
+    teacher replay its rewards from the first frame, and with backtracking it is never shorter."""
+    config = TrackingConfig(
+        num_envs=8, nthread=1, reference_action=True, termination_threshold=0.03
+    )
+    strict_task, clip = TrackingTask(lib2020, config), 1
+    teacher = plan_clip(strict_task, clip, PlannerConfig(method="cem", sigma=0.0, iterations=1))
+    config = PlannerConfig(method="beam", beams=2, window=2, lookahead=4, sigma=0.05)
+    plan = plan_clip(strict_task, clip, config)
+    assert teacher.tracked < 0.5 < plan.tracked, (teacher.tracked, plan.tracked)
+    assert np.abs(plan.offsets).max() > 0
+    np.testing.assert_allclose(_replay(strict_task, clip, plan.offsets), plan.rewards, rtol=1e-6)
+    again = plan_clip(strict_task, clip, dataclasses.replace(config, backtrack=2, retries=2))
+    assert again.tracked >= plan.tracked
+    np.testing.assert_allclose(_replay(strict_task, clip, again.offsets), again.rewards, rtol=1e-6)
 
 
 def test_planner_config_is_checked():
+    with pytest.raises(OptionError, match="method"):
+        PlannerConfig(method="mppi")  # type: ignore[arg-type]
     with pytest.raises(OptionError, match="commit"):
         PlannerConfig(horizon=2, commit=3)
     with pytest.raises(OptionError, match="retries"):
@@ -117,7 +164,7 @@ def test_rollouts_label_the_clean_expert_action_at_each_rows_own_state(strict_ta
     teacher at that row's own state plus the plan's offset for the step."""
     from comic.experts.planner import expert_rollouts
 
-    plan = plan_clip(strict_task, 1, PlannerConfig(iterations=1))
+    plan = plan_clip(strict_task, 1, PlannerConfig(method="cem", iterations=1))
     ro = expert_rollouts(strict_task, 1, plan.offsets, noise=0.2, seed=3)
     steps = len(plan.offsets)
     assert ro.label.shape == ro.executed.shape == (8, steps, 56) and ro.alive.shape == (8, steps)

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import numpy as np
 
@@ -32,8 +32,22 @@ from comic.tasks.tracking import TrackingTask
 
 @dataclass(frozen=True)
 class PlannerConfig:
-    """The cross-entropy search (its samples are the task's environments) and its backtracking."""
+    """The search (its samples are the task's environments): a beam search or CEM, and CEM's
+    backtracking."""
 
+    method: Literal["beam", "cem"] = "beam"
+    """'beam': keep the `beams` best states and branch from each (`plan_clip_beam`); 'cem': one
+    state, a cross-entropy search over the next `horizon` steps (`plan_clip`)."""
+    beams: int = 16
+    """Beam: the states kept after each window, each branching into samples / beams."""
+    window: int = 3
+    """Beam: control steps each branch holds its offset for before the beams are chosen again."""
+    lookahead: int = 30
+    """Beam: steps of the teacher alone after each window that score how well a branch goes on
+    (reward plus one per step survived); 0: none."""
+    error_weight: float = 10.0
+    """Beam: weight of the tracking error (the task's termination error) at the end of a window
+    in the score, against the reward summed since the clip's first frame."""
     horizon: int = 6
     """Control steps each candidate sequence is scored over."""
     commit: int = 2
@@ -54,7 +68,13 @@ class PlannerConfig:
     place."""
 
     def __post_init__(self) -> None:
-        for name in ("horizon", "commit", "iterations", "elites"):
+        if self.method not in ("beam", "cem"):
+            raise OptionError("method", self.method, "must be 'beam' or 'cem'")
+        if self.lookahead < 0 or not self.error_weight >= 0:
+            raise OptionError(
+                "lookahead/error_weight", (self.lookahead, self.error_weight), "must be >= 0"
+            )
+        for name in ("horizon", "commit", "iterations", "elites", "beams", "window"):
             if getattr(self, name) < 1:
                 raise OptionError(name, getattr(self, name), "must be >= 1")
         if self.commit > self.horizon:
@@ -77,6 +97,12 @@ def _map_rows(state: dict, num_envs: int, fn) -> dict:
         return v
 
     return go(state)
+
+
+def take_rows(state: dict, rows: np.ndarray, num_envs: int) -> dict:
+    """Environments `rows` [n] of a `TrackingTask.get_state` snapshot of `num_envs` environments,
+    as a snapshot of n (a row may repeat)."""
+    return _map_rows(state, num_envs, lambda v: v[rows].copy())
 
 
 def take_row(state: dict, row: int, num_envs: int) -> dict:
@@ -142,22 +168,163 @@ def _search(
     return elite[0]
 
 
+Progress = Callable[[int, int, int], None]
+"""`progress(steps kept, steps of the clip, retries so far)`, called after each search."""
+
+
+def _start(task: TrackingTask, clip: int, seed: int) -> int:
+    """Every environment at the clip's first frame; the steps an episode of it can last."""
+    if not task.config.reference_action:
+        raise ValueError("the planner adds to the teacher: build the task with reference_action")
+    b = task.num_envs
+    task.reset(seed)
+    task.reset_to(np.arange(b), np.full(b, clip), np.zeros(b, np.int64))
+    return int(task.ref.num_frames[clip]) - task.max_ref_step - 1
+
+
+def _plan(offsets: list[np.ndarray] | np.ndarray, rewards: list[float] | np.ndarray, bound: int,
+          nu: int, retries: int) -> Plan:  # fmt: skip
+    return Plan(
+        tracked=len(offsets) / bound,
+        reward_per_step=float(np.sum(rewards)) / max(len(offsets), 1),
+        offsets=np.asarray(offsets).reshape(-1, nu),
+        rewards=np.asarray(rewards, dtype=np.float64).reshape(-1),
+        retries=retries,
+    )
+
+
 def plan_clip(
     task: TrackingTask,
     clip: int,
     config: PlannerConfig,
     seed: int = 0,
-    progress: Callable[[int, int, int], None] | None = None,
+    progress: Progress | None = None,
 ) -> Plan:
-    """The expert's episode on clip `clip` from its first frame: the longest one its searches and
-    retries found (the more rewarded of equally long ones). `progress(steps kept, steps of the
-    clip, retries so far)` is called after each search."""
-    if not task.config.reference_action:
-        raise ValueError("the planner adds to the teacher: build the task with reference_action")
+    """The expert's episode on clip `clip` from its first frame, by the search `config.method`
+    names: the longest one it found (the more rewarded of equally long ones)."""
+    if config.method == "beam":
+        return plan_clip_beam(task, clip, config, seed, progress)
+    return plan_clip_cem(task, clip, config, seed, progress)
+
+
+class _Stage(NamedTuple):
+    """The beams after one window."""
+
+    state: dict
+    """Their snapshot (one row per beam)."""
+    score: np.ndarray
+    """[k] reward summed from the clip's first frame."""
+    parent: np.ndarray
+    """[k] the beam of the stage before that each branched from."""
+    offsets: np.ndarray
+    """[k, w, nu] the offsets of their last window."""
+    rewards: np.ndarray
+    """[k, w] its rewards."""
+
+
+def _trace(stages: list[_Stage], beam: int) -> tuple[list[np.ndarray], list[float]]:
+    """The offsets and rewards, step by step from the first frame, of beam `beam` of the last
+    stage."""
+    offsets: list[np.ndarray] = []
+    rewards: list[float] = []
+    for st in reversed(stages[1:]):
+        offsets[:0], rewards[:0] = list(st.offsets[beam]), list(st.rewards[beam])
+        beam = int(st.parent[beam])
+    return offsets, rewards
+
+
+def _lookahead(task: TrackingTask, steps: int) -> np.ndarray:
+    """[B] reward plus one per step survived of the teacher alone over the next `steps` steps."""
+    alive = np.ones(task.num_envs, bool)
+    score = np.zeros(task.num_envs)
+    for _ in range(steps):
+        step = task.step(expert_action(task, np.zeros((task.num_envs, task.action_size))))
+        score += np.where(alive, step.reward + 1.0, 0.0)
+        alive &= ~np.asarray(step.terminated)
+    return score
+
+
+def plan_clip_beam(
+    task: TrackingTask,
+    clip: int,
+    config: PlannerConfig,
+    seed: int = 0,
+    progress: Progress | None = None,
+) -> Plan:
+    """A beam search from the clip's first frame, as SAMCON (Liu et al. 2010) tracks mocap: the
+    `beams` kept states each branch into B / beams samples, each holding one random offset (std
+    `sigma`; one per beam is the teacher alone) for `window` steps; the branches still alive are
+    scored by their reward since the first frame, less `error_weight` times their tracking error,
+    plus the teacher's `lookahead` from there, and the best `beams` are kept. Where every branch
+    falls, the search goes back `backtrack` steps (then twice as far, ...) and draws again, up to
+    `retries` times at one place; the episode is the longest found."""
     b, nu = task.num_envs, task.action_size
-    task.reset(seed)
-    task.reset_to(np.arange(b), np.full(b, clip), np.zeros(b, np.int64))
-    bound = int(task.ref.num_frames[clip]) - task.max_ref_step - 1  # the episode's steps
+    bound = _start(task, clip, seed)
+    rng = np.random.default_rng(seed)
+    root = _Stage(take_rows(task.get_state(), np.zeros(1, np.intp), b), np.zeros(1),
+                  np.zeros(1, np.intp), np.zeros((1, 0, nu)), np.zeros((1, 0)))  # fmt: skip
+    stages, steps = [root], 0
+    best: tuple[list[np.ndarray], list[float]] = ([], [])
+    frontier, level, retries = 0, 0, 0
+    while steps < bound:
+        st, w = stages[-1], min(config.window, bound - steps)
+        k = len(st.score)
+        parent = np.arange(b) % k
+        task.set_state(take_rows(st.state, parent, k))
+        offsets = np.repeat(config.sigma * rng.standard_normal((b, 1, nu)), w, axis=1)
+        offsets[:k] = 0.0
+        alive, lived = np.ones(b, bool), np.zeros(b, np.intp)
+        rewards = np.zeros((b, w))
+        for t in range(w):
+            step = task.step(expert_action(task, offsets[:, t]))
+            rewards[:, t] = np.where(alive, step.reward, 0.0)
+            lived += alive
+            alive &= ~np.asarray(step.terminated)
+        score = st.score[parent] + rewards.sum(axis=1)
+        rank = score - config.error_weight * np.asarray(step.info["termination_error"])
+        after = task.get_state()
+        if config.lookahead and alive.any() and steps + w < bound:
+            rank = rank + _lookahead(task, min(config.lookahead, bound - steps - w))
+        if alive.any():
+            top = np.argsort(-np.where(alive, rank, -np.inf))[: min(config.beams, alive.sum())]
+            stages.append(_Stage(take_rows(after, top, b), score[top], parent[top],
+                                 offsets[top], rewards[top]))  # fmt: skip
+            steps += w
+            if progress is not None:
+                progress(steps, bound, retries)
+            continue
+        # every branch fell in this window: the episode of the one that lived longest
+        row = int(np.lexsort((score, lived))[-1])
+        kept, got = _trace(stages, int(parent[row]))
+        kept, got = kept + list(offsets[row, : lived[row]]), got + list(rewards[row, : lived[row]])
+        if (len(kept), sum(got)) > (len(best[0]), sum(best[1])):
+            best = (kept, got)
+        if len(kept) > frontier:
+            frontier, level = len(kept), 0
+        level += 1
+        if level > config.retries or config.backtrack == 0:
+            break
+        retries += 1
+        back = -(-level * config.backtrack // config.window)  # windows, rounded up
+        del stages[max(1, len(stages) - back) :]
+        steps = sum(s.rewards.shape[1] for s in stages)
+    else:
+        best = _trace(stages, int(np.argmax(stages[-1].score)))
+    return _plan(*best, bound, nu, retries)
+
+
+def plan_clip_cem(
+    task: TrackingTask,
+    clip: int,
+    config: PlannerConfig,
+    seed: int = 0,
+    progress: Progress | None = None,
+) -> Plan:
+    """A cross-entropy search from the clip's first frame, with its progressive backtracking
+    (the module's docstring): the longest episode its searches and retries found (the more
+    rewarded of equally long ones)."""
+    b, nu = task.num_envs, task.action_size
+    bound = _start(task, clip, seed)
     rng = np.random.default_rng(seed)
     # before each kept step: the state (row 0) and the search's warm start there, so a retry can
     # go back to any of them
@@ -207,14 +374,7 @@ def plan_clip(
         task.set_state(broadcast_row(states[back], b))
         mean = warm[back]
         del states[back:], warm[back:], kept[back:], rewards[back:]
-    offsets, step_rewards = best
-    return Plan(
-        tracked=len(offsets) / bound,
-        reward_per_step=float(np.sum(step_rewards)) / max(len(offsets), 1),
-        offsets=np.asarray(offsets).reshape(-1, nu),
-        rewards=np.asarray(step_rewards),
-        retries=retries,
-    )
+    return _plan(*best, bound, nu, retries)
 
 
 class Rollouts(NamedTuple):
