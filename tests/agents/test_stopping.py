@@ -83,3 +83,62 @@ def test_one_request_delivered_twice_is_one_stop():
             os.kill(os.getpid(), signal.SIGTERM)
             time.sleep(0.5)
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_a_held_run_directory_refuses_a_start_and_a_resume_naming_the_holder(tmp_path):
+    """The lock alone, held by another process: a fresh start and a resume are refused with its
+    PID, and nothing is written; once the holder has ended, the directory is free."""
+    from comic.errors import RunError
+
+    run = tmp_path / "run"
+    hold = "import sys, time; from pathlib import Path; from comic.agents.checkpoints import "
+    hold += "hold_run_dir; hold_run_dir(Path(sys.argv[1]), 'x'); print('held', flush=True); time.sleep(600)"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", hold, str(run)], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert proc.stdout is not None and proc.stdout.readline() == "held\n"
+        for extra in (["--resume"], []):
+            with pytest.raises(
+                RunError, match=f"in use by another comic process \\(PID {proc.pid}\\)"
+            ):
+                commands.train_cli([*_args(run, 64), *extra])
+        assert sorted(p.name for p in run.iterdir()) == [ckpt.LOCK]
+    finally:
+        proc.kill()
+        proc.wait()
+    ckpt.check_not_held(run, "--run-dir")  # the kernel let go of the lock with the process
+
+
+@pytest.mark.slow
+def test_a_live_run_is_held_against_a_second_process(tmp_path):
+    """While `comic train` runs in a directory, another start or resume there is one error naming
+    the live process; once it has ended, the run resumes."""
+    from comic.errors import RunError
+
+    run = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "comic.cli", "train", *_args(run, 10**9)],
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "JAX_PLATFORMS": "cpu"},
+    )
+    try:
+        deadline = time.monotonic() + 180
+        while not (run / "metrics.csv").exists():
+            assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+            assert time.monotonic() < deadline, "the run wrote no metrics in 180 s"
+            time.sleep(0.2)
+        before = (run / "metrics.csv").read_bytes()
+        for extra in (["--resume"], []):
+            with pytest.raises(
+                RunError, match=f"in use by another comic process \\(PID {proc.pid}\\)"
+            ):
+                commands.train_cli([*_args(run, 10**9), *extra])
+        assert (run / "metrics.csv").read_bytes()[: len(before)] == before
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=120)
+    at = ckpt.load_checkpoint(ckpt.latest_checkpoint(run))["env_steps"]
+    commands.train_cli(["--run-dir", str(run), "--resume", "--steps", str(at + 64)])
+    assert ckpt.load_checkpoint(ckpt.latest_checkpoint(run))["env_steps"] == at + 64

@@ -73,6 +73,57 @@ def atomic_write(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
+LOCK = ".lock"
+"""RUN/.lock: locked (flock) by the process that trains in RUN, for as long as it lives; it holds
+that process's PID."""
+_HELD: dict[str, Any] = {}
+
+
+def hold_run_dir(run_dir: Path, flag: str) -> None:
+    """Lock `run_dir` (made if missing) for the life of this process, so that no other comic
+    process trains, resumes or distils in it meanwhile; the kernel releases the lock when the
+    process ends, however it ends. A directory another process holds is a `RunError` naming its
+    PID. Holding one this process holds already is a no-op."""
+    import fcntl
+
+    key = str(Path(run_dir).resolve())
+    if key in _HELD:
+        return
+    run_dir.mkdir(parents=True, exist_ok=True)
+    f = open(run_dir / LOCK, "a+")  # noqa: SIM115 (held open for the life of the process)
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        holder = f.read().strip() or "unknown"
+        f.close()
+        raise RunError(
+            f"{flag} {run_dir}",
+            f"is in use by another comic process (PID {holder}): wait for it to end, or stop "
+            "it (Ctrl-C or kill PID checkpoints it), then try again",
+        ) from None
+    f.seek(0)
+    f.truncate()
+    f.write(f"{os.getpid()}\n")
+    f.flush()
+    _HELD[key] = f
+
+
+def release_run_dir(run_dir: Path) -> None:
+    """Let go of a `hold_run_dir` lock before this process ends."""
+    f = _HELD.pop(str(Path(run_dir).resolve()), None)
+    if f is not None:
+        f.close()
+
+
+def check_not_held(run_dir: Path, flag: str) -> None:
+    """A `RunError` if another process holds `run_dir` (`hold_run_dir`); nothing is kept held."""
+    if not (run_dir / LOCK).is_file() or str(Path(run_dir).resolve()) in _HELD:
+        return
+    hold_run_dir(run_dir, flag)
+    release_run_dir(run_dir)
+
+
 def clean_tmp(run_dir: str | Path) -> list[Path]:
     """Delete the temporary files an interrupted `atomic_write` left in a run directory."""
     run_dir = Path(run_dir)

@@ -45,8 +45,11 @@ from comic.agents.actor import (
 from comic.agents.checkpoints import (
     atomic_write,
     best_so_far,
+    check_not_held,
     check_run_dir,
     clean_tmp,
+    has_checkpoints,
+    hold_run_dir,
     json_safe,
     load_checkpoint,
     load_newest,
@@ -71,7 +74,7 @@ from comic.agents.metrics import (
 from comic.agents.networks import Networks, Params, param_counts
 from comic.agents.spec import AgentSpec, ObsStats, init_obs_stats, spec_from_tasks, stats_key
 from comic.agents.vmpo import TrainState
-from comic.errors import CheckpointError, RunError
+from comic.errors import CheckpointError, RunError, RunExistsError
 from comic.skills import SKILLS_KIND, resolve_run
 from comic.tasks import registry
 from comic.tasks.types import LOW, BatchedTask
@@ -279,6 +282,8 @@ def train(
     `num_envs` summing to `config.num_envs`), each with its own high level and value. With
     `config.cluster.ray` the actors are Ray actors that build their tasks from the config."""
     run_dir = Path(config.run_dir)
+    if run_dir.is_dir():  # a live run holds it (a fresh one is held once it starts)
+        check_not_held(run_dir, "--resume" if resume else "--run-dir")
     check_run_dir(run_dir, config, resume)
     for flag, source in (
         ("--low-level-from", config.low_level_from),
@@ -313,7 +318,7 @@ def train(
     else:
         actors, fns, state, progress = _local(config, tasks, ck, ck_path)
     try:
-        loop = _start(config, fns, actors, eval_tasks, state, progress)
+        loop = _start(config, fns, actors, eval_tasks, state, progress, fresh=ck is None)
         with stop_on_signals() as stop:
             loop.run(stop)
     finally:
@@ -370,11 +375,15 @@ def _start(
     eval_tasks: dict[str, BatchedTask],
     state: TrainState,
     progress: Progress,
+    fresh: bool = True,
 ) -> _Loop:
     """The loop, once the run can start: config.json written (so a run that failed to start
-    leaves no run directory) and the networks' sizes said."""
+    leaves no run directory), the directory held by this process (`hold_run_dir`) and the
+    networks' sizes said."""
     run_dir = Path(config.run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    hold_run_dir(run_dir, "--run-dir")
+    if fresh and has_checkpoints(run_dir):  # another process started a run here meanwhile
+        raise RunExistsError(f"--run-dir {run_dir}", "another process has started a run here")
     atomic_write(run_dir / "config.json", json.dumps(config_to_dict(config), indent=2).encode())
     print(
         f"comic train: {config.network.architecture} low level, D={config.network.latent_size}, "

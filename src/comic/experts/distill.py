@@ -37,7 +37,9 @@ from comic.agents.actor import AgentFunctions, agent_functions, policy_groups
 from comic.agents.checkpoints import (
     SUFFIX,
     atomic_write,
+    check_not_held,
     checkpoint_files,
+    hold_run_dir,
     json_safe,
     load_checkpoint,
     restore_tree,
@@ -269,6 +271,8 @@ def distill(config: OmitArgPrefixes[DistillConfig], resume: bool = False) -> dic
     from comic.tasks.tracking import TrackingTask
 
     assert isinstance(config, DistillConfig)
+    if Path(config.run_dir).is_dir():
+        check_not_held(Path(config.run_dir), "--resume" if resume else "--run-dir")
     _check_run_dir(config, resume)
     manifest = (
         json.loads((Path(config.experts) / MANIFEST).read_text())
@@ -405,7 +409,7 @@ class _Loop:
         from comic.agents.metrics import truncate_csv
 
         config = self.config
-        self.run_dir.mkdir(parents=True, exist_ok=True)
+        hold_run_dir(self.run_dir, "--run-dir")
         atomic_write(
             self.run_dir / "config.json",
             json.dumps(config_to_dict(self.tconfig), indent=2).encode(),
