@@ -66,7 +66,12 @@ def main() -> None:
     p.add_argument("--lookahead", type=int, default=PlannerConfig.lookahead)
     p.add_argument("--error-weight", type=float, default=PlannerConfig.error_weight)
     p.add_argument("--horizon", type=int, default=PlannerConfig.horizon, help="CEM's horizon")
-    p.add_argument("--sigma", type=float, default=PlannerConfig.sigma)
+    p.add_argument(
+        "--sigma",
+        type=float,
+        default=PlannerConfig.sigma,
+        help="offsets' std (CEM was measured at 0.3)",
+    )
     p.add_argument("--backtrack", type=int, default=0, help="steps a retry goes back (0: none)")
     p.add_argument("--retries", type=int, default=0, help="retries per backtracking point")
     p.add_argument("--seed", type=int, default=0)

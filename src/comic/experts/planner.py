@@ -56,8 +56,9 @@ class PlannerConfig:
     """CEM iterations per search."""
     elites: int = 8
     """Best samples the next iteration's mean and std are fitted to."""
-    sigma: float = 0.3
-    """Initial std of the offsets (actions are in [-1, 1])."""
+    sigma: float = 0.2
+    """Std of the offsets (actions are in [-1, 1]): the beam's branches', CEM's first
+    iteration's (its figures of before 2026-12-22 used 0.3)."""
     backtrack: int = 0
     """Steps back from where the episode fell that the first retry starts from; the k-th retry
     after a fall at the same place goes back k times as far (0: no backtracking, the search as
