@@ -26,6 +26,16 @@ def _args(run_dir, steps: int) -> list[str]:
             "--checkpoint-minutes", "60", "--no-progress", "--run-dir", str(run_dir)]  # fmt: skip
 
 
+def _train_in_background(run_dir) -> subprocess.Popen:
+    """`comic train` on the toy task in `run_dir`, in another process, with no end."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "comic.cli", "train", *_args(run_dir, 10**9)],
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "JAX_PLATFORMS": "cpu"},
+    )
+
+
 def _rows(run_dir) -> list[dict]:
     with open(run_dir / "metrics.csv") as f:
         return [{k: v for k, v in r.items() if k not in TIMING} for r in csv.DictReader(f)]
@@ -36,12 +46,7 @@ def _rows(run_dir) -> list[dict]:
 )
 def test_a_signal_checkpoints_and_resume_continues_exactly(tmp_path, sig):
     run = tmp_path / "run"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "comic.cli", "train", *_args(run, 10**9)],
-        stderr=subprocess.PIPE,
-        text=True,
-        env={**os.environ, "JAX_PLATFORMS": "cpu"},
-    )
+    proc = _train_in_background(run)
     deadline = time.monotonic() + 180
     while not (run / "metrics.csv").exists() or len(_rows(run)) < 3:
         assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
@@ -117,12 +122,7 @@ def test_a_live_run_is_held_against_a_second_process(tmp_path):
     from comic.errors import RunError
 
     run = tmp_path / "run"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "comic.cli", "train", *_args(run, 10**9)],
-        stderr=subprocess.PIPE,
-        text=True,
-        env={**os.environ, "JAX_PLATFORMS": "cpu"},
-    )
+    proc = _train_in_background(run)
     try:
         deadline = time.monotonic() + 180
         while not (run / "metrics.csv").exists():

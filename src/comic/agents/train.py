@@ -132,22 +132,30 @@ def _evaluations(
     return out
 
 
+def _source_checkpoint(source: str, where: str, config: TrainConfig) -> dict[str, Any]:
+    """The checkpoint a run starts from: the newest of run directory `source`, or the checkpoint
+    file `source`; its run's network options must be `config`'s."""
+    path = resolve_run(source)
+    if path.is_dir():
+        saved, ck = load_run(path)
+    else:
+        saved, ck = run_config(path.parent.parent), load_checkpoint(path)
+    if saved.network != config.network:
+        a, b = dataclasses.asdict(saved.network), dataclasses.asdict(config.network)
+        diff = {k: (a[k], b[k]) for k in a if a[k] != b[k]}
+        raise RunError(where, f"its network options differ from this run's (theirs, ours): {diff}")
+    return ck
+
+
 def load_low_level(
     config: TrainConfig, spec: AgentSpec, params: Params, obs_stats: ObsStats
 ) -> tuple[Params, ObsStats]:
     """`params` and `obs_stats` with the low level, and the statistics of its inputs, of
     `config.low_level_from` (a run directory or one of its checkpoint files)."""
-    source = resolve_run(config.low_level_from or "")
     where = f"--low-level-from {config.low_level_from}"
-    if source.is_dir():
-        saved, ck = load_run(source)
-    else:
-        saved, ck = run_config(source.parent.parent), load_checkpoint(source)
-    if saved.network != config.network:
-        a, b = dataclasses.asdict(saved.network), dataclasses.asdict(config.network)
-        diff = {k: (a[k], b[k]) for k in a if a[k] != b[k]}
-        raise RunError(where, f"its network options differ from this run's (theirs, ours): {diff}")
-    theirs: TrainState = ck["train_state"]
+    theirs: TrainState = _source_checkpoint(config.low_level_from or "", where, config)[
+        "train_state"
+    ]
     their_stats = theirs.obs_stats
     low = restore_tree(params["low_level"], theirs.params.get("low_level", {}), where)
     params = {**params, "low_level": jax.tree_util.tree_map(jnp.asarray, low)}
@@ -167,17 +175,8 @@ def load_policy(config: TrainConfig, networks: Networks) -> tuple[Params, ObsSta
     its checkpoint files), checked against this run's networks: its network options must be this
     run's, and its inputs of the shapes this run's task gives (the value heads are fresh where
     they do not fit, e.g. another clip count)."""
-    source = resolve_run(config.init_from or "")
     where = f"--init-from {config.init_from}"
-    if source.is_dir():
-        saved, ck = load_run(source)
-    else:
-        saved, ck = run_config(source.parent.parent), load_checkpoint(source)
-    if saved.network != config.network:
-        a, b = dataclasses.asdict(saved.network), dataclasses.asdict(config.network)
-        diff = {k: (a[k], b[k]) for k in a if a[k] != b[k]}
-        raise RunError(where, f"its network options differ from this run's (theirs, ours): {diff}")
-    return policy_of(ck, networks)
+    return policy_of(_source_checkpoint(config.init_from or "", where, config), networks)
 
 
 def _fresh_state(config: TrainConfig, fns: AgentFunctions) -> TrainState:
