@@ -187,14 +187,29 @@ def _command(name: str) -> object:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """`comic ARGV`: a user's mistake (`comic.errors.UserError`) prints one line and exits 1 or 2."""
-    from comic.errors import UserError, error_line
+    """`comic ARGV`: a user's mistake (`comic.errors.UserError`) prints one line and exits 1 or 2;
+    a run stopped on request (`comic.errors.Stopped`) says how to continue and exits 130."""
+    from comic.errors import Stopped, UserError, error_line
 
+    quiet_known_warnings()
     try:
         _main(sys.argv[1:] if argv is None else argv)
     except UserError as e:
         print(error_line(e), file=sys.stderr)
         sys.exit(e.status)
+    except Stopped as e:
+        print(e, file=sys.stderr)
+        sys.exit(e.status)
+
+
+def quiet_known_warnings() -> None:
+    """Silence the warnings our dependencies print on import that say nothing to a user (they
+    would break the progress bar's line): google.api_core's Python end-of-life notice and
+    tensorflow_probability's use of a deprecated JAX name."""
+    import warnings
+
+    warnings.filterwarnings("ignore", category=FutureWarning, module="google.api_core")
+    warnings.filterwarnings("ignore", category=DeprecationWarning, module="tensorflow_probability")
 
 
 def _main(argv: list[str]) -> None:

@@ -6,6 +6,22 @@ from __future__ import annotations
 from pathlib import Path
 
 
+class Stopped(Exception):
+    """A run that stopped on request (Ctrl-C, SIGTERM) with its work saved: `comic.cli.main` prints
+    the message (where it was saved and how to continue) and exits 130, the shell's status of a
+    stop by Ctrl-C."""
+
+    status = 130
+
+
+def runnable(command: str) -> str:
+    """`command` (starting with `comic`) as a user can paste it: `uv run comic ...` where `comic`
+    is not on the PATH (a checkout set up with `uv sync`)."""
+    import shutil
+
+    return command if shutil.which("comic") else f"uv run {command}"
+
+
 class UserError(Exception):
     """A mistake of the user's (a bad option, path, run directory or checkpoint), not a bug."""
 

@@ -54,7 +54,7 @@ def test_a_signal_checkpoints_and_resume_continues_exactly(tmp_path, sig):
         time.sleep(0.2)
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 1, err
+    assert proc.returncode == 130, err
     assert f"continue with: comic train --run-dir {run} --resume" in err
     stopped = ckpt.latest_checkpoint(run)
     assert stopped is not None and f"stopped; checkpoint: {stopped}" in err

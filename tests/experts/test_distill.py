@@ -87,7 +87,9 @@ def test_a_resumed_distillation_is_the_uninterrupted_one(expert_set, tmp_path):
     ds.distill(_config(expert_set, tmp_path / "parts", steps=20))
     with pytest.raises(RunError, match="differ"):
         ds.distill(_config(expert_set, tmp_path / "parts", steps=40, beta=0.5), resume=True)
-    ds.distill(_config(expert_set, tmp_path / "parts", steps=40), resume=True)
+    # the run's own options are taken: a resume names only what it changes
+    again = ds.DistillConfig(experts=expert_set, run_dir=str(tmp_path / "parts"), steps=40)
+    ds.distill(dataclasses.replace(again, progress=False), resume=True)
     whole, parts = (
         load_checkpoint(checkpoint_files(tmp_path / d)[-1])["train_state"].params
         for d in ("whole", "parts")

@@ -19,7 +19,7 @@ from tyro.conf import OmitArgPrefixes, Positional
 from comic.agents.checkpoints import json_safe, latest_checkpoint, run_config
 from comic.agents.config import TrainConfig
 from comic.agents.evaluation import evaluate
-from comic.errors import OptionError
+from comic.errors import OptionError, Stopped, runnable
 from comic.tasks import registry
 
 DESCRIPTION = """Learn a skill space by V-MPO (paper section 3): by default, by tracking motion capture.
@@ -101,17 +101,17 @@ def train_cli(
     from comic.agents.train import Interrupted, train
 
     config, resume = parse_train_args(argv) if parsed is None else parsed
-    resume_cmd = f"{prog} --run-dir {config.run_dir} --resume"
+    resume_cmd = runnable(f"{prog} --run-dir {config.run_dir} --resume")
     try:
         summary = train(config, resume=resume)
     except Interrupted as e:
-        raise SystemExit(
-            f"stopped; checkpoint: {e.checkpoint}; continue with: {resume_cmd}"
-        ) from None
+        raise Stopped(f"stopped; checkpoint: {e.checkpoint}; continue with: {resume_cmd}") from None
     except KeyboardInterrupt:
         newest = latest_checkpoint(Path(config.run_dir))
-        raise SystemExit(
-            f"interrupted; newest checkpoint: {newest or 'none yet'}; continue with: {resume_cmd}"
+        if newest is None:
+            raise Stopped("interrupted before the run saved a checkpoint") from None
+        raise Stopped(
+            f"interrupted; newest checkpoint: {newest}; continue with: {resume_cmd}"
         ) from None
     print(json.dumps(json_safe(summary)))
 

@@ -59,7 +59,7 @@ from comic.agents.spec import (
 )
 from comic.agents.train import Interrupted, best_key, stop_on_signals
 from comic.agents.vmpo import TrainState, VMPOConfig
-from comic.errors import OptionError, RunError, RunExistsError, UserError
+from comic.errors import OptionError, RunError, RunExistsError, Stopped, UserError, runnable
 from comic.experts.commands import MANIFEST, ROLLOUTS, read_rollouts
 from comic.tasks import registry
 from comic.tasks.types import LOW, BatchedTask
@@ -234,7 +234,10 @@ def train_config(config: DistillConfig, data: str) -> TrainConfig:
     )
 
 
-def _check_run_dir(config: DistillConfig, resume: bool) -> None:
+def _check_run_dir(config: DistillConfig, resume: bool) -> DistillConfig:
+    """The run's options: `config` for a fresh start in a directory that holds no run; for a
+    resume, the run's own (distill.json), with the control options given and no other given
+    option (one not at its default) differing from the run's."""
     run_dir = Path(config.run_dir)
     if run_dir.exists() and not run_dir.is_dir():
         raise RunError(f"--run-dir {run_dir}", "a file, not a directory")
@@ -245,16 +248,30 @@ def _check_run_dir(config: DistillConfig, resume: bool) -> None:
                 f"--run-dir {run_dir}",
                 "already holds a run: continue it with --resume, or choose another --run-dir",
             )
-        return
+        return config
     if not saved.is_file() or not checkpoint_files(run_dir):
         raise RunError(
             f"--resume {run_dir}", f"no distillation to resume (no {SETTINGS} or checkpoint)"
         )
-    a = json.loads(saved.read_text())
-    b = json.loads(json.dumps(dataclasses.asdict(config)))
-    diff = sorted(k for k in a if k not in CONTROL_FIELDS and a.get(k) != b.get(k))
-    if diff:
-        raise RunError(f"--resume {run_dir}", f"options differ from the run's {SETTINGS} in {diff}")
+    theirs = json.loads(saved.read_text())
+    given = json.loads(json.dumps(dataclasses.asdict(config)))
+    default = json.loads(json.dumps(dataclasses.asdict(DistillConfig())))
+    merged = {}
+    for k, v in theirs.items():
+        set_here = given.get(k) != default.get(k)
+        if k in CONTROL_FIELDS:
+            merged[k] = given[k] if set_here or k == "run_dir" else v
+        elif set_here and given.get(k) != v:
+            raise RunError(
+                f"--resume {run_dir}",
+                f"--{k.replace('_', '-')} differs from the run's {SETTINGS} ({given.get(k)!r}, the run's {v!r})",
+            )
+        else:
+            merged[k] = v
+    try:
+        return DistillConfig(**{**merged, "network": NetworkConfig(**merged["network"])})
+    except (TypeError, ValueError) as e:
+        raise UserError(saved, f"unreadable ({e})") from None
 
 
 def distill(config: OmitArgPrefixes[DistillConfig], resume: bool = False) -> dict[str, float]:  # type: ignore[valid-type]
@@ -273,7 +290,7 @@ def distill(config: OmitArgPrefixes[DistillConfig], resume: bool = False) -> dic
     assert isinstance(config, DistillConfig)
     if Path(config.run_dir).is_dir():
         check_not_held(Path(config.run_dir), "--resume" if resume else "--run-dir")
-    _check_run_dir(config, resume)
+    config = _check_run_dir(config, resume)
     manifest = (
         json.loads((Path(config.experts) / MANIFEST).read_text())
         if (Path(config.experts) / MANIFEST).is_file()
@@ -296,7 +313,13 @@ def distill(config: OmitArgPrefixes[DistillConfig], resume: bool = False) -> dic
     loop = _Loop(config, tconfig, fns, task, entry.evaluations(task), demos, stats)
     if resume:
         loop.restore()
-    return loop.run()
+    try:
+        return loop.run()
+    except Interrupted as e:
+        again = runnable(
+            f"comic distill --experts {config.experts} --run-dir {config.run_dir} --resume"
+        )
+        raise Stopped(f"stopped; checkpoint: {e.checkpoint}; continue with: {again}") from None
 
 
 class _Loop:
