@@ -128,7 +128,11 @@ def bench_data(workers: int = 2) -> dict[str, float]:
 
 def main() -> None:
     """Entry point of `comic bench data`: print the figures, last line JSON."""
-    print_figures(bench_data())
+    import argparse
+
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--workers", type=int, default=2, help="processes retargeting side by side")
+    print_figures(bench_data(p.parse_args().workers))
 
 
 if __name__ == "__main__":

@@ -375,7 +375,15 @@ def bench_env(
 
 def main() -> None:
     """Entry point of `comic bench env`: print the figures, last line JSON."""
-    print_figures(bench_env())
+    import argparse
+
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--data", default="dm_test", help="the clips (dm_test: dm_control's test file)")
+    p.add_argument("--sizes", type=int, nargs="+", default=list(SIZES), help="environment counts")
+    p.add_argument("--control-steps", type=int, default=2000, help="env steps per timed run")
+    p.add_argument("--repeats", type=int, default=3, help="timed runs per size (median)")
+    args = p.parse_args()
+    print_figures(bench_env(args.data, tuple(args.sizes), args.control_steps, args.repeats))
 
 
 if __name__ == "__main__":

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 
+from comic import cli
 from comic.cli import main
 
 
@@ -81,3 +82,12 @@ def test_bench_usage_and_unknown_benchmark(capsys):
     )
     with pytest.raises(SystemExit, match="unknown benchmark 'nope'"):
         main(["bench", "nope"])
+
+
+@pytest.mark.parametrize("name", cli.BENCHMARKS)
+def test_every_benchmark_prints_its_help_and_runs_nothing(name, capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["bench", name, "--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"usage: comic bench {name}")
