@@ -47,9 +47,11 @@ def render(
     width: int = 640,
     height: int = 480,
     ghost_offset: tuple[float, float] = (0.0, 0.0),
+    experts: str | None = None,
 ) -> None:
     """Render MP4 videos offscreen (MUJOCO_GL=egl): a reference clip (--playback CLIP), or a trained
-    policy tracking clips from their first frames, the reference in translucent blue over it (--run RUN).
+    policy tracking clips from their first frames, the reference in translucent blue over it (--run RUN),
+    or the experts of an expert set likewise (--experts SET).
 
     Args:
         playback: Clip to play back: a name in --data (see `comic data list`) or a clip file (.npz).
@@ -67,13 +69,27 @@ def render(
         ghost_offset: With --run, where the reference is drawn relative to the body, x y in metres
             (default 0 0: over it, so the gap shows the tracking error; 0 1 draws it a metre behind,
             seen from the default camera).
+        experts: An expert set of `comic plan`: its planned clips' experts (or those of --clip), to
+            --out (default SET/videos).
     """
     from pathlib import Path
 
     from comic.errors import check_output_dir, check_output_file
 
+    if experts is not None:
+        if playback is not None or run is not None or checkpoint is not None:
+            raise SystemExit(
+                "error: --experts SET renders the set's experts: no --playback or --run"
+            )
+        from comic.experts.commands import render_experts
+
+        check_output_dir(out or Path(experts) / "videos", "--out")
+        render_experts(experts, clip, out, width, height)
+        return
     if (playback is None) == (run is None):
-        raise SystemExit("error: comic render takes one of --playback CLIP or --run RUN")
+        raise SystemExit(
+            "error: comic render takes one of --playback CLIP, --run RUN or --experts SET"
+        )
     if playback is not None:
         if clip or checkpoint:
             raise SystemExit("error: --clip and --checkpoint go with --run, not --playback")

@@ -23,7 +23,14 @@ import numpy as np
 from tyro.conf import OmitArgPrefixes
 
 from comic.errors import OptionError, UserError, check_output_dir
-from comic.experts.planner import Plan, PlannerConfig, Rollouts, expert_rollouts, plan_clip
+from comic.experts.planner import (
+    Plan,
+    PlannerConfig,
+    Rollouts,
+    expert_action_of,
+    expert_rollouts,
+    plan_clip,
+)
 from comic.mocap.clip import atomic_write
 from comic.mocap.data import DEFAULT_DATA
 
@@ -276,3 +283,51 @@ def show_set(directory: str, /) -> None:
             f"mean over the planned clips: tracked {m['mean']['tracked']:.3f}, reward per step "
             f"{m['mean']['reward_per_step']:.3f}"
         )
+
+
+def _replay(offsets: np.ndarray) -> Any:
+    """A policy (`act(obs, first)`) that is the expert of a plan: the teacher plus the plan's
+    offset of each step in turn."""
+    steps = iter(offsets)
+    return lambda obs, first: expert_action_of(obs, next(steps))
+
+
+def render_experts(
+    directory: str | Path, clips: tuple[str, ...] = (), out: str | Path | None = None,
+    width: int = 640, height: int = 480,
+) -> list[Path]:  # fmt: skip
+    """Render the expert of each planned clip of `clips` (default: all planned) from the clip's
+    first frame, the reference drawn over it, to OUT/CLIP.mp4 and six of its frames to
+    OUT/CLIP.png (default OUT: SET/videos), printing what it tracked. The episode is the plan's
+    offsets replayed on the feedback teacher, so it is the plan's, step for step."""
+    from comic.mocap.data import open_library
+    from comic.tasks.tracking import TrackingConfig, TrackingTask, rollout_clip
+    from comic.viz.render import render_poses
+
+    root = Path(directory)
+    if not (root / MANIFEST).is_file():
+        raise UserError(root, f"no {MANIFEST}: not an expert set of comic plan")
+    manifest = json.loads((root / MANIFEST).read_text())
+    planned = [n for n, e in manifest["clips"].items() if e is not None]
+    missing = [c for c in clips if c not in planned]
+    if missing:
+        raise UserError(f"--clip {' '.join(missing)}", f"not planned in {root}; planned: {planned}")
+    lib = open_library(manifest["data"])
+    task = TrackingTask(lib, TrackingConfig(num_envs=1, nthread=1, reference_action=True))
+    out_dir = Path(out) if out is not None else root / "videos"
+    paths = []
+    for name in clips or tuple(planned):
+        offsets, _, figures = read_plan(root / PLANS / f"{name}.npz")
+        r = rollout_clip(task, lib.index(name), _replay(offsets), len(offsets))
+        path = render_poses(
+            task.body, r.qpos, 1.0 / task.control_timestep, out_dir / f"{name}.mp4", r.ref_qpos,
+            width=width, height=height, strip=out_dir / f"{name}.png",
+        )  # fmt: skip
+        print(
+            f"{name}: the expert tracked {len(r.reward) / r.max_length:.2f} of the clip "
+            f"({len(r.reward) * task.control_timestep:.1f} s; planned {figures['tracked']:.2f}), "
+            f"reward per step {r.reward.mean():.3f}; wrote {path} and {path.with_suffix('.png')}",
+            flush=True,
+        )
+        paths.append(path)
+    return paths

@@ -121,9 +121,15 @@ def broadcast_state(state: dict, row: int, num_envs: int) -> dict:
     return broadcast_row(take_row(state, row, num_envs), num_envs)
 
 
+def expert_action_of(obs: dict[str, np.ndarray], offsets: np.ndarray) -> np.ndarray:
+    """The expert's action [B, nu] from observation groups that hold the teacher's action
+    ('reference_action'): the teacher plus `offsets` [B, nu], clipped to [-1, 1]."""
+    return np.clip(obs["reference_action"] + offsets, -1.0, 1.0)
+
+
 def expert_action(task: TrackingTask, offsets: np.ndarray) -> np.ndarray:
-    """The expert's action [B, nu]: the task's teacher action plus `offsets` [B, nu], clipped."""
-    return np.clip(task.obs["reference_action"] + offsets, -1.0, 1.0)
+    """The expert's action [B, nu] in `task`'s current state (`expert_action_of` its obs)."""
+    return expert_action_of(task.obs, offsets)
 
 
 def _score(task: TrackingTask, start: dict, offsets: np.ndarray) -> np.ndarray:
