@@ -83,12 +83,18 @@ def test_distillation_lowers_the_action_error_and_writes_a_run_eval_reads(expert
 
 
 def test_a_resumed_distillation_is_the_uninterrupted_one(expert_set, tmp_path):
-    ds.distill(_config(expert_set, tmp_path / "whole", steps=40))
-    ds.distill(_config(expert_set, tmp_path / "parts", steps=20))
+    """With DAgger rounds at steps 10, 20 and 30: a run stopped at 20 and resumed to 40 ends
+    with the parameters of the run that went to 40 at once (the rounds are its files)."""
+    dagger = {"dagger_every_steps": 10, "dagger_envs": 2}
+    ds.distill(_config(expert_set, tmp_path / "whole", steps=40, **dagger))
+    ds.distill(_config(expert_set, tmp_path / "parts", steps=20, **dagger))
     with pytest.raises(RunError, match="differ"):
         ds.distill(_config(expert_set, tmp_path / "parts", steps=40, beta=0.5), resume=True)
     # the run's own options are taken: a resume names only what it changes
     again = ds.DistillConfig(experts=expert_set, run_dir=str(tmp_path / "parts"), steps=40)
+    assert sorted(p.name for p in (tmp_path / "parts" / ds.DAGGER).iterdir()) == [
+        "step_000000000010.npz"
+    ]
     ds.distill(dataclasses.replace(again, progress=False), resume=True)
     whole, parts = (
         load_checkpoint(checkpoint_files(tmp_path / d)[-1])["train_state"].params
@@ -96,6 +102,31 @@ def test_a_resumed_distillation_is_the_uninterrupted_one(expert_set, tmp_path):
     )
     jax.tree_util.tree_map(np.testing.assert_array_equal, whole, parts)
     assert [r["step"] for r in _rows(tmp_path / "parts")] == ["20", "40"]
+    rounds = sorted(p.name for p in (tmp_path / "parts" / ds.DAGGER).iterdir())
+    assert rounds == sorted(p.name for p in (tmp_path / "whole" / ds.DAGGER).iterdir())
+    assert len(rounds) == 3
+
+
+def test_dagger_labels_the_policys_states_with_the_expert(expert_set, lib2020):
+    """Each state the policy visits at step t is labelled clip(teacher + the plan's offset t),
+    its rows stop where the body falls or the plan ends, and each row starts an episode."""
+    from comic.tasks.tracking import TrackingConfig, TrackingTask
+
+    task = TrackingTask(lib2020, TrackingConfig(num_envs=3, nthread=1, reference_action=True))
+    offsets = np.random.default_rng(0).normal(0, 0.1, (12, task.action_size))
+    zero = lambda obs, first: np.zeros((3, task.action_size))  # noqa: E731
+    groups = ("proprio", "reference", "reference_action")
+    demos = ds.policy_states(task, zero, 1, offsets, groups, 0.2, np.random.default_rng(1))
+    assert demos.first.sum() == 3 and demos.first[0] == 1
+    n = len(demos.label)
+    assert 3 <= n <= 3 * len(offsets)
+    starts = np.flatnonzero(demos.first)
+    for begin, end in zip(starts, [*starts[1:], n], strict=True):
+        t = np.arange(end - begin)
+        teacher = demos.obs["reference_action"][begin:end]
+        np.testing.assert_allclose(
+            demos.label[begin:end], np.clip(teacher + offsets[t], -1, 1), atol=1e-6
+        )
 
 
 def test_init_from_starts_from_exactly_the_distilled_policy(expert_set, tmp_path):

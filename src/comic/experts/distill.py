@@ -47,6 +47,7 @@ from comic.agents.checkpoints import (
     write_checkpoint_file,
 )
 from comic.agents.config import TrainConfig, config_to_dict
+from comic.agents.evaluation import Policy, mean_policy
 from comic.agents.losses import latent_kl_loss
 from comic.agents.networks import NetworkConfig, Networks
 from comic.agents.spec import (
@@ -62,12 +63,15 @@ from comic.agents.vmpo import TrainState, VMPOConfig
 from comic.errors import OptionError, RunError, RunExistsError, Stopped, UserError, runnable
 from comic.experts.commands import MANIFEST, ROLLOUTS, read_rollouts
 from comic.tasks import registry
+from comic.tasks.tracking import TrackingTask
 from comic.tasks.types import LOW, BatchedTask
 
 DISTILL_KIND = "distill"
 """The 'kind' of a `comic distill` checkpoint: the policy, its statistics and the optimiser."""
 SETTINGS = "distill.json"
 """The run's `DistillConfig`, beside the config.json that `comic eval` and the others read."""
+DAGGER = "dagger"
+"""RUN/dagger/step_N.npz: the states DAgger added at gradient step N (`_Loop._dagger_round`)."""
 COLUMNS = ("step", "wall_s", "samples_per_s", "loss", "nll", "action_mse", "latent_kl")
 
 
@@ -102,13 +106,30 @@ class DistillConfig:
     """Gradient steps per metrics.csv row."""
     checkpoint_minutes: float = 5.0
     """Minutes between checkpoints (and one at the end or on Ctrl-C)."""
+    dagger_every_steps: int = 0
+    """Every so many gradient steps, the policy's own states are added to the data, labelled by
+    the expert (DAgger): the mean policy plus `--dagger-noise` runs each planned clip from its
+    first frame in `--dagger-envs` environments, and each state it visits at step t gets the
+    label clip(teacher + the plan's offset t), the expert at that state, with no search (0:
+    the set's rollouts alone)."""
+    dagger_envs: int = 8
+    """Environments of each clip's DAgger rollouts."""
+    dagger_noise: float = 0.1
+    """Std of the noise added to the policy's actions in its DAgger rollouts."""
     seed: int = 0
     """Seed of the parameters, the sequences drawn and z's noise."""
     progress: bool = True
     """Show a progress bar."""
 
     def __post_init__(self) -> None:
-        for name in ("steps", "batch_size", "sequence_length", "eval_envs", "log_every_steps"):
+        if self.dagger_every_steps < 0 or not self.dagger_noise >= 0:
+            raise OptionError(
+                "dagger_every_steps/dagger_noise",
+                (self.dagger_every_steps, self.dagger_noise),
+                "must be >= 0",
+            )
+        for name in ("steps", "batch_size", "sequence_length", "eval_envs", "log_every_steps",
+                     "dagger_envs"):  # fmt: skip
             if getattr(self, name) < 1:
                 raise OptionError(name, getattr(self, name), "must be >= 1")
         for name in ("beta", "eval_every_steps", "seed"):
@@ -170,6 +191,79 @@ def read_set(
         np.concatenate(labels),
         np.concatenate(firsts),
     )
+
+
+def join(a: Demonstrations, b: Demonstrations) -> Demonstrations:
+    """`a`'s episodes, then `b`'s."""
+    return Demonstrations(
+        {g: np.concatenate([a.obs[g], b.obs[g]]) for g in a.obs},
+        np.concatenate([a.label, b.label]),
+        np.concatenate([a.first, b.first]),
+    )
+
+
+def policy_states(
+    task: TrackingTask,
+    act: Policy,
+    clip: int,
+    offsets: np.ndarray,
+    groups: tuple[str, ...],
+    noise: float,
+    rng: np.random.Generator,
+) -> Demonstrations:
+    """The states policy `act` (plus N(0, noise^2)) visits on clip `clip` from its first frame in
+    every environment of `task` (built with the teacher), each labelled by the expert of plan
+    `offsets` [T, nu] at that state and step: clip(teacher + offsets[t]). Up to the plan's end
+    or each environment's fall."""
+    from comic.experts.planner import expert_action
+
+    n = task.num_envs
+    task.reset(int(rng.integers(2**31)))
+    task.reset_to(np.arange(n), np.full(n, clip), np.zeros(n, np.int64))
+    obs: dict[str, list[np.ndarray]] = {g: [] for g in groups}
+    labels, alive = [], []
+    running, first = np.ones(n, bool), np.ones(n, bool)
+    for t in range(len(offsets)):
+        flat = flatten_obs(task.obs, task.obs_shapes)
+        for g in groups:
+            obs[g].append(flat[g].astype(np.float32))
+        labels.append(expert_action(task, np.broadcast_to(offsets[t], (n, offsets.shape[1]))))
+        alive.append(running.copy())
+        action = act(flat, first) + noise * rng.standard_normal((n, task.action_size))
+        step = task.step(np.clip(action, -1.0, 1.0))
+        first = np.zeros(n, bool)
+        running &= ~(np.asarray(step.terminated) | np.asarray(step.truncated))
+        if not running.any():
+            break
+    keep = np.stack(alive, axis=1)  # [n, T]
+    per_row = [int(k.sum()) for k in keep]
+    rows = [r for r in range(n) if per_row[r]]
+    stacked = {g: np.stack(v, axis=1) for g, v in obs.items()}
+    label = np.stack(labels, axis=1).astype(np.float32)
+    return Demonstrations(
+        {g: np.concatenate([v[r, : per_row[r]] for r in rows]) for g, v in stacked.items()},
+        np.concatenate([label[r, : per_row[r]] for r in rows]),
+        np.concatenate([np.eye(1, per_row[r], dtype=np.float32)[0] for r in rows]),
+    )
+
+
+def _plans(directory: str, task: BatchedTask) -> dict[int, np.ndarray]:
+    """Clip index in `task`'s library -> the expert's offsets, for every planned clip of a set."""
+    from comic.experts.commands import PLANS, read_plan
+
+    assert isinstance(task, TrackingTask)
+    out = {}
+    for path in sorted((Path(directory) / PLANS).glob("*.npz")):
+        if path.stem in task.library.names:
+            out[task.library.index(path.stem)] = read_plan(path)[0]
+    return out
+
+
+def atomic_write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """`arrays` as a compressed .npz at `path`, written whole or not at all."""
+    from comic.mocap.clip import atomic_write as write_whole
+
+    write_whole(path, lambda f: np.savez_compressed(f, **arrays))  # type: ignore[arg-type]
 
 
 def sample_sequences(
@@ -350,6 +444,57 @@ class _Loop:
         self.rng = np.random.default_rng(config.seed)
         self.best: float | None = None
         self.eval_keys = [f"eval/{k}" for k in self._evaluate_figures_keys()]
+        self.plans = _plans(config.experts, task)
+        self.dagger_at = 0
+        """The gradient step of the last DAgger round."""
+
+    def _dagger_round(self) -> None:
+        """Add the states the policy visits now, labelled by the expert (`policy_states`), to the
+        data, and write them to RUN/dagger/step_N.npz so that a resume adds them again."""
+        import dataclasses as dc
+
+        config, name = self.config, self.tconfig.task_name
+        assert isinstance(self.task, TrackingTask)
+        rows = TrackingTask(
+            self.task.library,
+            dc.replace(self.task.config, num_envs=config.dagger_envs, reference_action=True),
+        )
+        act = mean_policy(self.fns.networks, self.params, self.stats, rows.num_envs, 0,
+                          self.fns.act_mean_by_task[name])  # fmt: skip
+        rng = np.random.default_rng([config.seed, self.step])
+        groups = tuple(self.demos.obs)
+        parts = [
+            policy_states(rows, act, clip, offsets, groups, config.dagger_noise, rng)
+            for clip, offsets in self.plans.items()
+        ]
+        new = parts[0]
+        for part in parts[1:]:
+            new = join(new, part)
+        path = self.run_dir / DAGGER / f"step_{self.step:012d}.npz"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        arrays = {f"obs/{g}": v for g, v in new.obs.items()} | {
+            "label": new.label,
+            "first": new.first,
+        }
+        atomic_write_npz(path, arrays)
+        self.demos = join(self.demos, new)
+        self.dagger_at = self.step
+        planned = sum(len(o) for o in self.plans.values()) * config.dagger_envs
+        print(
+            f"comic distill: DAgger at step {self.step}: {len(new.label)} states of the policy "
+            f"({len(new.label) / planned:.2f} of the planned steps), {len(self.demos.label)} in all",
+            file=sys.stderr,
+        )
+
+    def _reload_dagger(self) -> None:
+        """The DAgger rounds written up to the restored step, added back in order."""
+        for path in sorted((self.run_dir / DAGGER).glob("step_*.npz")):
+            if int(path.stem.removeprefix("step_")) > self.step:
+                continue
+            with np.load(path) as f:
+                obs = {k.removeprefix("obs/"): f[k] for k in f.files if k.startswith("obs/")}
+                self.demos = join(self.demos, Demonstrations(obs, f["label"], f["first"]))
+            self.dagger_at = int(path.stem.removeprefix("step_"))
 
     def _evaluate_figures_keys(self) -> list[str]:
         from comic.agents.evaluation import EVAL_FIGURES
@@ -383,6 +528,7 @@ class _Loop:
             float(d["wall_s"]),
         )
         self.best = d.get("best")
+        self._reload_dagger()
 
     def _policy_state(self) -> TrainState:
         return TrainState(self.params, None, None, None, None, jnp.int32(self.step), self.stats)  # type: ignore[arg-type]
@@ -457,6 +603,9 @@ class _Loop:
             rows = csv.DictWriter(f, fieldnames=columns, restval="")
             try:
                 while self.step < config.steps:
+                    every = config.dagger_every_steps
+                    if every and self.step % every == 0 and 0 < self.step != self.dagger_at:
+                        self._dagger_round()
                     obs, label, first = sample_sequences(
                         self.demos, self.rng, config.batch_size, config.sequence_length
                     )
@@ -467,6 +616,7 @@ class _Loop:
                     sums += np.asarray(figures)
                     self.step += 1
                     bar.update(1)
+
                     if self.step % config.log_every_steps == 0 or self.step == config.steps:
                         n = self.step % config.log_every_steps or config.log_every_steps
                         row: dict[str, Any] = dict(zip(COLUMNS[3:], sums / n, strict=True))
