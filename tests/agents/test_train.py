@@ -206,7 +206,7 @@ def test_config_json_round_trip_and_validation(tmp_path):
     # a config of this format missing a field names it and the version
     current = config_to_dict(cfg)
     del current["vmpo"]["beta"]
-    with pytest.raises(ValueError, match=r"format version 6\) lacks VMPOConfig fields \['beta'\]"):
+    with pytest.raises(ValueError, match=r"format version 7\) lacks VMPOConfig fields \['beta'\]"):
         config_from_dict(current)
     # formats 2 (before start_priority), 3 (before the cluster options), 4 (before
     # hold_start_pose) and 5 (before the learner's guard): the fields added since take the
@@ -377,9 +377,18 @@ def test_train_cli_interrupted_says_how_to_resume(tmp_path, monkeypatch):
     def interrupted(config, resume=False):
         raise KeyboardInterrupt
 
+    from comic.errors import Stopped
+
     monkeypatch.setattr(tr, "train", interrupted)
+    # before any checkpoint there is nothing to resume, and it says so (no --resume advice)
+    with pytest.raises(Stopped, match="before the run saved a checkpoint$") as e:
+        commands.train_cli(["--task", "toy", "--run-dir", str(tmp_path / "run")])
+    assert e.value.status == 130
+    (tmp_path / "run" / "checkpoints").mkdir(parents=True)
+    (tmp_path / "run" / "checkpoints" / "step_000000000064.msgpack").write_bytes(b"")
     with pytest.raises(
-        SystemExit, match="none yet; continue with: comic train --run-dir .* --resume"
+        Stopped,
+        match="step_000000000064.msgpack; continue with: .*comic train --run-dir .* --resume",
     ):
         commands.train_cli(["--task", "toy", "--run-dir", str(tmp_path / "run")])
 
