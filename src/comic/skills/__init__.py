@@ -212,7 +212,7 @@ def _write_skills(out: Path, config: Any, ck: dict, run: Path, command: str) -> 
 
 def _run_hours(run: Path, env_steps: int) -> float | None:
     """Wall-clock hours of the run up to `env_steps`, from the wall_s of its metrics.csv's last
-    row at or before them (None if unknown)."""
+    row at or before them (a `comic distill` run: its last row; None if unknown)."""
     import csv
 
     path = run / "metrics.csv"
@@ -221,6 +221,7 @@ def _run_hours(run: Path, env_steps: int) -> float | None:
     last = None
     with open(path) as f:
         for row in csv.DictReader(f):
-            if row.get("wall_s") and int(row["env_steps"]) <= env_steps:
+            # a distillation's rows count gradient steps, no env steps: all of them count
+            if row.get("wall_s") and int(row.get("env_steps") or 0) <= env_steps:
                 last = row["wall_s"]
     return None if last is None else round(float(last) / 3600, 2)
