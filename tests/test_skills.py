@@ -28,7 +28,9 @@ def test_shipped_skills_reach_their_recorded_figures():
     for key in ("survived", "reward_per_step"):
         assert figures[key] == pytest.approx(check["figures"][key], abs=BAND), key
     made = record["made_by"]
-    assert made["env_steps"] > 0 and made["command"].startswith("comic train")
+    # made by RL (comic train, env steps > 0) or by distillation (comic plan, then comic distill)
+    assert made["env_steps"] > 0 or "comic distill" in made["command"]
+    assert made["command"].startswith(("comic train", "comic plan"))
     config = ckpt.run_config(skills.PRETRAINED)
     assert config.task.data == made["data"]
     # what it is shipped as: parameters and statistics only, a few MB
