@@ -23,7 +23,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -87,6 +87,11 @@ class DistillConfig:
     """The architecture and sizes of the encoder and low level."""
     beta: float = VMPOConfig.beta
     """Weight of the KL of the encoder's z to N(0, I) (the paper's beta)."""
+    loss: Literal["nll", "mse"] = "nll"
+    """'nll': -log pi(a_expert | s, z), which fits the action std too (it shrinks toward the
+    labels' spread); 'mse': the squared error of the policy's mode alone, the std left as
+    initialised (the std head is not trained), so that RL fine-tuning (`comic train --init-from`)
+    starts with the exploration of a fresh policy."""
     steps: int = 20_000
     """Gradient steps."""
     batch_size: int = 64
@@ -122,6 +127,8 @@ class DistillConfig:
     """Show a progress bar."""
 
     def __post_init__(self) -> None:
+        if self.loss not in ("nll", "mse"):
+            raise OptionError("loss", self.loss, "must be 'nll' or 'mse'")
         if self.dagger_every_steps < 0 or not self.dagger_noise >= 0:
             raise OptionError(
                 "dagger_every_steps/dagger_noise",
@@ -285,7 +292,9 @@ def set_statistics(demos: Demonstrations, spec: AgentSpec) -> ObsStats:
     return update_obs_stats(init_obs_stats(spec), {name: demos.obs}, spec)
 
 
-def make_update(networks: Networks, optimizer: optax.GradientTransformation, beta: float) -> Any:
+def make_update(
+    networks: Networks, optimizer: optax.GradientTransformation, beta: float, loss: str = "nll"
+) -> Any:
     """Jitted `(params, opt_state, obs_stats, obs, label, first, key) -> (params, opt_state,
     [loss, nll, action_mse, latent_kl])` on raw observations [L, B, size]."""
     name = networks.spec.names[0]
@@ -299,7 +308,7 @@ def make_update(networks: Networks, optimizer: optax.GradientTransformation, bet
         dist = networks.low_level_unroll(params, low, z, first, carry)
         nll = -jnp.mean(dists.log_prob(dist, label))
         mse = jnp.mean(jnp.sum((dists.mode(dist) - label) ** 2, axis=-1))
-        return nll + kl_loss, (nll, mse, kl)
+        return (nll if loss == "nll" else mse) + kl_loss, (nll, mse, kl)
 
     @jax.jit
     def update(params, opt_state, obs_stats, obs, label, first, key):  # type: ignore[no-untyped-def]
@@ -436,7 +445,7 @@ class _Loop:
         )
         self.params = fns.networks.init(jax.random.key(config.seed))
         self.opt_state = optimizer.init(self.params)
-        self.update = make_update(fns.networks, optimizer, config.beta)
+        self.update = make_update(fns.networks, optimizer, config.beta, config.loss)
         self.best_key = best_key(tconfig, fns.networks.spec, {tconfig.task_name: evaluations})
         self.run_dir = Path(config.run_dir)
         self.step, self.csv_rows, self.wall0 = 0, 0, 0.0
