@@ -165,3 +165,30 @@ def test_distill_names_what_is_not_an_expert_set(tmp_path):
 def test_init_from_and_low_level_from_exclude_each_other():
     with pytest.raises(Exception, match="drop --low-level-from"):
         TrainConfig(init_from="a", low_level_from="b")
+
+
+@pytest.mark.parametrize("loss", ["nll", "mse"])
+def test_the_loss_is_the_chosen_fit_plus_beta_times_the_latent_kl(lib2020, loss):
+    """From the update's own figures: loss = (the nll or the mode's squared error) + beta KL, and
+    the step moves the low level."""
+    import optax
+
+    from comic.tasks.tracking import TrackingConfig, TrackingTask
+
+    task = TrackingTask(lib2020, TrackingConfig(num_envs=2, nthread=1))
+    spec = spec_from_task(task, "tracking")
+    networks = agent_functions(NETWORK, spec, None).networks
+    params = networks.init(jax.random.key(0))
+    rng = np.random.default_rng(0)
+    sizes = {g: gs.size for g, gs in spec.task("tracking").groups}
+    obs = {g: rng.normal(size=(4, 3, n)).astype(np.float32) for g, n in sizes.items()}
+    label = rng.uniform(-1, 1, (4, 3, task.action_size)).astype(np.float32)
+    first = np.zeros((4, 3), np.float32)
+    update = ds.make_update(networks, optax.sgd(0.1), beta=0.5, loss=loss)
+    stats = ds.init_obs_stats(spec)
+    new, _, figures = update(params, optax.sgd(0.1).init(params), stats, obs, label, first,
+                             jax.random.key(1))  # fmt: skip
+    total, nll, mse, kl = (float(x) for x in figures)
+    assert total == pytest.approx((nll if loss == "nll" else mse) + 0.5 * kl, rel=1e-5)
+    moved = jax.tree_util.tree_map(lambda a, b: float(np.abs(np.asarray(a) - b).max()), new, params)
+    assert max(jax.tree_util.tree_leaves(moved["low_level"])) > 0
