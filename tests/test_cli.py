@@ -91,3 +91,14 @@ def test_every_benchmark_prints_its_help_and_runs_nothing(name, capsys):
     assert e.value.code == 0
     out = capsys.readouterr().out
     assert out.startswith(f"usage: comic bench {name}")
+
+
+def test_printed_commands_run_as_printed(monkeypatch):
+    """Under `uv run` (or with no `comic` on the PATH) a command to paste gets `uv run` in front."""
+    from comic.errors import runnable
+
+    monkeypatch.setenv("UV_RUN_RECURSION_DEPTH", "1")
+    assert runnable("comic train --resume") == "uv run comic train --resume"
+    monkeypatch.delenv("UV_RUN_RECURSION_DEPTH")
+    monkeypatch.setenv("PATH", "")
+    assert runnable("comic train --resume") == "uv run comic train --resume"

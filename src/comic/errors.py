@@ -15,11 +15,14 @@ class Stopped(Exception):
 
 
 def runnable(command: str) -> str:
-    """`command` (starting with `comic`) as a user can paste it: `uv run comic ...` where `comic`
-    is not on the PATH (a checkout set up with `uv sync`)."""
+    """`command` (starting with `comic`) as a user can paste it: `uv run comic ...` where this
+    process was started by `uv run` (whose PATH, not the user's shell's, holds `comic`) or where
+    `comic` is not on the PATH."""
+    import os
     import shutil
 
-    return command if shutil.which("comic") else f"uv run {command}"
+    under_uv = "UV_RUN_RECURSION_DEPTH" in os.environ
+    return f"uv run {command}" if under_uv or not shutil.which("comic") else command
 
 
 class UserError(Exception):

@@ -16,6 +16,7 @@ import pytest
 
 from comic.agents import checkpoints as ckpt
 from comic.agents import commands
+from comic.errors import runnable
 
 TIMING = ("wall_s", "steps_per_s", "time/physics_frac", "time/inference_frac", "time/learn_frac")
 
@@ -55,7 +56,7 @@ def test_a_signal_checkpoints_and_resume_continues_exactly(tmp_path, sig):
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
-    assert f"continue with: comic train --run-dir {run} --resume" in err
+    assert f"continue with: {runnable(f'comic train --run-dir {run} --resume')}" in err
     stopped = ckpt.latest_checkpoint(run)
     assert stopped is not None and f"stopped; checkpoint: {stopped}" in err
     at = ckpt.load_checkpoint(stopped)["env_steps"]
