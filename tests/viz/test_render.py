@@ -99,7 +99,7 @@ def test_comic_render_run_writes_one_video_per_clip(lib2020, tmp_path, capsys):
         assert figures[f"clip/{clip}/tracked"] == rollouts[clip].tracked
     with pytest.raises(SystemExit, match="not in the run's data"):
         render(run=str(run), clip=("nope",))
-    with pytest.raises(SystemExit, match="one of --playback CLIP or --run RUN"):
+    with pytest.raises(SystemExit, match="one of --playback CLIP, --run RUN or --experts SET"):
         render()
 
 
