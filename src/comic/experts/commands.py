@@ -135,18 +135,39 @@ def _plan_one(config: PlanConfig, name: str) -> dict[str, Any]:
     return entry
 
 
+def write_labelled(path: Path, obs: dict[str, np.ndarray], **arrays: np.ndarray) -> None:
+    """Observation groups (float32, as 'obs/GROUP') and other arrays as one compressed .npz,
+    written whole or not at all: the files of labelled states (rollouts, DAgger rounds)."""
+    packed = {f"obs/{k}": v.astype(np.float32) for k, v in obs.items()} | arrays
+    atomic_write(path, lambda f: np.savez_compressed(f, **packed))  # type: ignore[arg-type]
+
+
+def read_labelled(path: Path) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """(observation groups, the other arrays) of a file `write_labelled` wrote."""
+    with np.load(path, allow_pickle=False) as f:
+        obs = {k.removeprefix("obs/"): f[k] for k in f.files if k.startswith("obs/")}
+        return obs, {k: f[k] for k in f.files if not k.startswith("obs/")}
+
+
 def write_rollouts(path: Path, ro: Rollouts) -> None:
-    """A clip's expert rollouts (float32), written whole or not at all."""
-    arrays: dict[str, np.ndarray] = {f"obs/{k}": v.astype(np.float32) for k, v in ro.obs.items()}
-    arrays |= {"label": ro.label, "executed": ro.executed, "alive": ro.alive, "reward": ro.reward}
-    atomic_write(path, lambda f: np.savez_compressed(f, **arrays))  # type: ignore[arg-type]
+    """A clip's expert rollouts (observations float32), written whole or not at all."""
+    write_labelled(path, ro.obs, label=ro.label, executed=ro.executed, alive=ro.alive,
+                   reward=ro.reward)  # fmt: skip
 
 
 def read_rollouts(path: Path) -> Rollouts:
     """A clip's expert rollouts as `write_rollouts` wrote them."""
-    with np.load(path, allow_pickle=False) as f:
-        obs = {k.removeprefix("obs/"): f[k] for k in f.files if k.startswith("obs/")}
-        return Rollouts(obs, f["label"], f["executed"], f["alive"], f["reward"])
+    obs, a = read_labelled(path)
+    return Rollouts(obs, a["label"], a["executed"], a["alive"], a["reward"])
+
+
+def read_manifest(directory: str | Path, where: str | None = None) -> dict[str, Any]:
+    """The manifest.json of the expert set in `directory`; a `UserError` at `where` (default: the
+    directory) where there is none."""
+    path = Path(directory) / MANIFEST
+    if not path.is_file():
+        raise UserError(where or directory, f"no {MANIFEST}: not an expert set of comic plan")
+    return json.loads(path.read_text())
 
 
 def write_plan(path: Path, plan: Plan, entry: dict[str, Any]) -> None:
@@ -253,9 +274,7 @@ def show_set(directory: str, /) -> None:
     from comic.data_commands import format_table
 
     out = Path(directory)
-    if not (out / MANIFEST).is_file():
-        raise UserError(out, f"no {MANIFEST}: not an expert set of comic plan")
-    m = json.loads((out / MANIFEST).read_text())
+    m = read_manifest(out)
     print(f"{out}: {m['planned']} of {len(m['clips'])} clips of {m['data']} planned")
     print(
         f"  search: {m['samples']} samples, "
@@ -305,9 +324,7 @@ def render_experts(
     from comic.viz.render import render_poses
 
     root = Path(directory)
-    if not (root / MANIFEST).is_file():
-        raise UserError(root, f"no {MANIFEST}: not an expert set of comic plan")
-    manifest = json.loads((root / MANIFEST).read_text())
+    manifest = read_manifest(root)
     planned = [n for n, e in manifest["clips"].items() if e is not None]
     missing = [c for c in clips if c not in planned]
     if missing:

@@ -56,12 +56,19 @@ from comic.agents.spec import (
     flatten_obs,
     init_obs_stats,
     normalize_obs,
+    spec_from_task,
     update_obs_stats,
 )
 from comic.agents.train import Interrupted, best_key, stop_on_signals
 from comic.agents.vmpo import TrainState, VMPOConfig
 from comic.errors import OptionError, RunError, RunExistsError, Stopped, UserError, runnable
-from comic.experts.commands import MANIFEST, ROLLOUTS, read_rollouts
+from comic.experts.commands import (
+    ROLLOUTS,
+    read_labelled,
+    read_manifest,
+    read_rollouts,
+    write_labelled,
+)
 from comic.tasks import registry
 from comic.tasks.tracking import TrackingTask
 from comic.tasks.types import LOW, BatchedTask
@@ -167,8 +174,6 @@ def read_set(
 ) -> Demonstrations:
     """The labelled states of every rollout of an expert set, checked against the task's groups."""
     out = Path(directory)
-    if not (out / MANIFEST).is_file():
-        raise UserError(f"--experts {out}", f"no {MANIFEST}: not an expert set of comic plan")
     files = sorted((out / ROLLOUTS).glob("*.npz"))
     if not files:
         raise UserError(f"--experts {out}", "holds no rollouts (plan it with --rollouts 1 or more)")
@@ -192,7 +197,7 @@ def read_set(
                     )
                 obs[g].append(flat[g].astype(np.float32))
             labels.append(ro.label[r, :n].astype(np.float32))
-            firsts.append(np.eye(1, n, dtype=np.float32)[0])
+            firsts.append(_episode_start(n))
     return Demonstrations(
         {g: np.concatenate(v) for g, v in obs.items()},
         np.concatenate(labels),
@@ -200,12 +205,17 @@ def read_set(
     )
 
 
-def join(a: Demonstrations, b: Demonstrations) -> Demonstrations:
-    """`a`'s episodes, then `b`'s."""
+def _episode_start(n: int) -> np.ndarray:
+    """[n] float32 `first` flags of one episode of n rows: 1 then 0s."""
+    return np.eye(1, n, dtype=np.float32)[0]
+
+
+def join(*parts: Demonstrations) -> Demonstrations:
+    """The parts' episodes one after another, in one concatenation."""
     return Demonstrations(
-        {g: np.concatenate([a.obs[g], b.obs[g]]) for g in a.obs},
-        np.concatenate([a.label, b.label]),
-        np.concatenate([a.first, b.first]),
+        {g: np.concatenate([p.obs[g] for p in parts]) for g in parts[0].obs},
+        np.concatenate([p.label for p in parts]),
+        np.concatenate([p.first for p in parts]),
     )
 
 
@@ -250,7 +260,7 @@ def policy_states(
     return Demonstrations(
         {g: np.concatenate([v[r, : per_row[r]] for r in rows]) for g, v in stacked.items()},
         np.concatenate([label[r, : per_row[r]] for r in rows]),
-        np.concatenate([np.eye(1, per_row[r], dtype=np.float32)[0] for r in rows]),
+        np.concatenate([_episode_start(per_row[r]) for r in rows]),
     )
 
 
@@ -264,13 +274,6 @@ def _plans(directory: str, task: BatchedTask) -> dict[int, np.ndarray]:
         if path.stem in task.library.names:
             out[task.library.index(path.stem)] = read_plan(path)[0]
     return out
-
-
-def atomic_write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    """`arrays` as a compressed .npz at `path`, written whole or not at all."""
-    from comic.mocap.clip import atomic_write as write_whole
-
-    write_whole(path, lambda f: np.savez_compressed(f, **arrays))  # type: ignore[arg-type]
 
 
 def sample_sequences(
@@ -388,27 +391,15 @@ def distill(config: OmitArgPrefixes[DistillConfig], resume: bool = False) -> dic
         config: The options.
         resume: Continue the distillation in --run-dir from its newest checkpoint.
     """
-    from comic.tasks.tracking import TrackingTask
-
     assert isinstance(config, DistillConfig)
     if Path(config.run_dir).is_dir():
         check_not_held(Path(config.run_dir), "--resume" if resume else "--run-dir")
     config = _check_run_dir(config, resume)
-    manifest = (
-        json.loads((Path(config.experts) / MANIFEST).read_text())
-        if (Path(config.experts) / MANIFEST).is_file()
-        else None
-    )
-    if manifest is None:
-        raise UserError(
-            f"--experts {config.experts}", f"no {MANIFEST}: not an expert set of comic plan"
-        )
+    manifest = read_manifest(config.experts, f"--experts {config.experts}")
     tconfig = train_config(config, manifest["data"])
     entry = registry.entry_of(tconfig.task)
     task = entry.build(tconfig.task, config.eval_envs, False)
     assert isinstance(task, TrackingTask)
-    from comic.agents.spec import spec_from_task
-
     spec = spec_from_task(task, entry.name)
     fns = agent_functions(config.network, spec, None)
     demos = read_set(config.experts, spec, task.obs_shapes)
@@ -456,36 +447,30 @@ class _Loop:
         self.plans = _plans(config.experts, task)
         self.dagger_at = 0
         """The gradient step of the last DAgger round."""
+        self._dagger_task: TrackingTask | None = None
 
     def _dagger_round(self) -> None:
         """Add the states the policy visits now, labelled by the expert (`policy_states`), to the
         data, and write them to RUN/dagger/step_N.npz so that a resume adds them again."""
-        import dataclasses as dc
-
         config, name = self.config, self.tconfig.task_name
-        assert isinstance(self.task, TrackingTask)
-        rows = TrackingTask(
-            self.task.library,
-            dc.replace(self.task.config, num_envs=config.dagger_envs, reference_action=True),
-        )
+        if self._dagger_task is None:  # the evaluation task's options, with the teacher
+            assert isinstance(self.task, TrackingTask)
+            options = dataclasses.replace(
+                self.task.config, num_envs=config.dagger_envs, reference_action=True
+            )
+            self._dagger_task = TrackingTask(self.task.library, options)
+        rows = self._dagger_task
         act = mean_policy(self.fns.networks, self.params, self.stats, rows.num_envs, 0,
                           self.fns.act_mean_by_task[name])  # fmt: skip
         rng = np.random.default_rng([config.seed, self.step])
         groups = tuple(self.demos.obs)
-        parts = [
+        new = join(*(
             policy_states(rows, act, clip, offsets, groups, config.dagger_noise, rng)
             for clip, offsets in self.plans.items()
-        ]
-        new = parts[0]
-        for part in parts[1:]:
-            new = join(new, part)
+        ))  # fmt: skip
         path = self.run_dir / DAGGER / f"step_{self.step:012d}.npz"
         path.parent.mkdir(parents=True, exist_ok=True)
-        arrays = {f"obs/{g}": v for g, v in new.obs.items()} | {
-            "label": new.label,
-            "first": new.first,
-        }
-        atomic_write_npz(path, arrays)
+        write_labelled(path, new.obs, label=new.label, first=new.first)
         self.demos = join(self.demos, new)
         self.dagger_at = self.step
         planned = sum(len(o) for o in self.plans.values()) * config.dagger_envs
@@ -500,9 +485,8 @@ class _Loop:
         for path in sorted((self.run_dir / DAGGER).glob("step_*.npz")):
             if int(path.stem.removeprefix("step_")) > self.step:
                 continue
-            with np.load(path) as f:
-                obs = {k.removeprefix("obs/"): f[k] for k in f.files if k.startswith("obs/")}
-                self.demos = join(self.demos, Demonstrations(obs, f["label"], f["first"]))
+            obs, arrays = read_labelled(path)
+            self.demos = join(self.demos, Demonstrations(obs, arrays["label"], arrays["first"]))
             self.dagger_at = int(path.stem.removeprefix("step_"))
 
     def _evaluate_figures_keys(self) -> list[str]:
