@@ -1,6 +1,5 @@
-"""The `comic` command: `comic train | transfer | eval | render | view | report | plan |
-distill | data |
-checkpoint | skills | bench`.
+"""The `comic` command: `comic train | transfer | eval | render | view | report | plan | distill |
+data | checkpoint | skills | bench`.
 
 Each subcommand is a function whose typed, documented arguments tyro turns into options; the functions
 live beside the code they drive (`comic.mocap.commands`, ...), this module only lists them.

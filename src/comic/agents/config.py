@@ -30,9 +30,9 @@ CONFIG_VERSION = 7
 """The format of config.json: 1 (no 'version' key) before tasks had a registry, 2 since, 3 since
 tracking's `start_priority`, 4 since the cluster options (`--ray`), 5 since the walker's
 `hold_start_pose`, 6 since the learner's `value_learning_rate`, `kl_guard` and `min_alpha`, 7
-since `init_from`. A
-config of an earlier version gives each field added since the value that reproduces the
-behaviour of the comic that wrote it: its default, except `kl_guard`, 0 (no guard) there."""
+since `init_from`. A config of an earlier version gives each field added since the value that
+reproduces the behaviour of the comic that wrote it: its default, except `kl_guard`, 0 (no guard)
+there."""
 
 
 def _default_task_options() -> Any:
