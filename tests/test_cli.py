@@ -102,3 +102,25 @@ def test_printed_commands_run_as_printed(monkeypatch):
     monkeypatch.delenv("UV_RUN_RECURSION_DEPTH")
     monkeypatch.setenv("PATH", "")
     assert runnable("comic train --resume") == "uv run comic train --resume"
+
+
+def _every_command() -> list[list[str]]:
+    """Every command and subcommand line that takes --help (a task of train and transfer each)."""
+    from comic.tasks import registry
+
+    lines: list[list[str]] = [[]]
+    for name, subs in cli.COMMANDS.items():
+        lines += [[name, sub] for sub in subs] if subs else [[name]]
+    lines += [["train", "--task", t] for t in registry.names()]
+    lines += [["transfer", "--task", t] for t in registry.names() if t != "tracking"]
+    return lines
+
+
+@pytest.mark.parametrize("line", _every_command(), ids=lambda line: " ".join(line) or "comic")
+def test_every_command_prints_its_help(line, capsys):
+    """`comic ... --help` prints help and exits 0, for every command and subcommand."""
+    with pytest.raises(SystemExit) as e:
+        cli.main([*line, "--help"])
+    out, err = capsys.readouterr()
+    assert e.value.code == 0, err
+    assert "usage:" in out and "error:" not in out + err

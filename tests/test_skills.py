@@ -12,6 +12,8 @@ import pytest
 
 from comic import skills
 from comic.agents import checkpoints as ckpt
+from comic.agents import runs
+from comic.agents.runs import PRETRAINED, open_run
 
 BAND = 0.05
 """How far a figure of the check may move from the recorded one (other CPUs, other BLAS): a
@@ -22,19 +24,19 @@ about half the steps the shipped one does)."""
 def test_shipped_skills_reach_their_recorded_figures():
     """The package's pretrained checkpoint loads, and its mean policy on the check clips survives
     and scores as recorded (skills.json, written by `comic skills export`)."""
-    record = skills.info(skills.PRETRAINED)
+    record = skills.info(PRETRAINED)
     check = record["check"]
-    figures = skills.check_figures(skills.PRETRAINED, tuple(check["clips"]), check["steps"])
+    figures = skills.check_figures(PRETRAINED, tuple(check["clips"]), check["steps"])
     for key in ("survived", "reward_per_step"):
         assert figures[key] == pytest.approx(check["figures"][key], abs=BAND), key
     made = record["made_by"]
     # made by RL (comic train, env steps > 0) or by distillation (comic plan, then comic distill)
     assert made["env_steps"] > 0 or "comic distill" in made["command"]
     assert made["command"].startswith(("comic train", "comic plan"))
-    config = ckpt.run_config(skills.PRETRAINED)
+    config = open_run(PRETRAINED).config
     assert config.task.data == made["data"]
     # what it is shipped as: parameters and statistics only, a few MB
-    (path,) = ckpt.checkpoint_files(skills.PRETRAINED)
+    (path,) = open_run(PRETRAINED).checkpoint_files()
     assert path.stat().st_size < 8e6
     assert ckpt.load_checkpoint(path)["train_state"].opt_state is None
 
@@ -52,9 +54,9 @@ def test_transfer_runs_over_the_pretrained_skills(tmp_path, capsys):
     assert summary["updates"] == 2 and np.isfinite(summary["eval/reward_per_step"])
     config = ckpt.run_config(run)
     assert (config.low_level_from, config.freeze_low_level) == ("pretrained", True)
-    assert config.network == ckpt.run_config(skills.PRETRAINED).network
+    assert config.network == open_run(PRETRAINED).config.network
     ours = ckpt.load_checkpoint(ckpt.latest_checkpoint(run))["train_state"].params["low_level"]
-    (shipped,) = ckpt.checkpoint_files(skills.PRETRAINED)
+    (shipped,) = open_run(PRETRAINED).checkpoint_files()
     theirs = ckpt.load_checkpoint(shipped)["train_state"].params["low_level"]
     jax.tree_util.tree_map(np.testing.assert_array_equal, ours, theirs)
 
@@ -88,8 +90,8 @@ def exported(lib2020, tmp_path_factory) -> tuple[Path, Path]:
 def test_exported_skills_act_as_the_run_does(exported):
     """The exported directory evaluates as the run's newest checkpoint does, the low level loads
     from it for transfer, it records what made it, and it cannot be resumed."""
-    from comic.agents.evaluation import evaluate
     from comic.agents.learner import init_train_state
+    from comic.agents.runs import evaluate
     from comic.agents.train import load_low_level
     from comic.errors import RunError
 
@@ -101,17 +103,17 @@ def test_exported_skills_act_as_the_run_does(exported):
     assert record["check"]["figures"] == skills.check_figures(out, tuple(record["check"]["clips"]))
     full = ckpt.load_checkpoint(ckpt.latest_checkpoint(run))
     shipped = ckpt.load_checkpoint(ckpt.latest_checkpoint(out))
-    assert shipped["kind"] == skills.SKILLS_KIND
+    assert shipped["kind"] == ckpt.SKILLS_KIND
     assert ckpt.latest_checkpoint(out).stat().st_size < ckpt.latest_checkpoint(run).stat().st_size
     # a fresh run whose low level comes from the exported skills gets the run's low level
     import dataclasses
 
     from comic.agents.actor import agent_functions
     from comic.agents.spec import init_obs_stats, spec_from_task
-    from comic.tasks import tracking
+    from comic.tasks import tracking_entry
 
     config = dataclasses.replace(ckpt.run_config(out), low_level_from=str(out))
-    task = tracking.build(config.task, 2)
+    task = tracking_entry.build(config.task, 2)
     fns = agent_functions(config.network, spec_from_task(task, "tracking"), config.vmpo)
     fresh = init_train_state(fns.networks, config.vmpo, jax.random.key(1), True)
     params, _ = load_low_level(
@@ -167,7 +169,7 @@ def test_a_run_keeps_the_policy_of_its_best_evaluation(exported):
     clips tracked, which evaluates to that figure again; resuming does not look at it."""
     import csv
 
-    from comic.agents.evaluation import evaluate
+    from comic.agents.runs import evaluate
 
     run, _ = exported
     key = "eval/clip/normalised_episode_length"
@@ -216,8 +218,8 @@ def test_pretrained_names_the_package_directory(monkeypatch, tmp_path):
 
     monkeypatch.chdir(tmp_path)
     (tmp_path / "pretrained").mkdir()
-    assert skills.resolve_run("pretrained") == skills.SKILLS_DIR / "pretrained"
-    assert skills.resolve_run("./pretrained") == Path("./pretrained")
-    monkeypatch.setattr(skills, "SKILLS_DIR", tmp_path / "nothing")
+    assert runs.resolve("pretrained") == runs.SHIPPED_DIR / "pretrained"
+    assert runs.resolve("./pretrained") == Path("./pretrained")
+    monkeypatch.setattr(runs, "SHIPPED_DIR", tmp_path / "nothing")
     with pytest.raises(UserError, match="ships no trained skills"):
-        ckpt.run_config("pretrained")
+        open_run("pretrained")

@@ -9,8 +9,8 @@ mocap joints, which bodies are tracked, which are end effectors and appendages.
 from __future__ import annotations
 
 import functools
-import os
 from dataclasses import dataclass, field
+from typing import Final
 
 import mujoco
 import numpy as np
@@ -22,7 +22,10 @@ END_EFFECTORS = ("rradius", "lradius", "rfoot", "lfoot")
 """dm_control's `end_effectors` of the CMU humanoid, in its order."""
 APPENDAGES = END_EFFECTORS + ("head",)
 """dm_control's `appendages_pos`: the end effectors with the head appended."""
-VERSIONS = ("2020", "2019")
+DEFAULT_VERSION: Final = "2020"
+"""The body every clip, task and command is for unless told otherwise: the paper's."""
+VERSIONS = (DEFAULT_VERSION, "2019")
+"""Body versions `build_mjcf` knows ('2019' only to read dm_control's test file)."""
 
 PREFIX = "walker/"
 
@@ -97,7 +100,7 @@ class Body:
         return mujoco.MjData(self.model)
 
 
-def build_mjcf(version: str = "2020", arena=None):
+def build_mjcf(version: str = DEFAULT_VERSION, arena=None):
     """The dm_control arena (`arena`, default its floor) with the position-controlled CMU walker
     attached, and the walker.
 
@@ -106,8 +109,6 @@ def build_mjcf(version: str = "2020", arena=None):
     """
     if version not in VERSIONS:
         raise ValueError(f"body version must be one of {VERSIONS}, got {version!r}")
-    # dm_control imports glfw, which warns without a display; rendering here goes through EGL.
-    os.environ.setdefault("MUJOCO_GL", "egl")
     from dm_control.locomotion import arenas
     from dm_control.locomotion.walkers import cmu_humanoid
 
@@ -121,7 +122,7 @@ def build_mjcf(version: str = "2020", arena=None):
 
 
 @functools.lru_cache(maxsize=4)
-def load_body(version: str = "2020") -> Body:
+def load_body(version: str = DEFAULT_VERSION) -> Body:
     """Build (once per process) and index the CMU humanoid of the given version."""
     arena, walker = build_mjcf(version)
     xml = arena.mjcf_model.to_xml_string()

@@ -7,33 +7,26 @@ live beside the code they drive (`comic.mocap.commands`, ...), this module only 
 
 from __future__ import annotations
 
-import os
 import sys
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-from comic.mocap.data import DEFAULT_DATA  # noqa: E402
+from comic.mocap.data import DEFAULT_DATA
 
 BENCHMARKS = (
     "data", "env", "train", "learning", "teacher", "planner", "joint", "transfer", "skills",
     "warp", "ray",
 )  # fmt: skip
-"""Modules `benchmarks/<name>.py` of the repository, each with a `main()` whose last line is JSON."""
+"""Modules `comic.bench.<name>` (src/comic/bench/<name>.py), each with a `main()` whose last line is
+JSON."""
 
 
 def run_benchmark(name: str, args: list[str]) -> None:
-    """`comic bench NAME [ARGS]`: run benchmarks/NAME.py of this checkout with ARGS as its argv."""
+    """`comic bench NAME [ARGS]`: run the benchmark `comic.bench.NAME` with ARGS as its argv."""
     import importlib
-    from pathlib import Path
 
-    root = Path(__file__).resolve().parents[2]
     if name not in BENCHMARKS:
         raise SystemExit(f"error: unknown benchmark {name!r}; benchmarks: {', '.join(BENCHMARKS)}")
-    if not (root / "benchmarks" / f"{name}.py").is_file():
-        raise SystemExit(f"error: benchmarks/{name}.py not found (benchmarks run from a checkout)")
-    sys.path.insert(0, str(root))
     sys.argv = [f"comic bench {name}", *args]
-    importlib.import_module(f"benchmarks.{name}").main()
+    importlib.import_module(f"comic.bench.{name}").main()
 
 
 def render(
@@ -73,40 +66,36 @@ def render(
     """
     from pathlib import Path
 
-    from comic.errors import check_output_dir, check_output_file
+    from comic.errors import UserError, check_output_dir, check_output_file
 
     if experts is not None:
         if playback is not None or run is not None or checkpoint is not None:
-            raise SystemExit(
-                "error: --experts SET renders the set's experts: no --playback or --run"
-            )
+            raise UserError("--experts", "renders the set's experts: no --playback or --run")
         from comic.experts.commands import render_experts
 
         check_output_dir(out or Path(experts) / "videos", "--out")
         render_experts(experts, clip, out, width, height)
         return
     if (playback is None) == (run is None):
-        raise SystemExit(
-            "error: comic render takes one of --playback CLIP, --run RUN or --experts SET"
-        )
+        raise UserError("comic render", "takes one of --playback CLIP, --run RUN or --experts SET")
     if playback is not None:
         if clip or checkpoint:
-            raise SystemExit("error: --clip and --checkpoint go with --run, not --playback")
+            raise UserError("--clip and --checkpoint", "go with --run, not --playback")
         if ghost_offset != (0.0, 0.0):
-            raise SystemExit("error: --ghost-offset goes with --run, not --playback")
+            raise UserError("--ghost-offset", "goes with --run, not --playback")
         from comic.viz.render import playback as play
 
         check_output_file(out or "playback.mp4", "--out")
         play(playback, Path(out or "playback.mp4"), data=data, width=width, height=height)
         return
-    from comic.skills import videos_dir
+    from comic.agents.runs import videos_dir
     from comic.viz.render import policy_videos
 
     check_output_dir(out or videos_dir(str(run)), "--out")
     try:
         policy_videos(run, clip, out, checkpoint, width, height, ghost_offset)  # type: ignore[arg-type]
     except (FileNotFoundError, ValueError) as e:
-        raise SystemExit(f"error: {e}") from None
+        raise UserError("--run " + str(run), str(e)) from None
 
 
 def view(

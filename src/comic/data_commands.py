@@ -1,4 +1,4 @@
-"""`comic data list | import | show | export`: the clip data commands (DESIGN component 2).
+"""`comic data list | import | show | export`: the clip data commands.
 
 They sit above `comic.mocap` (clips, importers, retargeting) and `comic.viz` (the pose strip of
 `show`), so neither layer reaches up into the other.
@@ -14,10 +14,10 @@ from typing import Annotated, Literal
 
 import tyro
 
-from comic.body import Body, load_body
+from comic.body import DEFAULT_VERSION, Body, load_body
 from comic.errors import ClipError, check_output_dir, check_output_file
 from comic.mocap.cleanup import Cleanup, parse_frame_range
-from comic.mocap.clip import CLIP_SUFFIX, Clip, save_clip
+from comic.mocap.clip import CLIP_SUFFIX, FRAME_TIME, Clip, save_clip
 from comic.mocap.data import DEFAULT_DATA, open_clip, open_library
 from comic.mocap.library import ClipLibrary
 from comic.mocap.report import bounds_summary, format_report, out_of_bounds
@@ -34,7 +34,7 @@ class DataArgs:
     subset: str | None = None
     """For .h5 files: a dm_control subset name (walk_tiny, run_jump_tiny, locomotion_small, all,
     get_up); otherwise unused unless it names one clip."""
-    body: Literal["2020", "2019"] = "2020"
+    body: Literal["2020", "2019"] = DEFAULT_VERSION
     """Body version the clips are for (2019 only for dm_control's bundled test file)."""
 
     def library(self) -> ClipLibrary:
@@ -88,8 +88,8 @@ def import_clips(
     paths: Annotated[tuple[Path, ...], tyro.conf.Positional],
     out: Path = Path("clips"),
     subset: str | None = None,
-    dt: float = 0.03,
-    body: Literal["2020", "2019"] = "2020",
+    dt: float = FRAME_TIME,
+    body: Literal["2020", "2019"] = DEFAULT_VERSION,
     frames: str | None = None,
     fps: float | None = None,
     joint_map: Path | None = None,

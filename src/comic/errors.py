@@ -73,7 +73,8 @@ class OptionError(UserError):
 def error_line(e: UserError) -> str:
     """The line a command prints for `e`: `error: <what> <where>: <why>`."""
     if isinstance(e, OptionError):
-        return f"error: {e.option} {e.value}: {e.problem}"
+        value = "" if e.value is None else f" {e.value}"
+        return f"error: {e.option}{value}: {e.problem}"
     return f"error: {e}"
 
 

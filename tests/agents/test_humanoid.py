@@ -18,7 +18,8 @@ from comic.agents.networks import ARCHITECTURES, NetworkConfig, make_networks
 from comic.agents.spec import init_obs_stats, spec_from_task
 from comic.agents.vmpo import VMPOConfig
 from comic.tasks import registry
-from comic.tasks.tracking import TrackingTaskConfig, whole_clip_task
+from comic.tasks.tracking import TrackingTaskConfig
+from comic.tasks.tracking_entry import whole_clip_task
 from comic.viz.rollouts import rollout_clips
 
 

@@ -13,8 +13,8 @@ import pytest
 from comic.agents import checkpoints as ckpt
 from comic.agents import train as tr
 from comic.agents.config import TrainConfig
-from comic.agents.evaluation import evaluate
 from comic.agents.networks import NetworkConfig, make_networks
+from comic.agents.runs import evaluate
 from comic.agents.spec import spec_from_tasks
 from comic.agents.transfer import UNTRAINED_DIR
 from comic.cli import main
@@ -96,15 +96,19 @@ def test_scratch_baseline_trains_the_whole_policy_of_the_skills_size(skills, tmp
 @pytest.mark.parametrize(
     "args,message",
     [
-        (["--task", "go_to_target"], "needs --skills"),
-        (["--skills", "x"], "needs --task"),
+        (["--task", "go_to_target"], "error: --skills: comic transfer needs --skills RUN"),
+        (["--skills", "x"], "error: --task: comic transfer needs a task"),
         (["--task", "go_to_target", "--skills", "nowhere"], "not a run of comic train"),
-        (["--task", "go_to_target", "--baseline", "best"], "--baseline must be one of"),
+        (["--task", "go_to_target", "--baseline", "best"], "invalid choice"),
     ],
 )
-def test_bad_transfer_arguments_are_one_line_errors(args, message, tmp_path):
-    with pytest.raises(SystemExit, match=message):
+def test_bad_transfer_arguments_are_clear_errors(args, message, tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
         main(["transfer", *args, "--run-dir", str(tmp_path / "r")])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+    assert not (tmp_path / "r").exists()
 
 
 @pytest.mark.slow

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks.learning import OUR_COLUMNS, PEER_COLUMNS, read_rows, summary
+from comic.bench.learning import OUR_COLUMNS, PEER_COLUMNS, read_rows, summary
 
 
 def test_read_rows_keeps_evaluation_rows_in_figure_order(tmp_path):
@@ -39,15 +39,15 @@ def test_summary_last_best_window_mean_and_ratios():
 
 
 def test_peer_script_writes_the_columns_read():
-    import benchmarks
+    import comic.bench
 
-    src = (Path(benchmarks.__file__).parent / "peer" / "sb3_tracking.py").read_text()
+    src = (Path(comic.bench.__file__).parent / "peer" / "sb3_tracking.py").read_text()
     for col in PEER_COLUMNS:
         assert f'"{col}"' in src, col
 
 
 def test_teacher_sweep_parses_its_option():
-    from benchmarks.teacher import GRID, parse_teacher
+    from comic.bench.teacher import GRID, parse_teacher
 
     assert parse_teacher("2,1,0.5") == {
         "teacher_lookahead": 2,
@@ -61,7 +61,7 @@ def test_teacher_sweep_parses_its_option():
 
 
 def test_replot_needs_a_finished_run(tmp_path):
-    from benchmarks.learning import main
+    from comic.bench.learning import main
 
     (tmp_path / "ours").mkdir()
     with pytest.raises(SystemExit, match="metrics.csv is missing"):
@@ -69,7 +69,7 @@ def test_replot_needs_a_finished_run(tmp_path):
 
 
 def test_plot_draws_the_planner_on_the_whole_clip_panel(tmp_path):
-    from benchmarks.learning import plot
+    from comic.bench.learning import plot
 
     ours = [(0.0, 0.1, 0.5, 0.1, 0.2), (60.0, 0.3, 0.7, 0.2, 0.4)]
     peer = [(0.0, 0.1, 0.5, 0.1, 0.1), (60.0, 0.2, 0.8, 0.1, 0.3)]

@@ -1,6 +1,6 @@
 """`comic bench teacher --trace`: the teacher's episode on a bundled clip, step by step."""
 
-from benchmarks.teacher import trace
+from comic.bench.teacher import trace
 
 
 def test_the_teacher_falls_on_the_walk_with_its_stance_knee_beyond_reach(capsys):

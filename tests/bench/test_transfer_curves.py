@@ -5,7 +5,7 @@ import math
 
 import pytest
 
-from benchmarks.transfer import main
+from comic.bench.transfer import main
 
 
 def _run(path, evals):

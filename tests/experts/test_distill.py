@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from comic.agents.actor import agent_functions
-from comic.agents.checkpoints import checkpoint_files, load_checkpoint, load_run
+from comic.agents.checkpoints import checkpoint_files, load_checkpoint
 from comic.agents.config import TrainConfig
-from comic.agents.evaluation import evaluate
 from comic.agents.networks import NetworkConfig
+from comic.agents.runs import evaluate, open_run
 from comic.agents.spec import spec_from_task
 from comic.agents.train import _fresh_state, train
 from comic.errors import RunError, RunExistsError, UserError
@@ -132,7 +132,8 @@ def test_dagger_labels_the_policys_states_with_the_expert(expert_set, lib2020):
 def test_init_from_starts_from_exactly_the_distilled_policy(expert_set, tmp_path):
     run = tmp_path / "run"
     ds.distill(_config(expert_set, run, steps=20))
-    saved, ck = load_run(run)
+    opened = open_run(run)
+    saved, ck = opened.config, opened.checkpoint()
     config = dataclasses.replace(
         saved, init_from=str(run), run_dir=str(tmp_path / "tuned"), num_envs=4, unroll_length=4
     )

@@ -10,7 +10,8 @@ import pytest
 from comic.agents.evaluation import evaluate_actions
 from comic.errors import OptionError
 from comic.experts.planner import PlannerConfig, broadcast_state, plan_clip
-from comic.tasks.tracking import TrackingConfig, TrackingTask, whole_clip_task
+from comic.tasks.tracking import TrackingConfig, TrackingTask
+from comic.tasks.tracking_entry import whole_clip_task
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,8 @@ from comic.mocap import asf_amc, asf_amc_writer
 from comic.mocap.asf_amc import Bone, Skeleton
 from comic.mocap.cleanup import Cleanup
 from comic.mocap.features import forward_kinematics as body_fk
-from comic.mocap.kinematic_tree import Y_UP_TO_Z_UP, forward_kinematics, quat_from_matrix
+from comic.mocap.kinematic_tree import Y_UP_TO_Z_UP, forward_kinematics
+from comic.mocap.rotations import quat_from_matrix
 from comic.mocap.source import KEYPOINTS
 
 

@@ -17,9 +17,9 @@ from comic.mocap.kinematic_tree import (
     euler_angles,
     forward_kinematics,
     guess_unit,
-    quat_from_matrix,
     rotation_product,
 )
+from comic.mocap.rotations import quat_from_matrix
 from comic.mocap.source import KEYPOINTS
 
 CASES = [

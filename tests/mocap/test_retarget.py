@@ -16,7 +16,7 @@ from comic.mocap import ik as IK
 from comic.mocap import retarget as RT
 from comic.mocap import rig as RIG
 from comic.mocap import rotations as R
-from comic.mocap.clip import Source, finite_difference_qvel
+from comic.mocap.clip import FRAME_TIME, Source, finite_difference_qvel
 from comic.mocap.figures import report_figures
 from comic.mocap.source import SourceMotion
 
@@ -81,7 +81,7 @@ def test_acceptance_on_deepmimic(deepmimic_clips, body2020, stem):
     lo, hi = body2020.model.jnt_range[1:].T
     assert ((clip.joints >= lo - 1e-9) & (clip.joints <= hi + 1e-9)).all()
     assert clip.qvel == pytest.approx(finite_difference_qvel(body2020, clip.qpos, clip.dt))
-    assert clip.name == f"deepmimic_{stem}" and clip.dt == RT.TARGET_DT
+    assert clip.name == f"deepmimic_{stem}" and clip.dt == FRAME_TIME
 
 
 def test_walk_travels_like_the_source(deepmimic_clips, body2020):
@@ -218,7 +218,7 @@ def test_repeated_walk_is_continuous(deepmimic_clips, body2020):
     walk = D.load_motion(D.motions_dir() / "humanoid3d_walk.txt")
     two = RT.retarget(walk, body2020, repeat=2)
     span = 2 * (walk.num_frames - 1) * walk.dt
-    assert two.num_frames == math.floor(span / RT.TARGET_DT + 1e-6) + 1
+    assert two.num_frames == math.floor(span / FRAME_TIME + 1e-6) + 1
     travel_one = np.linalg.norm(one.qpos[-1, :2] - one.qpos[0, :2])
     travel_two = np.linalg.norm(two.qpos[-1, :2] - two.qpos[0, :2])
     assert travel_two == pytest.approx(2 * travel_one, rel=0.05)

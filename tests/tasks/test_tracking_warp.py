@@ -184,7 +184,8 @@ def test_a_tracking_policy_follows_as_many_clips_on_both_backends():
     options, noslip included) agree within the evaluation's noise."""
     from comic.agents.evaluation import run_episodes
     from comic.mocap.data import open_library
-    from comic.tasks.tracking import TrackingConfig, TrackingTask, whole_clip_task
+    from comic.tasks.tracking import TrackingConfig, TrackingTask
+    from comic.tasks.tracking_entry import whole_clip_task
     from comic.tasks.tracking_warp import WarpTrackingTask
 
     lib = open_library("deepmimic")

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from comic.errors import UserError
 from comic.viz.render import follow_lookat, render_playback
 
 
@@ -97,9 +98,9 @@ def test_comic_render_run_writes_one_video_per_clip(lib2020, tmp_path, capsys):
     figures = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     for clip in lib2020.names:
         assert figures[f"clip/{clip}/tracked"] == rollouts[clip].tracked
-    with pytest.raises(SystemExit, match="not in the run's data"):
+    with pytest.raises(UserError, match="not in the run's data"):
         render(run=str(run), clip=("nope",))
-    with pytest.raises(SystemExit, match="one of --playback CLIP, --run RUN or --experts SET"):
+    with pytest.raises(UserError, match="one of --playback CLIP, --run RUN or --experts SET"):
         render()
 
 

@@ -10,6 +10,7 @@ import urllib.request
 import numpy as np
 import pytest
 
+from comic.errors import UserError
 from comic.viz.recording import stop
 from comic.viz.scene import geom_poses
 from comic.viz.viewer import clip_loaders, follow, open_viewer, run_loaders, serve
@@ -139,11 +140,11 @@ def test_comic_view_save_and_bad_input(clips_dir, lib2020, tmp_path, capsys):
     assert f"{name}: {lib2020[0].num_frames} frames" in capsys.readouterr().out
     nodes = read_recording(tmp_path / "clip.viser", 1.0 / lib2020[0].dt)
     assert {len(p) for p, _ in nodes.values()} == {lib2020[0].num_frames}
-    with pytest.raises(SystemExit, match="--live follows a run"):
+    with pytest.raises(UserError, match="--live follows a run"):
         view(name, data=str(clips_dir), live=True)
-    with pytest.raises(SystemExit, match="no clip 'nope'"):
+    with pytest.raises(UserError, match="no clip 'nope'"):
         view("nope", data=str(clips_dir))
-    with pytest.raises(SystemExit, match="nothing called 'x' to show"):
+    with pytest.raises(UserError, match="nothing called 'x' to show"):
         view(None, data=str(clips_dir), show="x")
     with pytest.raises(ValueError, match="--checkpoint goes with a run"):
         open_viewer(name, str(clips_dir), None, "ck.pkl")

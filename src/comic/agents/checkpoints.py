@@ -35,7 +35,6 @@ from tyro.conf import Positional
 
 from comic.agents.config import TrainConfig, config_from_dict, config_to_dict
 from comic.errors import CheckpointError, RunError, RunExistsError, UserError
-from comic.skills import resolve_run
 from comic.tasks.types import BatchedTask
 
 FORMAT = 1
@@ -251,7 +250,7 @@ def _header_problem(data: bytes) -> str:
 
 def checkpoint_files(run_dir: str | Path, suffix: str = SUFFIX) -> list[Path]:
     """A run's checkpoint files, oldest first."""
-    return sorted((resolve_run(run_dir) / "checkpoints").glob(f"step_*{suffix}"))
+    return sorted((Path(run_dir) / "checkpoints").glob(f"step_*{suffix}"))
 
 
 def latest_checkpoint(run_dir: str | Path) -> Path | None:
@@ -294,8 +293,28 @@ def save_checkpoint(run_dir: Path, payload: dict[str, Any], keep: int) -> Path:
     return path
 
 
+SKILLS_KIND = "skills"
+"""The 'kind' of a checkpoint that holds parameters and statistics only (`strip_checkpoint`)."""
+
+
+def strip_checkpoint(ck: dict[str, Any]) -> dict[str, Any]:
+    """The part of checkpoint `ck` (`load_checkpoint`'s dict) that acting needs: parameters,
+    observation statistics and counters; kind 'skills'."""
+    ts = ck["train_state"]
+    return {
+        "kind": SKILLS_KIND,
+        "env_steps": int(ck["env_steps"]),
+        "updates": int(ck.get("updates", 0)),
+        "train_state": {
+            "params": ts.params,
+            "obs_stats": ts.obs_stats._asdict(),
+            "step": ts.step,
+        },
+    }
+
+
 BEST = "best"
-"""checkpoints/best.msgpack: the policy (parameters and statistics, `comic.skills` kind) of the
+"""checkpoints/best.msgpack: the policy (parameters and statistics, `SKILLS_KIND`) of the
 run's best evaluation so far; best.json beside it says which and how good."""
 
 
@@ -303,8 +322,6 @@ def save_best(
     run_dir: Path, state: Any, env_steps: int, updates: int, figure: str, value: float
 ) -> Path:
     """Write the policy of `state` as the run's best, with best.json (figure, value, steps)."""
-    from comic.skills import strip_checkpoint
-
     ckpt_dir = Path(run_dir) / "checkpoints"
     ckpt_dir.mkdir(parents=True, exist_ok=True)
     ck = {"train_state": jax.device_get(state), "env_steps": env_steps, "updates": updates}
@@ -385,9 +402,8 @@ def policy_of(ck: dict[str, Any], networks: Any) -> tuple[Any, Any]:
 
 
 def run_config(run_dir: str | Path) -> TrainConfig:
-    """The config saved in the run directory `run_dir` (its config.json; 'pretrained': the shipped
-    skills)."""
-    run_dir = resolve_run(run_dir)
+    """The config saved in the run directory `run_dir` (its config.json)."""
+    run_dir = Path(run_dir)
     where = f"run directory {run_dir}"
     if not run_dir.exists():
         raise UserError(where, "does not exist")
@@ -404,7 +420,7 @@ def run_config(run_dir: str | Path) -> TrainConfig:
 
 def load_newest(run_dir: str | Path) -> tuple[Path, dict[str, Any]]:
     """The newest readable checkpoint of a run; an unreadable newer one is passed over, saying so."""
-    run_dir = resolve_run(run_dir)
+    run_dir = Path(run_dir)
     found = checkpoint_files(run_dir)
     if not found:
         if checkpoint_files(run_dir, OLD_SUFFIX):
@@ -421,15 +437,6 @@ def load_newest(run_dir: str | Path) -> tuple[Path, dict[str, Any]]:
                 raise
             print(f"warning: {e}; using the previous checkpoint {older.name}", file=sys.stderr)
     raise AssertionError("unreachable")
-
-
-def load_run(
-    run_dir: str | Path, checkpoint: str | Path | None = None
-) -> tuple[TrainConfig, dict[str, Any]]:
-    """The config of the run in `run_dir` and its newest readable (or the given) checkpoint."""
-    config = run_config(run_dir)
-    ck = load_checkpoint(checkpoint) if checkpoint is not None else load_newest(run_dir)[1]
-    return config, ck
 
 
 def check_run_dir(run_dir: Path, config: TrainConfig, resume: bool) -> None:

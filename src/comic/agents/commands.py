@@ -2,9 +2,10 @@
 
 `comic train`'s options are generated from `TrainConfig` and the task's options dataclass (tyro,
 prefixes left out: `--beta`, `--latent-size`, `--teacher-kp`, ...), so each default is declared
-once, in its dataclass. Two options are read before the rest: `--task NAME` picks the task (and so
-the options that follow), `--resume` continues the run in `--run-dir` from its newest checkpoint,
-with its saved config as the defaults (only `--steps` and the other run-control fields may change).
+once, in its dataclass. `--task NAME` is a typed choice, and it picks the options that follow, so
+it is looked at before tyro parses the whole line (as are `--resume` and `--run-dir`: a resumed
+run's saved config gives the defaults, and only `--steps` and the other run-control fields may
+change). `comic transfer` adds its options to the same command (`train_command`).
 """
 
 from __future__ import annotations
@@ -12,13 +13,14 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
-from tyro.conf import OmitArgPrefixes, Positional
+import tyro
+from tyro.conf import FlagCreatePairsOff, OmitArgPrefixes, Positional
 
 from comic.agents.checkpoints import json_safe, latest_checkpoint, run_config
 from comic.agents.config import TrainConfig
-from comic.agents.evaluation import evaluate
+from comic.agents.runs import evaluate
 from comic.errors import OptionError, Stopped, runnable
 from comic.tasks import registry
 
@@ -29,66 +31,88 @@ DESCRIPTION = """Learn a skill space by V-MPO (paper section 3): by default, by 
 Ctrl-C (or SIGTERM) stops after the current update and writes a checkpoint; a second Ctrl-C stops
 at once."""
 
+TaskName = Literal[registry.names()]  # type: ignore[misc,valid-type]
 
-def _pop(argv: list[str], option: str, has_value: bool) -> str | bool | None:
-    """Remove `option` (and its value) from argv; its value, True for a flag, None if absent."""
+
+def peek(argv: list[str], option: str) -> str | None:
+    """The value of `option` in argv (its last `--option VALUE` or `--option=VALUE`), or None."""
+    value = None
     for i, a in enumerate(argv):
-        if a == option:
-            if not has_value:
-                del argv[i]
-                return True
-            if i + 1 >= len(argv):
-                raise SystemExit(f"error: {option} needs a value")
+        if a == option and i + 1 < len(argv):
             value = argv[i + 1]
-            del argv[i : i + 2]
-            return value
-        if has_value and a.startswith(option + "="):
-            del argv[i]
-            return a.split("=", 1)[1]
-    return None
+        elif a.startswith(option + "="):
+            value = a.split("=", 1)[1]
+    return value
 
 
-def _peek(argv: list[str], option: str) -> str | None:
-    return _pop(list(argv), option, True)  # type: ignore[return-value]
-
-
-def parse_train_args(
-    argv: list[str], overrides: dict[str, Any] | None = None
-) -> tuple[TrainConfig, bool]:
-    """The config and the resume flag of `comic train ARGV`; `overrides` replace TrainConfig's
-    defaults for a new run (`comic transfer`: the skills' network and low level)."""
-    import tyro
-
-    argv = list(argv)
-    resume = bool(_pop(argv, "--resume", False))
-    name = _pop(argv, "--task", True)
-    run_dir = str(_peek(argv, "--run-dir") or TrainConfig.__dataclass_fields__["run_dir"].default)
+def train_command(
+    argv: list[str],
+    overrides: dict[str, Any] | None = None,
+    extra: tuple[tuple[str, Any, Any], ...] = (),
+    prog: str = "comic train",
+    description: str | None = None,
+    required_task: str | None = None,
+) -> tuple[Any, TrainConfig]:
+    """The parsed command line of `comic train ARGV` (fields `task`, `resume`, `config` and the
+    `extra` ones, each (name, annotated type, default)) and its config. `overrides` replace
+    TrainConfig's defaults for a new run (`comic transfer`: the skills' network). With
+    `required_task`, a new run must name its --task, and the options shown without one are that
+    task's."""
+    resume = "--resume" in argv
+    name = peek(argv, "--task")
+    run_dir = str(peek(argv, "--run-dir") or TrainConfig.__dataclass_fields__["run_dir"].default)
     if resume and (Path(run_dir) / "config.json").exists():
-        default: TrainConfig = dataclasses.replace(run_config(run_dir), run_dir=str(run_dir))
+        default: TrainConfig = dataclasses.replace(run_config(run_dir), run_dir=run_dir)
         if name is not None and name != default.task_name:
-            raise SystemExit(
-                f"error: --task {name}: the run in {run_dir} is a {default.task_name!r} run"
-            )
-    else:
-        entry = registry.get(str(name or registry.DEFAULT_TASK))
+            raise OptionError("task", name, f"the run in {run_dir} is a {default.task_name!r} run")
+    else:  # an unknown --task NAME: tyro refuses it, naming the choices
+        shown = name or required_task or registry.DEFAULT_TASK
+        entry = registry.find(shown) or registry.get(registry.DEFAULT_TASK)
         default = TrainConfig(task=entry.config_type(), **(overrides or {}))
-    entry = registry.entry_of(default.task)
-    description = DESCRIPTION.format(
-        tasks=", ".join(registry.names()), default=registry.DEFAULT_TASK
+    config_type: Any = TrainConfig[registry.entry_of(default.task).config_type]  # type: ignore[misc,name-defined]
+    command_type: Any = dataclasses.make_dataclass(
+        "TrainCommand",
+        [
+            ("config", OmitArgPrefixes[config_type], dataclasses.field(default=default)),  # type: ignore[misc,valid-type]
+            (
+                "task",
+                Annotated[TaskName, tyro.conf.arg(help="The task; its options are among these.")],
+                dataclasses.field(
+                    default=tyro.MISSING if required_task and not resume else default.task_name
+                ),
+            ),
+            (
+                "resume",
+                Annotated[
+                    bool,
+                    FlagCreatePairsOff,
+                    tyro.conf.arg(help="Continue the run in --run-dir from its newest checkpoint."),
+                ],
+                dataclasses.field(default=False),
+            ),
+            *((n, t, dataclasses.field(default=d)) for n, t, d in extra),
+        ],
     )
-    config: TrainConfig = tyro.cli(
-        OmitArgPrefixes[TrainConfig[entry.config_type]],  # type: ignore[name-defined,misc]
-        default=default,
-        args=argv,
-        prog="comic train",
-        description=description,
-    )
+    if description is None:
+        tasks = ", ".join(registry.names())
+        description = DESCRIPTION.format(tasks=tasks, default=registry.DEFAULT_TASK)
+    command: Any = tyro.cli(command_type, args=argv, prog=prog, description=description)
+    config: TrainConfig = command.config
+    entry = registry.entry_of(config.task)
     if not entry.teacher and config.vmpo.imitation_weight > 0:
         # the task observes no teacher: say so in the saved config rather than keep a dead weight
         config = dataclasses.replace(
             config, vmpo=dataclasses.replace(config.vmpo, imitation_weight=0.0)
         )
-    return config, resume
+    return command, config
+
+
+def parse_train_args(
+    argv: list[str], overrides: dict[str, Any] | None = None
+) -> tuple[TrainConfig, bool]:
+    """The config and the resume flag of `comic train ARGV` (`train_command`)."""
+    command, config = train_command(argv, overrides)
+    return config, command.resume
 
 
 def train_cli(
@@ -137,8 +161,6 @@ def eval_cli(
         (True) or at zero, as dm_control (False), whatever the run trained with (default: as it
         trained).
     """
-    if num_envs is not None and num_envs < 1:
-        raise OptionError("num_envs", num_envs, "must be >= 1")
     out = evaluate(
         run,
         checkpoint=checkpoint,

@@ -98,9 +98,8 @@ class TrainConfig(Generic[T]):
     num_envs: int = 64
     """B, environments stepped together by the actor."""
     unroll_length: int = 8
-    """T, steps per environment in each learner batch [T, B]. Short unrolls mean more learner steps
-    (and target syncs) per environment step at the same cost per step: on the deepmimic data, 10
-    minutes on one core reached the training episode length that T = 32 reached in 20."""
+    """T, steps per environment in each learner batch [T, B]. 8: short unrolls mean more learner
+    steps (and target syncs) per environment step at the same cost per step."""
     total_steps: Annotated[int, arg(name="steps")] = 10_000_000
     """Environment steps to train for (all environments together)."""
     seed: int = 0

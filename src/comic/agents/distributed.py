@@ -110,7 +110,7 @@ class RolloutWorker:
     node's CPU, recording a `Trajectory` [T, B] per `unroll` call."""
 
     def __init__(self, config: dict[str, Any], seed: int):
-        from comic.agents.train import build_tasks
+        from comic.agents.runs import build_tasks
 
         cfg: TrainConfig = config_from_dict(config)
         # Set here rather than as Ray's runtime_env, which would start workers of its own instead

@@ -7,7 +7,6 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import jax
@@ -15,7 +14,7 @@ import numpy as np
 
 from comic.agents.actor import AgentFunctions, agent_functions, policy_groups
 from comic.agents.networks import Networks, Params
-from comic.agents.spec import ObsStats, flatten_obs, spec_from_task
+from comic.agents.spec import ObsStats, flatten_obs
 from comic.errors import OptionError
 from comic.tasks import registry
 from comic.tasks.types import BatchedTask, obs_shapes
@@ -244,30 +243,3 @@ def replace_walker_options(options: Any, **changes: Any) -> Any:
     if not found:
         raise OptionError(next(iter(changes)), changes, f"{type(options).__name__} has no walker")
     return out
-
-
-def evaluate(
-    run_dir: str | Path,
-    checkpoint: str | Path | None = None,
-    num_envs: int | None = None,
-    seed: int = 12345,
-    task: BatchedTask | None = None,
-    per_clip: bool = False,
-    hold_start_pose: bool | None = None,
-) -> dict[str, float]:
-    """Evaluate the mean policy of a run's newest (or the given) checkpoint on its task and the
-    task's fixed evaluations (`evaluate_task`; `per_clip` adds them environment by environment).
-    `hold_start_pose` (True or False) overrides the walker option of that name in the run's task,
-    to compare runs trained with and without it under one rule."""
-    from comic.agents.checkpoints import load_run, policy_of
-
-    config, ck = load_run(run_dir, checkpoint)
-    entry = registry.entry_of(config.task)
-    options = config.task
-    if hold_start_pose is not None:
-        options = replace_walker_options(options, hold_start_pose=hold_start_pose)
-    task = task if task is not None else entry.build(options, num_envs or config.eval_envs, False)
-    fns = agent_functions(config.network, spec_from_task(task, entry.name), None)
-    params, obs_stats = policy_of(ck, fns.networks)
-    out = evaluate_task(fns, params, obs_stats, task, entry.evaluations(task), seed, per_clip)
-    return {"env_steps": float(ck["env_steps"]), **out}

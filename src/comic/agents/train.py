@@ -43,6 +43,7 @@ from comic.agents.actor import (
     restore_actor,
 )
 from comic.agents.checkpoints import (
+    SKILLS_KIND,
     atomic_write,
     best_so_far,
     check_not_held,
@@ -51,12 +52,9 @@ from comic.agents.checkpoints import (
     has_checkpoints,
     hold_run_dir,
     json_safe,
-    load_checkpoint,
     load_newest,
-    load_run,
     policy_of,
     restore_tree,
-    run_config,
     save_best,
     save_checkpoint,
 )
@@ -72,10 +70,10 @@ from comic.agents.metrics import (
     window_row,
 )
 from comic.agents.networks import Networks, Params, param_counts
+from comic.agents.runs import build_tasks, resolve, source_checkpoint
 from comic.agents.spec import AgentSpec, ObsStats, init_obs_stats, spec_from_tasks, stats_key
 from comic.agents.vmpo import TrainState
 from comic.errors import CheckpointError, RunError, RunExistsError
-from comic.skills import SKILLS_KIND, resolve_run
 from comic.tasks import registry
 from comic.tasks.types import LOW, BatchedTask
 
@@ -105,22 +103,6 @@ class Progress:
     window: dict[str, Any] | None = None
 
 
-def build_tasks(
-    config: TrainConfig, learner_groups: bool, rows: dict[str, int]
-) -> dict[str, BatchedTask]:
-    """The run's tasks with rows[name] environments each: the main task's options as configured,
-    the complementary tasks' defaults (with the main task's `data` where both take clips)."""
-    out = {}
-    data = getattr(config.task, "data", None)
-    for name, n in rows.items():
-        entry = registry.get(name)
-        options = config.task if name == config.task_name else entry.config_type()
-        if name != config.task_name and data is not None and hasattr(options, "data"):
-            options = dataclasses.replace(options, data=data)
-        out[name] = entry.build(options, n, learner_groups)
-    return out
-
-
 def _evaluations(
     config: TrainConfig, eval_tasks: dict[str, BatchedTask]
 ) -> dict[str, list[registry.Evaluation]]:
@@ -132,28 +114,13 @@ def _evaluations(
     return out
 
 
-def _source_checkpoint(source: str, where: str, config: TrainConfig) -> dict[str, Any]:
-    """The checkpoint a run starts from: the newest of run directory `source`, or the checkpoint
-    file `source`; its run's network options must be `config`'s."""
-    path = resolve_run(source)
-    if path.is_dir():
-        saved, ck = load_run(path)
-    else:
-        saved, ck = run_config(path.parent.parent), load_checkpoint(path)
-    if saved.network != config.network:
-        a, b = dataclasses.asdict(saved.network), dataclasses.asdict(config.network)
-        diff = {k: (a[k], b[k]) for k in a if a[k] != b[k]}
-        raise RunError(where, f"its network options differ from this run's (theirs, ours): {diff}")
-    return ck
-
-
 def load_low_level(
     config: TrainConfig, spec: AgentSpec, params: Params, obs_stats: ObsStats
 ) -> tuple[Params, ObsStats]:
     """`params` and `obs_stats` with the low level, and the statistics of its inputs, of
     `config.low_level_from` (a run directory or one of its checkpoint files)."""
     where = f"--low-level-from {config.low_level_from}"
-    theirs: TrainState = _source_checkpoint(config.low_level_from or "", where, config)[
+    theirs: TrainState = source_checkpoint(config.low_level_from or "", where, config)[
         "train_state"
     ]
     their_stats = theirs.obs_stats
@@ -176,7 +143,7 @@ def load_policy(config: TrainConfig, networks: Networks) -> tuple[Params, ObsSta
     run's, and its inputs of the shapes this run's task gives (the value heads are fresh where
     they do not fit, e.g. another clip count)."""
     where = f"--init-from {config.init_from}"
-    return policy_of(_source_checkpoint(config.init_from or "", where, config), networks)
+    return policy_of(source_checkpoint(config.init_from or "", where, config), networks)
 
 
 def _fresh_state(config: TrainConfig, fns: AgentFunctions) -> TrainState:
@@ -288,7 +255,7 @@ def train(
         ("--low-level-from", config.low_level_from),
         ("--init-from", config.init_from),
     ):
-        if source is not None and not resolve_run(source).exists():
+        if source is not None and not resolve(source).exists():
             raise RunError(f"{flag} {source}", "no such run directory or checkpoint file")
     on_ray = config.cluster.ray is not None
     if on_ray and (task is not None or tasks is not None):

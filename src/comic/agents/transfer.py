@@ -22,12 +22,14 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
+from typing import Annotated, Literal
 
-from comic.agents.checkpoints import run_config
-from comic.agents.commands import _pop, parse_train_args, train_cli
+import tyro
+
+from comic.agents.commands import peek, train_cli, train_command
 from comic.agents.config import ClusterConfig, TrainConfig
-from comic.errors import UserError
-from comic.skills import resolve_run
+from comic.agents.runs import open_source
+from comic.errors import OptionError, RunExistsError, UserError
 
 BASELINES = ("scratch", "untrained")
 """What `--baseline` may name (without it: the high level over the trained skills)."""
@@ -36,43 +38,73 @@ UNTRAINED_DIR = "untrained_skills"
 UNTRAINED_LEARNING_RATE = 1e-9
 """The learning rate of the untrained low level's single update (its weights stay random)."""
 
+DESCRIPTION = """Reuse a skill space on a new task (paper section 3): a fresh high level learns by
+V-MPO to drive the frozen low level of --skills RUN (a run of comic train or distill, one of its
+checkpoint files, or 'pretrained'), or a baseline of the same size (--baseline scratch|untrained).
+
+--task NAME picks the task (e.g. go_to_target, gaps, walls); its options are among those below.
+--resume continues the run in --run-dir as saved. Progress, checkpoints and Ctrl-C are comic
+train's."""
+
+EXTRA = (
+    (
+        "skills",
+        Annotated[
+            str | None,
+            tyro.conf.arg(
+                help="The skills: a run directory, a checkpoint of one, or 'pretrained'."
+            ),
+        ],
+        None,
+    ),
+    (
+        "baseline",
+        Annotated[
+            Literal["scratch", "untrained"] | None,
+            tyro.conf.arg(help="Train a baseline instead of the high level over the skills."),
+        ],
+        None,
+    ),
+)
+"""The options `comic transfer` adds to `comic train`'s."""
+
 
 def parse_transfer_args(argv: list[str]) -> tuple[TrainConfig, bool, str | None]:
     """The config, the resume flag and the baseline (None: trained skills) of `comic transfer`."""
-    argv = list(argv)
-    skills = _pop(argv, "--skills", True)
-    baseline = _pop(argv, "--baseline", True)
-    if "--resume" in argv:
-        if skills is not None or baseline is not None:
-            raise SystemExit("error: --resume continues a run as saved: no --skills or --baseline")
-        config, resume = parse_train_args(argv)
-        return config, resume, None
-    if baseline is not None and baseline not in BASELINES:
-        raise SystemExit(
-            f"error: --baseline must be one of {', '.join(BASELINES)}, got {baseline!r}"
-        )
-    if "--task" not in argv and not any(a.startswith("--task=") for a in argv):
-        raise SystemExit("error: comic transfer needs --task NAME (e.g. go_to_target)")
-    if skills is None and baseline is None:
-        raise SystemExit("error: comic transfer needs --skills RUN (a run of comic train)")
+    skills = peek(argv, "--skills")
+    asks_help = "-h" in argv or "--help" in argv
+    if peek(argv, "--task") is None and "--resume" not in argv and not asks_help:
+        raise OptionError("task", None, "comic transfer needs a task (e.g. --task go_to_target)")
     overrides: dict = {}
-    if skills is not None:
+    if skills is not None and "--resume" not in argv:
         try:
-            source = resolve_run(str(skills))
-            if not source.exists():
-                raise FileNotFoundError("no such file or directory")
-            saved = run_config(source if source.is_dir() else source.parent.parent)
-        except (FileNotFoundError, UserError) as e:
-            raise SystemExit(f"error: --skills {skills}: not a run of comic train ({e})") from None
+            saved = open_source(skills)[0].config
+        except UserError as e:
+            raise OptionError("skills", skills, f"not a run of comic train ({e})") from None
         overrides["network"] = saved.network
-        if baseline is None:
-            overrides |= {"low_level_from": str(skills), "freeze_low_level": True}
-    config, resume = parse_train_args(argv, overrides)
-    if baseline is None and config.low_level_from != str(skills):
-        raise SystemExit("error: --skills RUN gives the low level: no --low-level-from")
-    if baseline is not None and config.low_level_from is not None:
-        raise SystemExit(f"error: --baseline {baseline} trains without --low-level-from")
-    return config, resume, baseline
+    command, config = train_command(
+        argv, overrides, EXTRA, "comic transfer", DESCRIPTION, required_task="go_to_target"
+    )
+    skills, baseline = command.skills, command.baseline
+    if command.resume:
+        if skills is not None or baseline is not None:
+            raise OptionError("resume", True, "continues a run as saved: no --skills or --baseline")
+        return config, True, None
+    if skills is None and baseline is None:
+        raise OptionError(
+            "skills", None, "comic transfer needs --skills RUN (a run of comic train)"
+        )
+    if baseline is None:
+        if config.low_level_from is not None:
+            raise OptionError(
+                "low_level_from", config.low_level_from, "--skills RUN gives the low level"
+            )
+        config = dataclasses.replace(config, low_level_from=skills, freeze_low_level=True)
+    elif config.low_level_from is not None:
+        raise OptionError(
+            "low_level_from", config.low_level_from, f"--baseline {baseline} trains without it"
+        )
+    return config, False, baseline
 
 
 def make_untrained_skills(config: TrainConfig) -> Path:
@@ -105,8 +137,8 @@ def transfer_cli(argv: list[str]) -> None:
     """`comic transfer ARGV`: as `comic train`, over frozen skills (or a baseline)."""
     config, resume, baseline = parse_transfer_args(argv)
     if not resume and (Path(config.run_dir) / "config.json").exists():
-        raise SystemExit(
-            f"error: {config.run_dir} already holds a run: pass --resume or another --run-dir"
+        raise RunExistsError(
+            f"--run-dir {config.run_dir}", "already holds a run: pass --resume or another --run-dir"
         )
     if baseline == "untrained":
         skills = make_untrained_skills(config)

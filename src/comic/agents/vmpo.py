@@ -55,15 +55,9 @@ def _softplus_inverse(y: float) -> float:
 
 @dataclass(frozen=True)
 class VMPOConfig:
-    """Hyperparameters of the V-MPO learner.
-
-    The defaults suit one learner step per small [8, 64] batch on CPU, and keep each update
-    inside the trust region the bounds define (since 2026-12-22: learning rate 3e-4, target
-    period 30 and `kl_guard` 4; before, 1e-3, period 3 and no guard, under which the toy task's
-    mean KL ran 12x its bound on average and the task forgot what it had learnt). Before that
-    change, on the deepmimic data (10-minute trials at 1e-3), progress per environment step
-    followed the number of target syncs, and a target period of 1 (no active KL bound)
-    collapsed.
+    """Hyperparameters of the V-MPO learner. The defaults suit one learner step per small [8, 64]
+    batch on a CPU and keep each update inside the trust region the KL bounds define (the trials
+    behind them: BENCHMARKS.md, "The learner's trust region").
     """
 
     discount: float = 0.99
@@ -91,16 +85,9 @@ class VMPOConfig:
     init_alpha: float = 5.0
     """Initial KL multipliers alpha."""
     learning_rate: float = 3e-4
-    """Adam step size of the policy's networks (high and low level). With one gradient step per
-    batch Adam moves every parameter by about this much whatever the multipliers say; the target
-    period and `kl_guard` keep the steps inside the trust region. Measured with both (period 30,
-    guard 4; BENCHMARKS.md, "The learner's trust region"): on the toy task, 10M env steps, 3e-4
-    kept 0.986-0.996 of its best on three seeds with the covariance's worst row 5.7-10.5x its
-    bound, 1e-3 (the default before 2026-12-22) 0.985 on two with 10.9x and 13.6x; tracking
-    after 1M steps, 3e-4 followed 0.531 of the whole clips (imitation loss 2.4), 1e-3 0.501
-    (3.7), its steps held back by the guard. At 1e-4 the value heads did not keep up (explained
-    variance 0.75) and the toy's evaluation fell from 0.96 to 0.44 with the KLs far under their
-    bounds."""
+    """Adam step size of the policy's networks (high and low level). 3e-4: with the target period
+    and `kl_guard` it keeps what the toy task learns (1e-3 runs past the bounds, 1e-4 leaves the
+    value heads behind)."""
     value_learning_rate: float | None = None
     """Adam step size of the value heads (None: `learning_rate`)."""
     dual_learning_rate: float = 1e-2
@@ -109,28 +96,18 @@ class VMPOConfig:
     """Hold every update under this many times each KL bound: where the step Adam proposes would
     take the policy's KL to the target past it (measured on the batch after the step), the
     policy's part of the step is scaled by sqrt(kl_guard / ratio), the KL being about quadratic
-    in the step (0: no guard; the Lagrange multipliers alone hold the bounds, on average). The
-    multipliers react late: one whose KL stayed under its bound for long sinks toward 0 and
-    needs hundreds of updates to grow back, and in that time a KL can run hundreds of times over
-    its bound (the toy task, target period 10). The guard costs one more forward pass of the
-    policy per update."""
+    in the step (0: no guard). The Lagrange multipliers react too late to stop a single large
+    step; the guard costs one more forward pass of the policy per update."""
     min_alpha: float = 0.0
     """Floor on the KL multipliers alpha (each is softplus(dual) + min_alpha), so that a penalty
-    stays in place while a KL sits under its bound. A floor of 1 did not help on the toy task
-    (the mean's KL reached 16x its bound, the run kept 0.83 of its best): `kl_guard` does."""
+    stays in place while a KL sits under its bound (0: none; `kl_guard` is what holds them)."""
     max_grad_norm: float = 40.0
     """Global gradient-norm clip of the network gradients."""
     target_period: int = 30
     """Learner steps (batches) between copies of the online parameters into the target network.
     The KL penalty pulls only on the steps after the first one of a period (right after a copy the
-    KL and its gradient are zero), so a short period leaves the bounds nearly unenforced. On the
-    toy task: at 3 (the default before 2026-12-22) and learning rate 1e-3 the mean's KL ran 12x
-    its bound on average and 100x at worst, and the evaluation fell to 0.56 of its best within
-    1.5M steps (at 3e-4 still 16x at worst). At 3e-4 for 10M steps: at 10, on three seeds, the
-    covariance's KL spiked to 22x, 356x and 1532x its bound once its multiplier had sunk to 0.01
-    (the std near its floor) and the seeds kept 0.90-0.98 of their best; at 30 two seeds' worst
-    rows were 8.1x and 9.0x and they kept 0.986 and 0.987 (BENCHMARKS.md, "The learner's trust
-    region")."""
+    KL and its gradient are zero), so a short period leaves the bounds nearly unenforced: 30 holds
+    them where 3 and 10 let the toy task forget."""
     epochs: int = 1
     """Passes over each batch; with `minibatches`, the gradient steps taken per batch are
     epochs * minibatches (more learning per environment step, as on-policy methods on a CPU want)."""
@@ -141,15 +118,12 @@ class VMPOConfig:
     mode to the task's 'reference_action' observation, a PD teacher that puts every position
     target at the reference joint angle two frames ahead, with feedback on the current joint
     error (`TrackingConfig.reference_action`). Tasks without that observation (the toy task)
-    learn by V-MPO alone, as does a weight of 0 (the paper's recipe). On the deepmimic data the
-    teacher alone tracks 66% of the whole clips (57% without feedback), more than either V-MPO or
-    PPO reached in an hour from scratch (BENCHMARKS.md)."""
+    learn by V-MPO alone, as does a weight of 0 (the paper's recipe). 1: the teacher alone
+    tracks more of the clips than V-MPO reaches from scratch in an hour."""
     imitation_updates: int = 0
     """Learner steps over which the imitation weight decays linearly to 0, leaving the reward to
-    improve on the teacher (0, the default: it never decays). 10,000 steps of [8, 64] batches are
-    5.1M environment steps. Measured (BENCHMARKS.md, "Shipped skills"): decaying over 10,000
-    steps, the whole-clip tracked fraction fell from 0.61 to 0.44 by 6M env steps as the policy
-    left the teacher; held constant it stayed at 0.56-0.62."""
+    improve on the teacher (0: it never decays; a decay over 10,000 steps lost ground as the
+    policy left the teacher). 10,000 steps of [8, 64] batches are 5.1M environment steps."""
 
     def __post_init__(self) -> None:
         require_finite(self)

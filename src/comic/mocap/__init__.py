@@ -1,1 +1,1 @@
-"""Motion capture: the canonical clip, importers, retargeting, the clip library (paper section 4, DESIGN 2)."""
+"""Motion capture: the canonical clip, importers, retargeting, the clip library (paper section 4)."""

@@ -1,4 +1,4 @@
-"""CMU ASF/AMC import (the CMU database's own format), retargeted onto our body (DESIGN component 2).
+"""CMU ASF/AMC import (the CMU database's own format), retargeted onto our body.
 
 An ASF file defines a skeleton: per bone a rest direction and length in global axes, an `axis`
 (the orientation of the bone's rotation frame at rest, as Euler angles and their order) and its
@@ -32,14 +32,8 @@ import numpy as np
 
 from comic.body import Body
 from comic.errors import ClipError
-from comic.mocap.cleanup import (
-    ANGLE_LIMIT_DEG,
-    POSITION_LIMIT_M,
-    Cleanup,
-    check_values,
-    rest_pose_frames,
-)
-from comic.mocap.clip import Clip, Source
+from comic.mocap.cleanup import Cleanup, rest_pose_frames
+from comic.mocap.clip import FRAME_TIME, Clip, Source
 from comic.mocap.kinematic_tree import (
     JointTree,
     forward_kinematics,
@@ -48,6 +42,7 @@ from comic.mocap.kinematic_tree import (
     rotation_product,
     to_source_motion,
 )
+from comic.mocap.limits import ANGLE_LIMIT_DEG, POSITION_LIMIT_M, check_values
 from comic.mocap.source import SourceMotion
 
 CMU_FPS = 120.0
@@ -554,7 +549,7 @@ def read_amc(
 
 
 def _check_values(values: Mapping[str, np.ndarray], skeleton: Skeleton, path: Path) -> np.ndarray:
-    """Refuse AMC values far out of range (`cleanup.check_values`); the rest-pose frames [T]."""
+    """Refuse AMC values far out of range (`limits.check_values`); the rest-pose frames [T]."""
     order = skeleton.root_order
     dofs = {"root": order, **{b.name: b.dofs for b in skeleton.bones if b.dofs}}
     names = [f"{bone} {d}" for bone, ds in dofs.items() for d in ds]
@@ -578,7 +573,7 @@ def import_asf_amc(
     asf_path: str | Path,
     amc_path: str | Path,
     body: Body,
-    dt: float = 0.03,
+    dt: float = FRAME_TIME,
     fps: float = CMU_FPS,
     repeat: int = 1,
     joint_map: Mapping[str, str] | None = None,

@@ -1,4 +1,4 @@
-"""Writing ASF/AMC files, and an ASF skeleton of our own CMU body (DESIGN component 2).
+"""Writing ASF/AMC files, and an ASF skeleton of our own CMU body.
 
 `write_asf` and `write_amc` give back what `comic.mocap.asf_amc`'s readers read exactly;
 `skeleton_from_body` and `amc_values_from_qpos` turn our body's motion into such files, so that the

@@ -1,4 +1,4 @@
-"""BVH (Biovision hierarchy) import, retargeted onto our body (DESIGN component 2).
+"""BVH (Biovision hierarchy) import, retargeted onto our body.
 
 A BVH file is a HIERARCHY of joints (each an OFFSET from its parent, a list of CHANNELS, children,
 and 'End Site' leaves) followed by MOTION: a frame count, a frame time and one line of channel
@@ -26,14 +26,8 @@ import numpy as np
 
 from comic.body import Body
 from comic.errors import ClipError
-from comic.mocap.cleanup import (
-    ANGLE_LIMIT_DEG,
-    POSITION_LIMIT_M,
-    Cleanup,
-    check_values,
-    rest_pose_frames,
-)
-from comic.mocap.clip import Clip, Source, atomic_write
+from comic.mocap.cleanup import Cleanup, rest_pose_frames
+from comic.mocap.clip import FRAME_TIME, Clip, Source, atomic_write
 from comic.mocap.kinematic_tree import (
     UP_AXES,
     Y_UP_TO_Z_UP,
@@ -47,6 +41,7 @@ from comic.mocap.kinematic_tree import (
     rotation_product,
     to_source_motion,
 )
+from comic.mocap.limits import ANGLE_LIMIT_DEG, POSITION_LIMIT_M, check_values
 from comic.mocap.mirror import body_mirror, mirror_pose
 from comic.mocap.source import SourceMotion
 
@@ -345,7 +340,7 @@ def channel_names(bvh: Bvh) -> list[str]:
 
 
 def _check_channels(bvh: Bvh, path: Path, scale: float) -> np.ndarray:
-    """Refuse values far out of range (`cleanup.check_values`); the rest-pose frames [T]."""
+    """Refuse values far out of range (`limits.check_values`); the rest-pose frames [T]."""
     names = channel_names(bvh)
     rot = [i for i, n in enumerate(names) if n.endswith("rotation")]
     pos = [i for i, n in enumerate(names) if n.endswith("position")]
@@ -361,7 +356,7 @@ def import_bvh(
     joint_map: Mapping[str, str] | None = None,
     scale: float | None = None,
     up: str = "y",
-    dt: float = 0.03,
+    dt: float = FRAME_TIME,
     repeat: int = 1,
     cleanup: Cleanup | None = None,
 ) -> Clip:

@@ -3,8 +3,8 @@
 Real files (the CMU database's BVH conversions, ASF/AMC captures) carry frames that are not part of
 the motion, and retargeting them as they are gives a clip that snaps from one pose to another and a
 ground placed by a pose nobody stood in. The importers refuse values no capture holds (a coordinate
-1000 m from the origin, ten turns of a joint: `check_values`) with an error naming the file, the
-frame and the field, and mark their skeleton's rest pose (T-pose, all rotations zero:
+1000 m from the origin, ten turns of a joint: `limits.check_values`) with an error naming the
+file, the frame and the field, and mark their skeleton's rest pose (T-pose, all rotations zero:
 `rest_pose_frames`). Then `clean_source` runs on the `SourceMotion` at its own frame rate:
 
 1. the frame range the user chose (`--frames A:B`, file frames counted from 0) is cut out;
@@ -14,7 +14,7 @@ frame and the field, and mark their skeleton's rest pose (T-pose, all rotations 
 4. foot directions (ankle to toe) that turn faster than any body segment does (`BONE_SPEED_MAX`:
    marker drop-outs fold a foot onto its shin from one frame to the next) are rebuilt over those
    frames (`repair_bones`);
-5. a hip midpoint that travels faster than any body does (`ROOT_SPEED_MAX`) is an error.
+5. a hip midpoint that travels faster than any body does (`limits.ROOT_SPEED_MAX`) is an error.
 
 Each step's findings go into the clip's report (`CLEANUP_FIGURES`).
 """
@@ -22,13 +22,13 @@ Each step's findings go into the clip's report (`CLEANUP_FIGURES`).
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from comic.errors import ClipError
-from comic.mocap.rig import unit
+from comic.mocap.limits import check_root_speed
+from comic.mocap.rotations import unit
 from comic.mocap.source import SourceMotion
 
 ZERO = 1e-9
@@ -38,15 +38,6 @@ REST_ZERO_FRACTION = 0.5
 """A frame is a rest pose when at least this fraction of the rotation channels that are non-zero
 in most frames is exactly zero in it (the CMU BVH conversions' first line zeroes 66 of 73 and sets
 the other seven to round numbers: a T-pose with the legs and arms straightened by a few degrees)."""
-
-POSITION_LIMIT_M = 1000.0
-"""No coordinate of a capture lies this far from the origin, metres."""
-
-ANGLE_LIMIT_DEG = 3600.0
-"""No joint angle channel of a capture reaches ten turns, degrees."""
-
-ROOT_SPEED_MAX = 50.0
-"""No body's hip midpoint travels faster, m/s (a sprinter reaches 12, a fall from 100 m 44)."""
 
 BONE_SPEED_MAX = 40.0
 """No end segment's direction turns faster, rad/s (a kicking shank or a pitching forearm: 30-40)."""
@@ -131,24 +122,6 @@ def rest_pose_frames(rotations: np.ndarray) -> np.ndarray:
     if not active.any():
         return np.zeros(n, bool)
     return (np.abs(values[:, active]) <= ZERO).mean(axis=1) >= REST_ZERO_FRACTION
-
-
-def check_values(
-    where: object, values: np.ndarray, names: Sequence[str], limit, unit: str = ""
-) -> None:
-    """`ClipError` naming `where`, the first frame and the field (one of `names`, a column of
-    values [T, C]) whose magnitude exceeds `limit` (a number or [C]; `unit` is how it reads)."""
-    values = np.asarray(values, dtype=np.float64)
-    limits = np.broadcast_to(np.asarray(limit, dtype=np.float64), values.shape[1:])
-    bad = np.abs(values) > limits
-    if bad.any():
-        t, c = np.argwhere(bad)[0]
-        u = f" {unit}" if unit else ""
-        raise ClipError(
-            where,
-            f"frame {t}: {names[c]} = {values[t, c]:.6g}{u} is far out of range (beyond "
-            f"{limits[c]:g}{u}); a corrupt frame?",
-        )
 
 
 def select_frames(motion: SourceMotion, start: int, stop: int) -> SourceMotion:
@@ -315,21 +288,6 @@ def _slerp_directions(a: np.ndarray, b: np.ndarray, frac: np.ndarray) -> np.ndar
     wa = np.where(small, 1 - f, np.sin((1 - f) * angle) / np.where(small, 1.0, s))
     wb = np.where(small, f, np.sin(f * angle) / np.where(small, 1.0, s))
     return unit(wa * a + wb * b)
-
-
-def check_root_speed(
-    where: object, root: np.ndarray, dt: float, field: str, first: int = 0
-) -> None:
-    """`ClipError` naming `where` and the frame (counted from `first`) where the root positions
-    root [T, 3] (`field`, as the message names them) move faster than `ROOT_SPEED_MAX`."""
-    speed = np.linalg.norm(np.diff(root, axis=0), axis=1) / dt
-    if (speed > ROOT_SPEED_MAX).any():
-        t = int(np.argmax(speed > ROOT_SPEED_MAX))
-        raise ClipError(
-            where,
-            f"frame {first + t + 1}: {field} moves at {speed[t]:.3g} m/s, faster than any body "
-            f"({ROOT_SPEED_MAX:g} m/s); a corrupt frame?",
-        )
 
 
 def clean_source(

@@ -1,4 +1,4 @@
-"""The canonical clip: one type for every source format (DESIGN component 2).
+"""The canonical clip: one type for every source format.
 
 A `Clip` holds, per frame at a fixed frame time, the body's qpos and qvel and the forward-kinematics
 features rewards and observations need (see `features.FEATURE_SHAPES`). Clips are stored one per
@@ -17,12 +17,16 @@ from pathlib import Path
 
 import numpy as np
 
-from comic.body import Body
+from comic.body import DEFAULT_VERSION, Body
 from comic.errors import ClipError
 from comic.mocap.features import FEATURE_SHAPES, forward_kinematics
+from comic.mocap.limits import ANGLE_LIMIT_DEG, POSITION_LIMIT_M, check_root_speed, check_values
 
 FORMAT_VERSION = 1
 CLIP_SUFFIX = ".npz"
+FRAME_TIME = 0.03
+"""Frame time of the clips comic makes, seconds (dm_control's cmu_2020 clips'): the importers
+resample the retargeted formats to it unless told otherwise."""
 
 
 @dataclass(frozen=True)
@@ -66,7 +70,7 @@ class Clip:
     end_effectors_ego: np.ndarray
     """[T, 4, 3] end effectors relative to the root, in the root frame."""
     source: Source
-    body_version: str = "2020"
+    body_version: str = DEFAULT_VERSION
     report: dict[str, float] = field(default_factory=dict)
     """Retargeting figures (keypoint error cm, bone direction error deg, penetration cm, ...)."""
 
@@ -168,14 +172,7 @@ ROOT_NAMES = ("qpos root x", "qpos root y", "qpos root z")
 
 def _check_plausible(clip: Clip, body: Body, where: object) -> None:
     """Refuse a root far from the origin, joint angles of more than ten turns, or a root that moves
-    faster than any body (`cleanup.ROOT_SPEED_MAX`), naming the frame and the field."""
-    from comic.mocap.cleanup import (
-        ANGLE_LIMIT_DEG,
-        POSITION_LIMIT_M,
-        check_root_speed,
-        check_values,
-    )
-
+    faster than any body (`limits.ROOT_SPEED_MAX`), naming the frame and the field."""
     check_values(where, clip.qpos[:, :3], ROOT_NAMES, POSITION_LIMIT_M, "m")
     joints = [f"qpos joint {name}" for name in body.joint_names]
     check_values(where, clip.qpos[:, 7:], joints, np.radians(ANGLE_LIMIT_DEG), "rad")

@@ -13,11 +13,10 @@ from pathlib import Path
 from comic.body import Body, load_body
 from comic.errors import ClipError
 from comic.mocap.clip import CLIP_SUFFIX, Clip, load_clip
+from comic.mocap.datasets import DATASETS, load_dataset
 from comic.mocap.library import ClipLibrary
 
-BUNDLED = ("deepmimic", "deepmimic_loops")
-"""Data sets built from files that installed packages ship (no download)."""
-DEFAULT_DATA = BUNDLED[0]
+DEFAULT_DATA = DATASETS[0]
 """The data set every command takes when given no `--data`."""
 
 
@@ -28,9 +27,7 @@ def open_library(
 ) -> ClipLibrary:
     """The clips named by `data`, restricted to `subset` (a subset name for .h5 files, or clip ids)."""
     body = body or load_body()
-    if str(data) in BUNDLED:
-        from comic.mocap.datasets import load_dataset
-
+    if str(data) in DATASETS:
         lib = load_dataset(str(data), body)
         return (
             lib if subset is None else lib.select([subset] if isinstance(subset, str) else subset)
@@ -48,9 +45,9 @@ def open_library(
     if path.suffix == CLIP_SUFFIX:
         return ClipLibrary((load_clip(path, body),))
     if not path.exists():
-        raise ClipError(path, f"no such file or directory, and not a bundled data set {BUNDLED}")
+        raise ClipError(path, f"no such file or directory, and not a bundled data set {DATASETS}")
     raise ClipError(
-        path, f"unknown data kind; expected a directory, .h5, {CLIP_SUFFIX} or {BUNDLED}"
+        path, f"unknown data kind; expected a directory, .h5, {CLIP_SUFFIX} or {DATASETS}"
     )
 
 

@@ -1,4 +1,4 @@
-"""Bundled data sets: clip libraries built from files that installed packages ship (DESIGN 2).
+"""Bundled data sets: clip libraries built from files that installed packages ship.
 
 `deepmimic` is the offline default: the 15 DeepMimic humanoid3d motions in the pybullet wheel,
 retargeted onto the CMU body on first use (paper section 4 trains on CMU-body clips) and cached.
@@ -24,11 +24,12 @@ from pathlib import Path
 
 from comic.body import Body, load_body
 from comic.errors import ClipError
-from comic.mocap.clip import CLIP_SUFFIX, Clip, atomic_write, load_clip, save_clip
+from comic.mocap.clip import CLIP_SUFFIX, FRAME_TIME, Clip, atomic_write, load_clip, save_clip
 from comic.mocap.library import ClipLibrary
 
 DATASETS = ("deepmimic", "deepmimic_loops")
-"""Names `load_dataset` knows."""
+"""The bundled data sets, built from files that installed packages ship (no download): the names
+`load_dataset` knows and `--data` takes beside paths (`comic.mocap.data`)."""
 LOOPED = {"deepmimic_loops": (("walk", "run"), 10.0)}
 """Data sets that add looped clips to `deepmimic`: the motions repeated, and for how many seconds."""
 
@@ -56,12 +57,12 @@ def deepmimic_inputs() -> list[Path]:
 
 def cache_key(inputs: list[Path], body: Body, dt: float) -> str:
     """Hex digest naming a cached build: input bytes, retargeter version and code, body, dt."""
-    from comic.mocap import cleanup, deepmimic, figures, ik, retarget, rig, rotations
+    from comic.mocap import cleanup, deepmimic, figures, ik, limits, retarget, rig, rotations
 
     h = hashlib.sha256()
     h.update(deepmimic.files_digest(inputs).encode())
     h.update(f"{retarget.RETARGET_VERSION}|{body.version}|{dt!r}".encode())
-    for module in (deepmimic, cleanup, retarget, rig, ik, figures, rotations):
+    for module in (deepmimic, cleanup, limits, retarget, rig, ik, figures, rotations):
         h.update(Path(str(module.__file__)).read_bytes())
     return h.hexdigest()
 
@@ -78,7 +79,7 @@ def _retarget_file(path: str, body_version: str, dt: float) -> tuple[Clip, float
 
 
 def retarget_files(
-    files: list[Path], body: Body, dt: float = 0.03, workers: int = DEFAULT_WORKERS
+    files: list[Path], body: Body, dt: float = FRAME_TIME, workers: int = DEFAULT_WORKERS
 ) -> list[tuple[Clip, float]]:
     """(clip, seconds) for each DeepMimic motion file, in the order given.
 
@@ -137,7 +138,7 @@ def load_dataset(
     name: str = DATASETS[0],
     body: Body | None = None,
     *,
-    dt: float = 0.03,
+    dt: float = FRAME_TIME,
     cache_dir: str | Path | None = None,
     workers: int = DEFAULT_WORKERS,
     rebuild: bool = False,

@@ -1,4 +1,4 @@
-"""DeepMimic humanoid3d motion files → `SourceMotion` (DESIGN component 2, the offline default data).
+"""DeepMimic humanoid3d motion files → `SourceMotion` (the offline default data).
 
 The pybullet wheel ships DeepMimic's humanoid3d clips (`pybullet_data/data/motions/humanoid3d_*.txt`)
 and their skeleton (`pybullet_data/humanoid/humanoid.urdf`). A motion file is JSON with `"Loop"`
@@ -27,14 +27,9 @@ import numpy as np
 
 from comic.errors import ClipError
 from comic.mocap import rotations as rot
-from comic.mocap.cleanup import (
-    ANGLE_LIMIT_DEG,
-    POSITION_LIMIT_M,
-    Cleanup,
-    check_values,
-    rest_pose_frames,
-)
-from comic.mocap.clip import Source
+from comic.mocap.cleanup import Cleanup, rest_pose_frames
+from comic.mocap.clip import FRAME_TIME, Source
+from comic.mocap.limits import ANGLE_LIMIT_DEG, POSITION_LIMIT_M, check_values
 from comic.mocap.source import SourceMotion
 
 SKELETON_SCALE = 0.25
@@ -401,7 +396,7 @@ def files_digest(paths: list[Path]) -> str:
 def import_deepmimic(
     path: str | Path,
     body,
-    dt: float = 0.03,
+    dt: float = FRAME_TIME,
     repeat: int = 1,
     cleanup: Cleanup | None = None,
     loop_seconds: float | None = None,

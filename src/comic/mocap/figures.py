@@ -1,4 +1,4 @@
-"""The figures of a retargeted clip against its scaled source (DESIGN component 2): keypoint and bone
+"""The figures of a retargeted clip against its scaled source: keypoint and bone
 direction errors, foot penetration, sliding and contact, joint-limit time, joint speeds.
 
 `comic.mocap.report` holds the bounds these figures are checked against.

@@ -1,4 +1,4 @@
-"""Per-frame inverse kinematics of the CMU body towards a source motion's targets (DESIGN 2).
+"""Per-frame inverse kinematics of the CMU body towards a source motion's targets.
 
 Each frame is solved by damped Gauss–Newton on MuJoCo Jacobians (`Solver`): hip-midpoint position,
 pelvis and foot orientations, bone directions, a floor penalty on every geom, pins that keep planted
@@ -27,8 +27,8 @@ from comic.mocap.rig import (
     hipmid,
     lowest_points,
     orthonormal,
-    unit,
 )
+from comic.mocap.rotations import unit
 from comic.mocap.source import SourceMotion
 
 REPORT_BONES = (

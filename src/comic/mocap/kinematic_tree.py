@@ -1,4 +1,4 @@
-"""Skeleton forward kinematics shared by the ASF/AMC and BVH importers (DESIGN component 2).
+"""Skeleton forward kinematics shared by the ASF/AMC and BVH importers.
 
 Both formats reduce to one model: a tree of joints, each at a fixed rest offset from its parent
 (expressed in axes aligned with the file's world frame when the skeleton is in its rest pose), each
@@ -12,11 +12,11 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
-import mujoco
 import numpy as np
 
 from comic.errors import ClipError
 from comic.mocap.clip import Source
+from comic.mocap.rotations import quat_from_matrix, rotation_between
 from comic.mocap.source import KEYPOINTS, REQUIRED_KEYPOINTS, SourceMotion
 
 
@@ -117,17 +117,6 @@ def euler_angles(rot: np.ndarray, axes: str) -> np.ndarray:
         a = np.where(locked, a_locked, a)
         c = np.where(locked, 0.0, c)
     return np.stack([a, b, c], axis=-1)
-
-
-def quat_from_matrix(rot: np.ndarray) -> np.ndarray:
-    """Unit quaternions [..., 4] (w, x, y, z; w >= 0) of rotation matrices [..., 3, 3]."""
-    rot = np.asarray(rot, dtype=np.float64)
-    flat = rot.reshape(-1, 9)
-    out = np.empty((flat.shape[0], 4))
-    for n in range(flat.shape[0]):
-        mujoco.mju_mat2Quat(out[n], flat[n])
-    out *= np.where(out[:, :1] < 0, -1.0, 1.0)
-    return out.reshape(rot.shape[:-2] + (4,))
 
 
 # --- the joint tree ----------------------------------------------------------------------------
@@ -270,14 +259,6 @@ def frame_from(forward: np.ndarray, left: np.ndarray, where: object) -> np.ndarr
         raise ClipError(where, "rest pose gives no left direction (hips coincide?)")
     left = left / np.linalg.norm(left)
     return np.stack([f, left, np.cross(f, left)], axis=1)
-
-
-def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """[3, 3] smallest rotation turning direction a [3] onto direction b [3] (not opposite)."""
-    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
-    v, c = np.cross(a, b), float(a @ b)
-    vx = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-    return np.eye(3) + vx + vx @ vx / (1.0 + c)
 
 
 def rest_frames(rest_kp: Mapping[str, np.ndarray], where: object) -> dict[str, np.ndarray]:

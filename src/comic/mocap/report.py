@@ -1,4 +1,4 @@
-"""The error report of a retargeted clip: each figure beside the bound it must keep (DESIGN 2).
+"""The error report of a retargeted clip: each figure beside the bound it must keep.
 
 `figures.report_figures` and `cleanup.clean_source` measure a clip; `BOUNDS` says which values are
 plausible for a human motion on the CMU body, and `format_report` prints them with the ones out of

@@ -1,4 +1,4 @@
-"""Retargeting any `SourceMotion` onto the CMU humanoid by inverse kinematics (DESIGN component 2).
+"""Retargeting any `SourceMotion` onto the CMU humanoid by inverse kinematics.
 
 The paper trains on clips of the CMU humanoid (section 4); DeepMimic, ASF/AMC and BVH motions come
 from skeletons with other proportions, so we match *bone directions* and orientations, not raw
@@ -41,7 +41,7 @@ from comic.body import Body
 from comic.errors import ClipError
 from comic.mocap import rotations as rot
 from comic.mocap.cleanup import Cleanup, clean_source
-from comic.mocap.clip import Clip, clip_from_states
+from comic.mocap.clip import FRAME_TIME, Clip, clip_from_states
 from comic.mocap.figures import limit_pressure, report_figures
 from comic.mocap.ik import IKConfig, frame_targets, solve_frames
 from comic.mocap.rig import (
@@ -53,16 +53,12 @@ from comic.mocap.rig import (
     lift_out_of_floor,
     lowest_heights,
     make_rig,
-    unit,
 )
+from comic.mocap.rotations import unit
 from comic.mocap.source import SourceMotion
 
 RETARGET_VERSION = "2"
 """Bumped whenever retargeting output changes; part of the cache key of retargeted data sets."""
-
-
-TARGET_DT = 0.03
-"""Frame time of the paper's CMU clips (and of the control step), seconds."""
 
 
 PIN_RELEASE = 0.04
@@ -278,7 +274,7 @@ def support_clearance(motion: SourceMotion) -> np.ndarray:
 def retarget(
     motion: SourceMotion,
     body: Body,
-    dt: float = TARGET_DT,
+    dt: float = FRAME_TIME,
     repeat: int = 1,
     config: IKConfig | None = None,
     cleanup: Cleanup | None = None,

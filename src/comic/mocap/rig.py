@@ -1,4 +1,4 @@
-"""The CMU body as the retargeter sees it (DESIGN component 2): keypoints, canonical frames, bone
+"""The CMU body as the retargeter sees it: keypoints, canonical frames, bone
 lengths, joint limits, the geoms that must stay above the floor, and the geometry of lowest points.
 
 `make_rig` computes all of it once per body; `comic.mocap.ik` solves poses on it, `comic.mocap.figures`
@@ -14,7 +14,7 @@ import mujoco
 import numpy as np
 
 from comic.body import PREFIX, Body
-from comic.mocap.kinematic_tree import rotation_between
+from comic.mocap.rotations import rotation_between
 
 CMU_KEYPOINTS = {
     "lhip": "lfemur", "rhip": "rfemur", "lknee": "ltibia", "rknee": "rtibia",
@@ -263,11 +263,6 @@ def lowest_points(
 
 def hipmid(kp: dict[str, np.ndarray]) -> np.ndarray:
     return (kp["lhip"] + kp["rhip"]) / 2
-
-
-def unit(v: np.ndarray) -> np.ndarray:
-    """Unit vectors [..., 3] along the last axis of v [..., 3] (zero stays near zero)."""
-    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-9)
 
 
 def lowest_heights(rig: Rig, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

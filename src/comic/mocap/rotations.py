@@ -65,6 +65,25 @@ def mat_to_quat(m: np.ndarray) -> np.ndarray:
     return q.reshape(*batch, 4)
 
 
+def quat_from_matrix(rot: np.ndarray) -> np.ndarray:
+    """Unit quaternions [..., 4] (w, x, y, z; w >= 0) of rotation matrices [..., 3, 3].
+
+    The contract of `mat_to_quat`, computed by MuJoCo's `mju_mat2Quat` instead (other branch
+    thresholds, a final normalisation): the two differ in the last bit for about a third of all
+    rotations, so the skeleton importers (`kinematic_tree.to_source_motion`) keep this one and
+    DeepMimic and the retargeter `mat_to_quat`, each giving the numbers it always gave.
+    """
+    import mujoco
+
+    rot = np.asarray(rot, dtype=np.float64)
+    flat = rot.reshape(-1, 9)
+    out = np.empty((flat.shape[0], 4))
+    for n in range(flat.shape[0]):
+        mujoco.mju_mat2Quat(out[n], flat[n])
+    out *= np.where(out[:, :1] < 0, -1.0, 1.0)
+    return out.reshape(rot.shape[:-2] + (4,))
+
+
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product a ⊗ b of [..., 4] quaternions (rotation b first, then a)."""
     xp = namespace(a, b)
@@ -165,3 +184,16 @@ def rot_z(angle: np.ndarray) -> np.ndarray:
     return np.stack(
         [np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2
     )
+
+
+def unit(v: np.ndarray) -> np.ndarray:
+    """Unit vectors [..., 3] along the last axis of v [..., 3] (zero stays near zero)."""
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-9)
+
+
+def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """[3, 3] smallest rotation turning direction a [3] onto direction b [3] (not opposite)."""
+    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+    v, c = np.cross(a, b), float(a @ b)
+    vx = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    return np.eye(3) + vx + vx @ vx / (1.0 + c)

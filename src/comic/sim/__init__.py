@@ -1,1 +1,1 @@
-"""Batched MuJoCo physics: many environments stepped together (DESIGN 3)."""
+"""Batched MuJoCo physics: many environments stepped together."""

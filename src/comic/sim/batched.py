@@ -1,4 +1,4 @@
-"""Batched physics of the walker's tasks (DESIGN component 3; paper section 4).
+"""Batched physics of the walker's tasks (paper section 4).
 
 B environments of one model are rows of state arrays, stepped together on a thread pool with the
 GIL released by `mujoco.batch.Batch` (MuJoCo 4's batch API; it suits closed-loop control better
@@ -6,8 +6,7 @@ than `mujoco.rollout`, which takes a whole open-loop control sequence per call a
 the solver warm-start). Its state rows are `mjSTATE_INTEGRATION`, which holds the solver warm-start
 `qacc_warmstart`, so stepping in chunks continues exactly as one long `mj_step` loop does. We carry
 the warm-start rather than disable it (`mjDSBL_WARMSTART`): both are exact under chunking; disabling
-it was no slower here (0-18% faster over repeated runs, the Newton solver takes ~6 iterations either
-way; BENCHMARKS.md), but only carrying it keeps our trajectories bit-identical to dm_control's, which
+it was no slower here (`comic bench env`: the Newton solver takes ~6 iterations either way), but only carrying it keeps our trajectories bit-identical to dm_control's, which
 keeps the warm-start, and that is what lets the oracle test compare whole episodes.
 
 The features rewards and observations read come back as sensor data: `comic.sim.model.build_model`

@@ -1,4 +1,4 @@
-"""Batched physics on a device with MuJoCo Warp (DESIGN component 9; the GPU path).
+"""Batched physics on a device with MuJoCo Warp (the GPU path).
 
 `WarpSim` is `comic.sim.batched.BatchedSim`'s counterpart: B worlds of one model stepped together
 by `mujoco_warp` on a warp device (a CUDA GPU, or warp's CPU device where there is none), state and

@@ -15,6 +15,7 @@ import numpy as np
 
 from comic.body import (
     APPENDAGES,
+    DEFAULT_VERSION,
     END_EFFECTORS,
     PHYSICS_TIMESTEP,
     PREFIX,
@@ -130,7 +131,7 @@ def _add_arena(arena_mjcf, arena: Arena) -> None:
 
 
 def build_model(
-    version: str = "2020", timestep: float = PHYSICS_TIMESTEP, arena: Arena = FLOOR
+    version: str = DEFAULT_VERSION, timestep: float = PHYSICS_TIMESTEP, arena: Arena = FLOOR
 ) -> WalkerModel:
     """Compile the humanoid of `version` in `arena` with the feature sensors.
 

@@ -14,7 +14,6 @@ gives once linearised, so the two agree where they see the same surface.
 from __future__ import annotations
 
 import copy
-import os
 
 import mujoco
 import numpy as np
@@ -99,7 +98,6 @@ class CameraRenderer:
     ):
         """`shadows`: as dm_control draws them (its 4096 x 4096 shadow map is ~98% of the time of a
         64 x 64 image on a software renderer: ~300 ms against ~7 ms without, here)."""
-        os.environ.setdefault("MUJOCO_GL", "egl")
         self.model = copy.deepcopy(model)
         self.data = mujoco.MjData(self.model)
         self.camera = camera_id(self.model, camera)

@@ -1,4 +1,5 @@
-"""Trained skills shipped in the package: the name `pretrained`, accepted wherever a run is.
+"""Trained skills shipped in the package: the name `pretrained`, accepted wherever a run is (the
+run room, `comic.agents.runs`, resolves it).
 
 `comic/skills/pretrained/` is a run directory of its own kind: its config.json, one checkpoint
 holding the learned parameters and observation statistics only (no optimiser state: it can be
@@ -21,16 +22,11 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from comic.agents.checkpoints import strip_checkpoint
+from comic.agents.runs import PRETRAINED, open_run, resolve
 from comic.errors import RunError, UserError
 
-PRETRAINED = "pretrained"
-"""The name of the shipped skills: `comic eval pretrained`, `comic transfer --skills pretrained`.
-A directory of that name in the working directory is reached as ./pretrained."""
-
-SKILLS_DIR = Path(__file__).resolve().parent
 INFO = "skills.json"
-SKILLS_KIND = "skills"
-"""The 'kind' of a checkpoint that holds parameters and statistics only (`strip_checkpoint`)."""
 
 LOOPED_DATA = "deepmimic_loops"
 """The bundled set with the looped walk and run; skills trained on it are also evaluated on the
@@ -42,53 +38,12 @@ CHECK_STEPS = 40
 most this many control steps (about a second and a quarter)."""
 
 
-def resolve_run(run: str | Path) -> Path:
-    """The directory of run `run`: the shipped skills for 'pretrained', else the path itself."""
-    if not is_pretrained(run):
-        return Path(run)
-    path = SKILLS_DIR / PRETRAINED
-    if not (path / "config.json").is_file():
-        raise UserError(PRETRAINED, "this installation of comic ships no trained skills")
-    return path
-
-
-def is_pretrained(run: str | Path) -> bool:
-    return str(run) == PRETRAINED
-
-
-def videos_dir(run: str | Path) -> Path:
-    """Where `comic render --run RUN` writes by default: RUN/videos (videos/pretrained for the
-    shipped skills, which live inside the package)."""
-    return Path("videos") / PRETRAINED if is_pretrained(run) else Path(run) / "videos"
-
-
 def info(run: str | Path = PRETRAINED) -> dict[str, Any]:
     """skills.json of shipped skills (how they were made, what they reach)."""
-    path = resolve_run(run) / INFO
+    path = resolve(run) / INFO
     if not path.is_file():
         raise UserError(path, "no skills.json: not a directory written by `comic skills export`")
     return json.loads(path.read_text())
-
-
-# ---------------------------------------------------------------------------------------------
-# What a shipped checkpoint keeps.
-# ---------------------------------------------------------------------------------------------
-
-
-def strip_checkpoint(ck: dict[str, Any]) -> dict[str, Any]:
-    """The part of checkpoint `ck` (`load_checkpoint`'s dict) that acting needs: parameters,
-    observation statistics and counters; kind 'skills'."""
-    ts = ck["train_state"]
-    return {
-        "kind": SKILLS_KIND,
-        "env_steps": int(ck["env_steps"]),
-        "updates": int(ck.get("updates", 0)),
-        "train_state": {
-            "params": ts.params,
-            "obs_stats": ts.obs_stats._asdict(),
-            "step": ts.step,
-        },
-    }
 
 
 def check_figures(
@@ -111,10 +66,7 @@ def check_figures(
 
 def check_clips(run: str | Path) -> tuple[str, ...]:
     """`CHECK_CLIPS` where the run's data holds them all, else its first four usable clips."""
-    from comic.agents.checkpoints import run_config
-    from comic.viz.rollouts import run_tracking_task
-
-    task = run_tracking_task(run_config(run))
+    task = open_run(run).tracking_task()
     names = tuple(task.library.names[c] for c in task.usable_clips)
     return CHECK_CLIPS if set(CHECK_CLIPS) <= set(names) else names[:4]
 
@@ -147,9 +99,8 @@ def export_skills(
     """Write shipped skills made from run `run` (its newest or the given checkpoint) to `out`:
     config.json, checkpoints/step_N.msgpack (parameters and statistics only) and skills.json with
     `command`, this checkout's commit, the data, the run's figures per clip and `check_figures`."""
-    from comic.agents.checkpoints import load_run
-
-    config, ck = load_run(run, checkpoint)
+    source = open_run(run)
+    config, ck = source.config, source.checkpoint(checkpoint)
     if config.task_name != "tracking":
         raise RunError(run, f"a {config.task_name} run: shipped skills come from a tracking run")
     out = Path(out)
@@ -180,9 +131,9 @@ def _write_skills(out: Path, config: Any, ck: dict, run: Path, command: str) -> 
     """The files of shipped skills made from a run's config and checkpoint, into `out`."""
     from comic.agents.checkpoints import SUFFIX, write_checkpoint_file
     from comic.agents.config import config_to_dict
-    from comic.agents.evaluation import evaluate
+    from comic.agents.runs import evaluate
     from comic.mocap.data import DEFAULT_DATA
-    from comic.tasks import tracking
+    from comic.tasks import tracking_entry
 
     (out / "checkpoints").mkdir(parents=True)
     saved = dataclasses.replace(config, run_dir=PRETRAINED)
@@ -193,7 +144,7 @@ def _write_skills(out: Path, config: Any, ck: dict, run: Path, command: str) -> 
     figures = evaluate(out, per_clip=True)
     if config.task.data == LOOPED_DATA:  # also the 15 clips alone, which the goal is set on
         alone = dataclasses.replace(config.task, data=DEFAULT_DATA)
-        clips_alone = evaluate(out, task=tracking.build(alone, config.eval_envs))
+        clips_alone = evaluate(out, task=tracking_entry.build(alone, config.eval_envs))
         figures |= {f"{DEFAULT_DATA}/{k}": v for k, v in clips_alone.items() if k != "env_steps"}
     wall = _run_hours(run, int(ck["env_steps"]))
     made = {

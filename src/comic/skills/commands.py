@@ -6,8 +6,9 @@ import json
 
 from tyro.conf import Positional
 
+from comic.agents.runs import PRETRAINED, SHIPPED_DIR
 from comic.mocap.data import DEFAULT_DATA
-from comic.skills import PRETRAINED, SKILLS_DIR, export_skills, info
+from comic.skills import export_skills, info
 
 
 def show(run: Positional[str] = PRETRAINED) -> None:
@@ -39,7 +40,7 @@ def show(run: Positional[str] = PRETRAINED) -> None:
 def export(
     run: Positional[str],
     command: str,
-    out: str = str(SKILLS_DIR / PRETRAINED),
+    out: str = str(SHIPPED_DIR / PRETRAINED),
     checkpoint: str | None = None,
     overwrite: bool = False,
 ) -> None:

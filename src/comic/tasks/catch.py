@@ -31,7 +31,14 @@ from comic.sim.model import Arena, Ball
 from comic.tasks import registry
 from comic.tasks.get_up import stand_reward, standing_frames, standing_height
 from comic.tasks.types import HIGH, LOW, VALUE, ObsGroup
-from comic.tasks.walker import Transition, WalkerConfig, WalkerFeatures, WalkerTask, to_ego
+from comic.tasks.walker import (
+    CONTROL_TIMESTEP,
+    Transition,
+    WalkerConfig,
+    WalkerFeatures,
+    WalkerTask,
+    to_ego,
+)
 
 GRAVITY = 9.81
 HANDS = ("lhand", "lfingers", "lthumb", "rhand", "rfingers", "rthumb")
@@ -93,7 +100,7 @@ class CatchTask(WalkerTask):
         self, num_envs: int, options: CatchConfig, standing: np.ndarray, stand_height: float
     ):
         config = dataclasses.replace(options.walker, num_envs=num_envs)
-        super().__init__(config, control_timestep=0.03, arena=Arena(ball=Ball()))
+        super().__init__(config, control_timestep=CONTROL_TIMESTEP, arena=Arena(ball=Ball()))
         self.options, self.standing, self.stand_height = options, standing, float(stand_height)
         assert self.tm.arena.ball is not None and self.tm.ball_qpos and self.tm.ball_qvel
         self.radius = self.tm.arena.ball.radius

@@ -34,7 +34,13 @@ from comic.sim.vision import CameraRenderer, bind_camera, ray_depth
 from comic.tasks import registry
 from comic.tasks.go_to_target import nonfoot_ground_contacts, upright_qpos
 from comic.tasks.types import HIGH, LOW, VALUE, ObsGroup
-from comic.tasks.walker import Transition, WalkerConfig, WalkerFeatures, WalkerTask
+from comic.tasks.walker import (
+    CONTROL_TIMESTEP,
+    Transition,
+    WalkerConfig,
+    WalkerFeatures,
+    WalkerTask,
+)
 
 X_PADDING = 2.0
 """dm_control's `_CORRIDOR_X_PADDING` (m)."""
@@ -91,7 +97,7 @@ class CorridorConfig(WalkerConfig):
     """The rewarded speed along the corridor (m/s)."""
     terminate_at_height: float = -0.5
     """An end effector below this height (m) ends the episode."""
-    control_timestep: float = 0.03
+    control_timestep: float = CONTROL_TIMESTEP
     """Seconds per control step."""
     time_limit: float = 30.0
     """Episodes end (truncated) once the physics time reaches this (s)."""

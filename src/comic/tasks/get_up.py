@@ -30,7 +30,13 @@ from comic.mocap.library import ClipLibrary
 from comic.mocap.rotations import quat_mul
 from comic.tasks import registry
 from comic.tasks.types import HIGH, LOW, VALUE, ObsGroup
-from comic.tasks.walker import Transition, WalkerConfig, WalkerFeatures, WalkerTask
+from comic.tasks.walker import (
+    CONTROL_TIMESTEP,
+    Transition,
+    WalkerConfig,
+    WalkerFeatures,
+    WalkerTask,
+)
 
 FEET = ("lfoot", "rfoot", "ltoes", "rtoes")
 
@@ -122,7 +128,7 @@ class _Drop(WalkerTask):
     """The bare walker, to drop bodies for the bank."""
 
     def __init__(self, config: WalkerConfig):
-        super().__init__(config, control_timestep=0.03)
+        super().__init__(config, control_timestep=CONTROL_TIMESTEP)
 
     def _observe(self, f: WalkerFeatures, rows: np.ndarray | None) -> dict[str, np.ndarray]:
         return {}
@@ -165,7 +171,7 @@ class GetUpTask(WalkerTask):
         target_height: float,
     ):
         config = dataclasses.replace(options.walker, num_envs=num_envs)
-        super().__init__(config, control_timestep=0.03)
+        super().__init__(config, control_timestep=CONTROL_TIMESTEP)
         self.options = options
         self.standing, self.lying = standing, lying
         self.target_height = float(target_height)

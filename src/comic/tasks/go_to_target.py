@@ -21,7 +21,14 @@ from comic.errors import OptionError
 from comic.sim.model import Arena
 from comic.tasks import registry
 from comic.tasks.types import HIGH, LOW, VALUE, ObsGroup
-from comic.tasks.walker import Transition, WalkerConfig, WalkerFeatures, WalkerTask, to_ego
+from comic.tasks.walker import (
+    CONTROL_TIMESTEP,
+    Transition,
+    WalkerConfig,
+    WalkerFeatures,
+    WalkerTask,
+    to_ego,
+)
 
 UPRIGHT_HEIGHT = 1.143
 """Root height of the 2020 walker's upright start pose (dm_control's `_UPRIGHT_POS_V2020`)."""
@@ -42,7 +49,7 @@ class GoToTargetConfig(WalkerConfig):
     dm_control's default is False)."""
     steps_before_moving_target: int = 10
     """Rewarded steps at a target before it moves."""
-    control_timestep: float = 0.03
+    control_timestep: float = CONTROL_TIMESTEP
     """Seconds per control step."""
     time_limit: float = 30.0
     """Episodes end (truncated) once the physics time reaches this (s)."""

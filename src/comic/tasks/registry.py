@@ -15,7 +15,7 @@ from typing import Any
 from comic.tasks.types import BatchedTask
 
 MODULES: dict[str, str] = {
-    "tracking": "comic.tasks.tracking",
+    "tracking": "comic.tasks.tracking_entry",
     "toy": "comic.tasks.toy",
     "go_to_target": "comic.tasks.go_to_target",
     "gaps": "comic.tasks.corridors",

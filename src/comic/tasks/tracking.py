@@ -18,7 +18,6 @@ untouched and no NaN reaches an observation (`comic.tasks.walker.WalkerTask`).
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Annotated
@@ -27,10 +26,9 @@ import numpy as np
 from tyro.conf import Suppress
 
 from comic.errors import ClipError, OptionError
-from comic.mocap.data import DEFAULT_DATA, open_library
+from comic.mocap.data import DEFAULT_DATA
 from comic.mocap.library import ClipLibrary
-from comic.sim import mjwarp
-from comic.tasks import registry, rewards
+from comic.tasks import rewards
 from comic.tasks.reference import (
     Reference,
     reference_observables,
@@ -374,7 +372,7 @@ class TrackingTask(WalkerTask):
 
 
 # ---------------------------------------------------------------------------------------------
-# The task as a training run names it, and its evaluations.
+# The task as a training run names it (built and registered by `comic.tasks.tracking_entry`).
 # ---------------------------------------------------------------------------------------------
 
 
@@ -404,55 +402,6 @@ class TrackingTaskConfig:
             raise ValueError("data must name a bundled data set or a file")
         if self.backend not in BACKENDS:
             raise OptionError("backend", self.backend, f"must be one of {', '.join(BACKENDS)}")
-
-
-def build(options: TrackingTaskConfig, num_envs: int, learner_groups: bool = False) -> TrackingTask:
-    """The tracking task of a run: `num_envs` environments; `learner_groups` adds the teacher."""
-    library = open_library(options.data, options.subset)
-    config = dataclasses.replace(
-        options.tracking, num_envs=num_envs, reference_action=learner_groups
-    )
-    if options.backend == "warp":
-        mjwarp.require("--backend warp")
-    try:
-        return _task(library, config, options.backend)
-    except ClipError as e:  # say which option gave the clips
-        raise ClipError(f"--data {options.data}", e.problem) from None
-
-
-def _task(library: ClipLibrary, config: TrackingConfig, backend: str) -> TrackingTask:
-    if backend == "warp":
-        from comic.tasks.tracking_warp import WarpTrackingTask
-
-        return WarpTrackingTask(library, config)  # type: ignore[return-value]
-    return TrackingTask(library, config)
-
-
-def whole_clip_task(task: TrackingTask) -> TrackingTask:
-    """A copy of a tracking task whose episodes start at each clip's first frame, one environment
-    per clip (`TrackingConfig.start_at_clip_start`), on the same backend."""
-    n = task.usable_clips.size
-    config = dataclasses.replace(task.config, num_envs=n, start_at_clip_start=True)
-    return _task(task.library, config, getattr(task, "backend", "cpu"))
-
-
-def whole_clip_evaluation(task: TrackingTask) -> list[registry.Evaluation]:
-    """Every clip once from its first frame ('clip/...'): there the normalised episode length is
-    the fraction of the whole clip tracked (from random starts even an untrained policy scores
-    about 0.5); environment i tracks the i-th usable clip."""
-    names = tuple(task.library.names[c] for c in task.usable_clips)
-    return [registry.Evaluation("clip/", whole_clip_task(task), names)]
-
-
-registry.register(
-    registry.TaskEntry(
-        "tracking",
-        TrackingTaskConfig,
-        build,
-        whole_clip_evaluation,
-        teacher=True,  # type: ignore[arg-type]
-    )
-)
 
 
 @dataclass(frozen=True)

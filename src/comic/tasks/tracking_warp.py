@@ -1,5 +1,4 @@
-"""Multi-clip tracking on a device: the `warp` backend of `comic.tasks.tracking` (DESIGN
-component 9).
+"""Multi-clip tracking on a device: the `warp` backend of `comic.tasks.tracking`.
 
 `WarpTrackingTask` is `TrackingTask` with its physics in MuJoCo Warp (`comic.sim.mjwarp.WarpSim`)
 and everything else on the same device in JAX: features read from the sensors, the observation

@@ -20,7 +20,7 @@ import numpy as np
 from tyro.conf import Suppress
 
 from comic.arrays import namespace
-from comic.body import PHYSICS_TIMESTEP
+from comic.body import DEFAULT_VERSION, PHYSICS_TIMESTEP
 from comic.errors import OptionError
 from comic.mocap.rotations import quat_to_mat
 from comic.sim.batched import BatchedSim
@@ -28,6 +28,9 @@ from comic.sim.model import FLOOR, Arena, WalkerModel, build_model
 from comic.tasks.rewards import quat_diff, quat_to_axisangle
 from comic.tasks.types import TimeStep
 
+CONTROL_TIMESTEP = 0.03
+"""Seconds per control step of the walker tasks whose step is not a clip's frame time (tracking
+steps at its clips' frame time): dm_control's `basic_cmu_2019.py` setting."""
 TOUCH_THRESHOLD = 1e-3
 """A touch sensor reads 1 above this force (N), else 0 (dm_control's corruptor)."""
 TORQUE_SCALE = 60.0
@@ -180,7 +183,7 @@ def proprioception(x: Inputs, names: tuple[str, ...], dtype: Any) -> Any:
 
 
 def walker_model(
-    config: WalkerConfig, body_version: str = "2020", arena: Arena = FLOOR
+    config: WalkerConfig, body_version: str = DEFAULT_VERSION, arena: Arena = FLOOR
 ) -> WalkerModel:
     """The walker in `arena`, compiled with the options of `config` (warm-start, noslip)."""
     tm = build_model(body_version, config.physics_timestep, arena)
@@ -242,8 +245,8 @@ class WalkerConfig:
     """A joint speed above this (rad/s or m/s) counts as unstable physics: the env is reset."""
     solver_warmstart: bool = True
     """Start the constraint solver from the last step's accelerations (MuJoCo's default, and
-    dm_control's: trajectories stay bit-identical to its); False sets mjDSBL_WARMSTART, which was
-    up to ~10-20% faster on falling humanoids, about equal on tracking ones (BENCHMARKS.md)."""
+    dm_control's: trajectories stay bit-identical to its); False sets mjDSBL_WARMSTART, a little
+    faster on falling humanoids and about equal on tracking ones (`comic bench env`)."""
     noslip: bool = True
     """Run MuJoCo's noslip solver after the main one (dm_control's arenas: 5 iterations); False
     sets `noslip_iterations` 0, a cheaper physics (the `warp` backend's reference, see
@@ -304,7 +307,7 @@ class WalkerTask:
         self,
         config: WalkerConfig,
         control_timestep: float,
-        body_version: str = "2020",
+        body_version: str = DEFAULT_VERSION,
         arena: Arena = FLOOR,
     ):
         self.config = config

@@ -7,17 +7,16 @@ follows the root at a fixed distance, with its height held constant so the floor
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import mujoco
 import numpy as np
 
+from comic.agents.runs import Run, open_run, videos_dir
 from comic.body import Body, load_body
 from comic.mocap.clip import Clip
 from comic.mocap.data import DEFAULT_DATA
 from comic.sim.vision import CameraRenderer
-from comic.skills import videos_dir
 
 
 def follow_lookat(root_xy: np.ndarray, smoothing: float = 0.9) -> np.ndarray:
@@ -74,7 +73,6 @@ def render_poses(
     `markers` [T, 3]: a sphere drawn at each frame's point (go-to-target's target). `side_camera`:
     a camera of `model` whose view, rendered at `side_pixels` square (what a policy sees) and
     scaled up to the frame's height, is drawn to the right of each frame."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
     import imageio.v2 as imageio
 
     qpos = np.asarray(qpos)
@@ -83,13 +81,7 @@ def render_poses(
         raise ValueError(f"qpos must be [T >= 1, {nq}], got {qpos.shape}")
     if ghost_qpos is not None and np.shape(ghost_qpos) != qpos.shape:
         raise ValueError(f"ghost_qpos must be {qpos.shape} like qpos, got {np.shape(ghost_qpos)}")
-    if model is not None:
-        model.vis.global_.offwidth = max(width, model.vis.global_.offwidth)
-        model.vis.global_.offheight = max(height, model.vis.global_.offheight)
-    else:
-        model = body.model
-        if model.vis.global_.offwidth < width or model.vis.global_.offheight < height:
-            model = _with_framebuffer(body, width, height)
+    model = _framebuffer_model(body, model, width, height)
     data = mujoco.MjData(model)
     ghost = mujoco.MjData(model)
     option, perturb = mujoco.MjvOption(), mujoco.MjvPerturb()
@@ -135,6 +127,19 @@ def render_poses(
     if strip is not None:
         imageio.imwrite(strip, np.concatenate(kept, axis=1))
     return path
+
+
+def _framebuffer_model(
+    body: Body, model: mujoco.MjModel | None, width: int, height: int
+) -> mujoco.MjModel:
+    """`model` (default: the body's) with an offscreen framebuffer of at least width x height."""
+    if model is not None:
+        model.vis.global_.offwidth = max(width, model.vis.global_.offwidth)
+        model.vis.global_.offheight = max(height, model.vis.global_.offheight)
+        return model
+    if body.model.vis.global_.offwidth < width or body.model.vis.global_.offheight < height:
+        return _with_framebuffer(body, width, height)
+    return body.model
 
 
 def _add_ghost(
@@ -209,18 +214,18 @@ def policy_videos(
     and six of its frames to OUT_DIR/CLIP.png (default OUT_DIR: RUN/videos), printing each clip's
     tracked fraction; for each other task of the run (its main task, or joint ones: get_up,
     catch), one episode to OUT_DIR/TASK.mp4 and TASK.png (`task_video`). Returns the MP4 paths."""
-    from comic.agents.checkpoints import run_config
-    from comic.viz.rollouts import rollout_clips, run_task_names, run_tracking_task
+    from comic.viz.rollouts import rollout_clips, walker_task_names
 
-    config = run_config(run)
+    opened = open_run(run)
     out = Path(out_dir) if out_dir is not None else videos_dir(run)
     paths = [
-        task_video(run, name, out, checkpoint, width, height) for name in run_task_names(config)
+        task_video(opened, name, out, checkpoint, width, height)
+        for name in walker_task_names(opened)
     ]
-    if config.task_name != "tracking":
+    if opened.config.task_name != "tracking":
         return paths
-    task = run_tracking_task(config)
-    for r in rollout_clips(run, clips, checkpoint, task):
+    task = opened.tracking_task()
+    for r in rollout_clips(opened, clips, checkpoint, task):
         name = r.clip
         path = render_poses(
             task.body, r.qpos, 1.0 / task.control_timestep, out / f"{name}.mp4", r.ref_qpos,
@@ -237,7 +242,7 @@ def policy_videos(
 
 
 def task_video(
-    run: str | Path,
+    run: str | Path | Run,
     name: str,
     out: Path,
     checkpoint: str | Path | None = None,

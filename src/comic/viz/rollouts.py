@@ -1,7 +1,7 @@
 """A tracking run's mean policy on whole clips, frame by frame, for videos (`comic render --run`).
 
 Each clip is tracked from its first frame, as the whole-clip evaluation does
-(`comic.tasks.tracking.whole_clip_evaluation`), so the fractions the videos show are those
+(`comic.tasks.tracking_entry.whole_clip_evaluation`), so the fractions the videos show are those
 `comic eval` reports."""
 
 from __future__ import annotations
@@ -12,27 +12,16 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from comic.agents.actor import agent_functions
-from comic.agents.checkpoints import load_run, policy_of
-from comic.agents.config import TrainConfig
-from comic.agents.evaluation import mean_policy
-from comic.agents.spec import spec_from_task
+from comic.agents.runs import Run, open_run
 from comic.sim.vision import EGOCENTRIC
-from comic.tasks import registry, tracking
+from comic.tasks import tracking
 from comic.tasks.corridors import CorridorTask
-from comic.tasks.tracking import ClipRollout, TrackingTask, TrackingTaskConfig
+from comic.tasks.tracking import ClipRollout, TrackingTask
 from comic.tasks.walker import WalkerTask
 
 
-def run_tracking_task(config: TrainConfig) -> TrackingTask:
-    """A one-environment tracking task of a run's clips; a clear error for other runs."""
-    if not isinstance(config.task, TrackingTaskConfig):
-        raise ValueError(f"{config.run_dir} is a {config.task_name!r} run, not a tracking run")
-    return tracking.build(config.task, 1)
-
-
 def rollout_clips(
-    run_dir: str | Path,
+    run_dir: str | Path | Run,
     clips: tuple[str, ...] = (),
     checkpoint: str | Path | None = None,
     task: TrackingTask | None = None,
@@ -42,8 +31,8 @@ def rollout_clips(
     clip long enough) from its first frame, as the whole-clip evaluation does (for at most
     `max_steps` steps each). `task`: a tracking task of the run's clips to use (any number of
     environments; the first one counts)."""
-    config, ck = load_run(run_dir, checkpoint)
-    task = task if task is not None else run_tracking_task(config)
+    run = run_dir if isinstance(run_dir, Run) else open_run(run_dir)
+    task = task if task is not None else run.tracking_task()
     names = task.library.names
     unknown = [c for c in clips if c not in names]
     if unknown:
@@ -53,16 +42,9 @@ def rollout_clips(
     short = [c for c in clips if names.index(c) not in task.usable_clips]
     if short:
         raise ValueError(f"clips {short} are too short to start an episode in")
-    fns = agent_functions(config.network, spec_from_task(task, config.task_name), None)
-    params, obs_stats = policy_of(ck, fns.networks)
-    step = fns.act_mean_by_task[config.task_name]
+    acting = run.policy(task, run.checkpoint(checkpoint))
     return [
-        tracking.rollout_clip(
-            task,
-            names.index(name),
-            mean_policy(fns.networks, params, obs_stats, task.num_envs, 0, step),
-            max_steps,
-        )
+        tracking.rollout_clip(task, names.index(name), acting.act(task.num_envs), max_steps)
         for name in (clips or tuple(names[c] for c in task.usable_clips))
     ]
 
@@ -89,30 +71,23 @@ class TaskRollout:
     camera, at the resolution the policy sees)."""
 
 
-def run_task_names(config: TrainConfig) -> tuple[str, ...]:
+def walker_task_names(run: Run) -> tuple[str, ...]:
     """The walker tasks of a run that are not tracking: its main task and its joint ones."""
-    names = (config.task_name, *config.joint_fractions())
-    return tuple(n for n in names if n != "tracking")
+    return tuple(n for n in run.task_names if n != "tracking")
 
 
 def rollout_task(
-    run_dir: str | Path, name: str, checkpoint: str | Path | None = None, seed: int = 0,
+    run_dir: str | Path | Run, name: str, checkpoint: str | Path | None = None, seed: int = 0,
     max_steps: int = 1000,
 ) -> TaskRollout:  # fmt: skip
     """The mean policy of task `name` of a run (its main or a joint task) for one episode from a
     start of the task's own (seeded), at most `max_steps` steps."""
-    config, ck = load_run(run_dir, checkpoint)
-    if name not in (config.task_name, *config.joint_fractions()):
-        raise ValueError(f"{config.run_dir} trains no task {name!r}")
-    entry = registry.get(name)
-    options = config.task if name == config.task_name else entry.config_type()
-    task = entry.build(options, 1, False)
+    run = run_dir if isinstance(run_dir, Run) else open_run(run_dir)
+    task = run.task(name)
     if not isinstance(task, WalkerTask):
         raise ValueError(f"task {name!r} is not a walker task: nothing to render")
     target = getattr(task, "target", None)
-    fns = agent_functions(config.network, spec_from_task(task, name), None)
-    params, obs_stats = policy_of(ck, fns.networks)
-    act = mean_policy(fns.networks, params, obs_stats, 1, seed, fns.act_mean_by_task[name])
+    act = run.policy(task, run.checkpoint(checkpoint), name).act(1, seed)
     step = task.reset(seed)
     model, camera = task.tm.model, None
     if isinstance(task, CorridorTask):  # its course, as environment 0 has it for the episode

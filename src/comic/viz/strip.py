@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import mujoco
@@ -16,7 +15,6 @@ def pose_strip(
     clip: Clip, body: Body, path: str | Path, num_poses: int = 8, size: int = 240
 ) -> Path:
     """Render `num_poses` evenly spaced frames of `clip` side by side into a PNG at `path`."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
     import imageio.v3 as iio
 
     model, data = body.model, body.make_data()

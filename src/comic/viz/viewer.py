@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from comic.skills import is_pretrained
+from comic.agents.runs import is_pretrained, resolve
 from comic.viz.recording import Player, Track, aim
 
 Loaders = dict[str, Callable[[], Track]]
@@ -54,18 +54,18 @@ def clip_loaders(target: str | None, data: str) -> tuple[Loaders, str]:
 def run_loaders(run: str | Path, checkpoint: str | Path | None = None) -> tuple[Loaders, str]:
     """Tracks of a run's mean policy (its newest checkpoint, or `checkpoint`): one per clip of a
     tracking run (the reference as the ghost) and one per other task of the run."""
-    from comic.agents.checkpoints import run_config
-    from comic.viz.rollouts import rollout_clips, rollout_task, run_task_names, run_tracking_task
+    from comic.agents.runs import open_run
+    from comic.viz.rollouts import rollout_clips, rollout_task, walker_task_names
 
-    config = run_config(run)
+    opened = open_run(run)
     loaders: Loaders = {}
-    if config.task_name == "tracking":
-        task = run_tracking_task(config)
+    if opened.config.task_name == "tracking":
+        task = opened.tracking_task()
         model, fps = task.tm.model, 1.0 / task.control_timestep
 
         def clip(name: str) -> Callable[[], Track]:
             def make() -> Track:
-                r = rollout_clips(run, (name,), checkpoint, task)[0]
+                r = rollout_clips(opened, (name,), checkpoint, task)[0]
                 curves = {"reward": r.reward, **r.terms}
                 curves["tracked"] = np.arange(1, len(r.reward) + 1) / max(r.max_length, 1)
                 end = "lost track" if r.terminated else "reached the end"
@@ -79,7 +79,7 @@ def run_loaders(run: str | Path, checkpoint: str | Path | None = None) -> tuple[
 
     def other(name: str) -> Callable[[], Track]:
         def make() -> Track:
-            r = rollout_task(run, name, checkpoint)
+            r = rollout_task(opened, name, checkpoint)
             # the episode's first frame has no reward yet: its frames are one more than its steps
             curves = {
                 k: np.resize(v, len(r.qpos)) for k, v in {"reward": r.reward, **r.terms}.items()
@@ -90,7 +90,7 @@ def run_loaders(run: str | Path, checkpoint: str | Path | None = None) -> tuple[
 
         return make
 
-    for name in run_task_names(config):
+    for name in walker_task_names(opened):
         loaders[name] = other(name)
     if not loaders:
         raise ValueError(f"{run}: nothing to show")
@@ -207,7 +207,7 @@ def follow(
     from comic.agents.checkpoints import latest_checkpoint
 
     while not stop.wait(every):
-        newest = latest_checkpoint(run)
+        newest = latest_checkpoint(resolve(run))
         if newest is not None and newest != seen:
             seen = newest
             viewer.reload(f"checkpoint {newest.name}")
@@ -257,11 +257,11 @@ def view_command(
 ) -> None:  # fmt: skip
     """`comic view` (see `comic.cli.view`): serve until Ctrl-C, or write --save's file."""
     from comic.agents.checkpoints import latest_checkpoint
-    from comic.errors import ClipError
+    from comic.errors import ClipError, UserError
     from comic.viz.recording import save_recording, stop
 
     try:
-        shown = latest_checkpoint(target) if live and target is not None else None
+        shown = latest_checkpoint(resolve(target)) if live and target is not None else None
         loaders, first, is_run = open_viewer(target, data, show, checkpoint)
         if live and not is_run:
             raise ValueError("--live follows a run: give a run directory")
@@ -273,8 +273,10 @@ def view_command(
             print(f"wrote {path} ({first}: {len(track.qpos)} frames at {track.fps:g} fps)")
             return
         server, viewer = serve(loaders, first, port)
-    except (FileNotFoundError, ValueError, ClipError) as e:
-        raise SystemExit(f"error: {e}") from None
+    except ClipError:
+        raise
+    except (FileNotFoundError, ValueError) as e:
+        raise UserError(f"comic view {target or ''}".strip(), str(e)) from None
     print(f"comic view: http://127.0.0.1:{server.get_port()} (Ctrl-C stops)", flush=True)
     halt = threading.Event()
     if live:

@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from benchmarks.common import print_figures
+from comic.bench.common import print_figures
 from comic.experts.planner import PlannerConfig, plan_clip
 
 

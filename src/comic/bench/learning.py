@@ -9,7 +9,7 @@ frame (whole clips; from random starts even an untrained policy scores about 0.5
 stops while it evaluates; ours does not (its `wall_s` counts its evaluations), which can only
 understate us.
 
-    python -m benchmarks.learning --seconds 3600 --out bench_out/learning
+    python -m comic.bench.learning --seconds 3600 --out bench_out/learning
 
 Writes `ours/` (a comic run directory), `peer.csv`, `learning.png`, and prints a table; the last line
 is a JSON object of named figures.
@@ -92,7 +92,8 @@ def teacher_figures(seed: int, num_envs: int = 32, **options: Any) -> tuple[floa
     pass."""
     from comic.agents.evaluation import evaluate_actions
     from comic.mocap.data import open_library
-    from comic.tasks.tracking import TrackingConfig, TrackingTask, whole_clip_task
+    from comic.tasks.tracking import TrackingConfig, TrackingTask
+    from comic.tasks.tracking_entry import whole_clip_task
 
     config = TrackingConfig(num_envs=num_envs, nthread=1, reference_action=True, **options)
     task = TrackingTask(open_library("deepmimic"), config)
@@ -233,14 +234,14 @@ def main(argv: list[str] | None = None) -> None:
         "--eval-every", str(args.peer_eval_every), "--seed", str(args.seed), "--out", str(out / "peer.csv"),
     ]  # fmt: skip
     ours_cmd = [
-        "taskset", "-c", str(our_core), sys.executable, "-m", "benchmarks.learning", "--ours-only",
+        "taskset", "-c", str(our_core), sys.executable, "-m", "comic.bench.learning", "--ours-only",
         "--seconds", str(args.seconds), "--out", str(out), "--seed", str(args.seed),
         "--num-envs", str(args.num_envs), "--eval-every", str(args.eval_every),
     ]  # fmt: skip
     t0 = time.time()
     procs = [
         subprocess.Popen(peer_cmd, env=one_thread),
-        subprocess.Popen(ours_cmd, env=one_thread, cwd=HERE.parent),
+        subprocess.Popen(ours_cmd, env=one_thread),
     ]
     for proc in procs:
         proc.wait()
@@ -278,8 +279,8 @@ def report(out: Path, seed: int, planner: bool = False) -> None:
 
 
 def planner_figure(seed: int) -> float:
-    """`comic bench planner`'s mean fraction of the clips tracked (benchmarks/planner.py)."""
-    from benchmarks.planner import plan_bundled_clips
+    """`comic bench planner`'s mean fraction of the clips tracked (src/comic/bench/planner.py)."""
+    from comic.bench.planner import plan_bundled_clips
 
     return plan_bundled_clips(seed=seed)["mean"]
 

@@ -25,11 +25,12 @@ import statistics
 import sys
 import tempfile
 import time
+from typing import Any
 
 import jax
 import numpy as np
 
-from benchmarks.common import print_figures
+from comic.bench.common import print_figures
 
 PAPER_TRANSITIONS = 6e9
 """Environment transitions of the paper's runs (section 5)."""
@@ -38,7 +39,7 @@ PAPER_TRANSITIONS = 6e9
 def _config(run_dir: str, updates: int, cluster=None, **kw):
     from comic.agents.config import ClusterConfig, TrainConfig
 
-    base = TrainConfig(run_dir=run_dir)
+    base: TrainConfig[Any] = TrainConfig(run_dir=run_dir)
     total = (updates + 10) * base.steps_per_update
     return dataclasses.replace(
         base, total_steps=total, eval_every_steps=0, log_every_updates=5, progress=False,

@@ -12,7 +12,7 @@ import argparse
 import csv
 from pathlib import Path
 
-from benchmarks.common import print_figures
+from comic.bench.common import print_figures
 
 FIGURES = (
     ("eval/clip/normalised_episode_length", "fraction of each clip tracked, whole clips"),

@@ -33,10 +33,11 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from benchmarks.common import print_figures
+from comic.bench.common import print_figures
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -86,12 +87,12 @@ def speed(task, steps: int, seed: int = 0) -> dict[str, float]:
 
 
 def _speed_tasks(num_envs: int) -> dict:
-    from benchmarks.env import bench_library
+    from comic.bench.env import bench_library
     from comic.tasks import registry
     from comic.tasks.corridors import CorridorConfig, CorridorTask
     from comic.tasks.tracking import TrackingConfig, TrackingTask
 
-    tasks = {
+    tasks: dict[str, Any] = {
         "go_to_target": registry.build_task(registry.get("go_to_target").config_type(), num_envs)
     }
     for kind in ("gaps", "walls"):
@@ -125,16 +126,20 @@ def _latent_policy(skills: str, task, mode: bool):
     import jax
 
     from comic.agents import distributions as dists
-    from comic.agents.checkpoints import load_run
+    from comic.agents.checkpoints import restore_tree
     from comic.agents.networks import make_networks
+    from comic.agents.runs import open_run
     from comic.agents.spec import flatten_obs, normalize_obs, spec_from_tasks
     from comic.tasks.types import LOW, obs_shapes
 
-    config, ck = load_run(skills)
+    run = open_run(skills)
+    config, state = run.config, run.checkpoint()["train_state"]
     nets = make_networks(config.network, spec_from_tasks({"go_to_target": task}))
-    state = ck["train_state"]
+    # the low level, checked against the structure this task's networks give it
+    template = jax.eval_shape(nets.init, jax.random.key(0))["low_level"]
+    low = restore_tree(template, state.params.get("low_level"), f"--skills {skills}")
     stats = jax.tree_util.tree_map(jax.numpy.asarray, state.obs_stats)
-    params = jax.tree_util.tree_map(jax.numpy.asarray, state.params)
+    params = jax.tree_util.tree_map(jax.numpy.asarray, {**state.params, "low_level": low})
     d = config.network.latent_size
 
     @jax.jit
@@ -201,7 +206,7 @@ def run_explore(args) -> dict[str, float]:
     if args.skills:
         policies["z_prior_mode"] = _latent_policy(args.skills, task, mode=True)
         policies["z_prior_sampled"] = _latent_policy(args.skills, task, mode=False)
-    figures = {}
+    figures: dict[str, float] = {}
     for name, (policy, carry) in policies.items():
         r = explore(task, policy, carry, seed=1)
         print(f"{name:16s} up {r['seconds_up']:5.2f} s, travelled {r['travel_m']:5.2f} m")
@@ -225,7 +230,7 @@ VARIANTS = {
 
 def _curve(run: Path) -> list[tuple[float, float, float]]:
     """(wall_s, eval return per episode, eval episode length) of each evaluation row."""
-    out = []
+    out: list[tuple[float, float, float]] = []
     if not (run / "metrics.csv").exists():
         return out
     with open(run / "metrics.csv") as f:

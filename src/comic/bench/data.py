@@ -17,10 +17,11 @@ import os
 import platform
 import statistics
 import time
+from typing import Any
 
 import numpy as np
 
-from benchmarks.common import print_figures
+from comic.bench.common import print_figures
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -56,7 +57,7 @@ def source_foot_sliding(motion, dt: float = 0.03) -> float:
     return 100 * float(np.mean(slips)) if slips else 0.0
 
 
-def bench_data(workers: int = 2) -> dict[str, float]:
+def bench_data(workers: int = 2) -> dict[str, Any]:
     """Import + retarget all DeepMimic clips from scratch; print per-clip lines; return figures."""
     from comic.body import load_body
     from comic.mocap import datasets as DS
@@ -98,7 +99,7 @@ def bench_data(workers: int = 2) -> dict[str, float]:
         )
     frames = sum(c.num_frames for c, _ in built)
     reports = [c.report for c, _ in built]
-    figures = {
+    figures: dict[str, Any] = {
         "clips": len(built),
         "frames": frames,
         "workers": workers,

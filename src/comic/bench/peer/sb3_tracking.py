@@ -1,12 +1,12 @@
 """The usual recipe today: Stable-Baselines3 PPO on dm_control's `MultiClipMocapTracking`.
 
-Runs in the peer's own virtual environment (`benchmarks/peer/requirements.txt`), not comic's: it
+Runs in the peer's own virtual environment (`src/comic/bench/peer/requirements.txt`), not comic's: it
 imports nothing of comic. Trains for a wall-clock budget and evaluates the deterministic policy every
 `--eval-every` seconds of training time (evaluation time is not counted), writing one CSV row per
 evaluation: training seconds, env steps, tracking reward per step and normalised episode length from
 random starts (as in training), and the same from each clip's first frame (whole clips).
 
-    python benchmarks/peer/sb3_tracking.py --clips clips.h5 --seconds 3600 --out peer.csv
+    python src/comic/bench/peer/sb3_tracking.py --clips clips.h5 --seconds 3600 --out peer.csv
 """
 
 from __future__ import annotations

@@ -149,17 +149,16 @@ def policy_figures(run: str) -> dict[str, float]:
     """A run's mean policy on whole clips: the fraction of each clip tracked, per backend."""
     import dataclasses
 
-    from comic.agents.checkpoints import run_config
-    from comic.agents.evaluation import evaluate
-    from comic.tasks.tracking import build
+    from comic.agents.runs import evaluate, open_run
 
-    options = run_config(run).task
+    opened = open_run(run)
+    options = opened.config.task
     out: dict[str, float] = {}
     for name, noslip, backend in (("cpu", True, "cpu"), ("cpu_noslip_off", False, "cpu"),
                                   ("warp", True, "warp"), ("warp_noslip_off", False, "warp")):  # fmt: skip
         tracking = dataclasses.replace(options.tracking, noslip=noslip)
         opts = dataclasses.replace(options, tracking=tracking, backend=backend)
-        figs = evaluate(run, task=build(opts, 16))
+        figs = evaluate(run, task=opened.task(num_envs=16, options=opts))
         out[f"policy/{name}/clip_tracked"] = figs["clip/normalised_episode_length"]
     return out
 

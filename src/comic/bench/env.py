@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import print_figures
+from comic.bench.common import print_figures
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -257,13 +257,13 @@ def rss_per_env(data: str, small: int = 16, large: int = 256) -> float:
 
     code = (
         "import resource, sys; sys.path.insert(0, {root!r}); "
-        "from benchmarks.env import _targets, bench_library; "
+        "from comic.bench.env import _targets, bench_library; "
         "from comic.tasks.tracking import TrackingConfig, TrackingTask; "
         "t = TrackingTask(bench_library({data!r}), TrackingConfig(num_envs={n})); t.reset(0); "
         "[t.step(_targets(t)) for _ in range(5)]; "
         "print(int(open('/proc/self/statm').read().split()[1]) * resource.getpagesize())"
     )
-    root = str(Path(__file__).resolve().parents[1])
+    root = str(Path(__file__).resolve().parents[2])  # the directory holding this comic package
 
     def rss(n: int) -> int:
         run = subprocess.run(
@@ -275,6 +275,39 @@ def rss_per_env(data: str, small: int = 16, large: int = 256) -> float:
         return int(run.stdout.strip().splitlines()[-1])
 
     return (rss(large) - rss(small)) / (large - small)
+
+
+def _size_figures(
+    ours: dict, rates: dict, d: dict, control_steps: int, repeats: int
+) -> dict[str, float]:
+    """Each batch size's medians (printed as they come), and the warm-start trial at B=64."""
+    out: dict[str, float] = {}
+    for b, runner in ours.items():
+        med = {k: statistics.median(v) for k, v in rates[b].items()}
+        per_core = med["ours"] / runner.task.sim.batch.nthread / d["steps_per_s"]
+        ends = ours[b].ends / max(ours[b].steps, 1)
+        print(
+            f"ours B={b:>12}: {med['ours']:7.0f} steps/s | physics-only {med['physics']:7.0f} | "
+            f"ours/physics {med['ratio']:.2f} | per core vs dm_control {per_core:.1f}x | "
+            f"{ends:.3f} ends/step",
+            flush=True,
+        )
+        out[f"ours_B{b}_steps_per_s"] = med["ours"]
+        out[f"physics_B{b}_steps_per_s"] = med["physics"]
+        out[f"ours_over_physics_B{b}"] = med["ratio"]
+        out[f"ours_per_core_over_dm_control_B{b}"] = per_core
+    if "64" in ours:
+        for falling in (False, True):
+            warm, cold = bench_warmstart(ours["64"], max(8, control_steps // 64), repeats, falling)
+            case = "falling" if falling else "tracking"
+            print(
+                f"warm-start, B=64 physics, {case}: carried {warm:.0f} steps/s, disabled "
+                f"{cold:.0f} (carrying: {warm / cold:.2f}x the speed)",
+                flush=True,
+            )
+            out[f"physics_B64_{case}_warmstart_carried_steps_per_s"] = warm
+            out[f"physics_B64_{case}_warmstart_disabled_steps_per_s"] = cold
+    return out
 
 
 def bench_env(
@@ -337,31 +370,7 @@ def bench_env(
     out["dm_control_steps_per_s"] = d["steps_per_s"]
     out["dm_control_steps_per_s_excl_resets"] = d["steps_per_s_excl_resets"]
     out["dm_control_reset_ms"] = d["reset_ms"]
-    for b, runner in ours.items():
-        med = {k: statistics.median(v) for k, v in rates[b].items()}
-        per_core = med["ours"] / runner.task.sim.batch.nthread / d["steps_per_s"]
-        ends = ours[b].ends / max(ours[b].steps, 1)
-        print(
-            f"ours B={b:>12}: {med['ours']:7.0f} steps/s | physics-only {med['physics']:7.0f} | "
-            f"ours/physics {med['ratio']:.2f} | per core vs dm_control {per_core:.1f}x | "
-            f"{ends:.3f} ends/step",
-            flush=True,
-        )
-        out[f"ours_B{b}_steps_per_s"] = med["ours"]
-        out[f"physics_B{b}_steps_per_s"] = med["physics"]
-        out[f"ours_over_physics_B{b}"] = med["ratio"]
-        out[f"ours_per_core_over_dm_control_B{b}"] = per_core
-    if "64" in ours:
-        for falling in (False, True):
-            warm, cold = bench_warmstart(ours["64"], max(8, control_steps // 64), repeats, falling)
-            case = "falling" if falling else "tracking"
-            print(
-                f"warm-start, B=64 physics, {case}: carried {warm:.0f} steps/s, disabled "
-                f"{cold:.0f} (carrying: {warm / cold:.2f}x the speed)",
-                flush=True,
-            )
-            out[f"physics_B64_{case}_warmstart_carried_steps_per_s"] = warm
-            out[f"physics_B64_{case}_warmstart_disabled_steps_per_s"] = cold
+    out |= _size_figures(ours, rates, d, control_steps, repeats)
     out["state_bytes_per_env"] = any_task.sim.memory_bytes()
     del ours
     out["rss_bytes_per_env"] = rss_per_env(data)

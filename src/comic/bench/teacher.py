@@ -2,7 +2,7 @@
 
 Each teacher (`TrackingConfig` teacher_lookahead, teacher_kp, teacher_kd) drives the tracking task
 on the bundled deepmimic clips: every clip once from its first frame (whole clips) and 32 episodes
-from random starts, the figures of the learning benchmark (`benchmarks.learning.FIGURES`). The
+from random starts, the figures of the learning benchmark (`comic.bench.learning.FIGURES`). The
 open-loop teacher (1, 0, 0) is the baseline of the printed ratios.
 
     comic bench teacher                       # the default grid, about a minute on one core
@@ -21,11 +21,12 @@ than the stance foot's with the floor.
 from __future__ import annotations
 
 import argparse
+from typing import Any
 
 import numpy as np
 
-from benchmarks.common import print_figures
-from benchmarks.learning import FIGURES, teacher_figures
+from comic.bench.common import print_figures
+from comic.bench.learning import FIGURES, teacher_figures
 
 GRID = ("1,0,0", "1,0.5,0", "2,0.5,0", "2,1,0", "2,0.5,1", "2,1,1", "2,1,2", "3,1,1")
 """lookahead,kp,kd of the default sweep; (2, 1, 1) is `TrackingConfig`'s default."""
@@ -56,7 +57,8 @@ def trace(clip: str, data: str, hold_start_pose: bool = False) -> dict[str, floa
     from comic.mocap.data import open_library
     from comic.mocap.rotations import quat_to_rotvec
     from comic.tasks.rewards import quat_diff
-    from comic.tasks.tracking import TrackingConfig, TrackingTask, whole_clip_task
+    from comic.tasks.tracking import TrackingConfig, TrackingTask
+    from comic.tasks.tracking_entry import whole_clip_task
 
     config = TrackingConfig(
         num_envs=1, nthread=1, reference_action=True, hold_start_pose=hold_start_pose
@@ -122,7 +124,9 @@ def main() -> None:
         print_figures(trace(args.trace, args.data, args.hold_start_pose))
         return
     held = {"hold_start_pose": True} if args.hold_start_pose else {}
-    teachers = [(t, parse_teacher(t) | held) for t in args.teachers]
+    teachers: list[tuple[str, dict[str, Any]]] = [
+        (t, parse_teacher(t) | held) for t in args.teachers
+    ]
     print(f"{'teacher':>12} " + " ".join(f"{name:>24}" for name, _ in FIGURES))
     out: dict[str, float] = {}
     base = None

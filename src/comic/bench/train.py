@@ -8,7 +8,7 @@ step), policy inference and learning. Side by side in the same run: physics alon
 stepped with random actions, no networks), so the ratio says what the agent costs on top; and the
 run without the imitation teacher (`--imitation 0`), for what the teacher costs.
 
-    comic bench train            # or: python -m benchmarks.train --steps 61440 --repeats 3
+    comic bench train            # or: python -m comic.bench.train --steps 61440 --repeats 3
     comic bench train --against REV   # this checkout against git revision REV, side by side
 
 `--against REV` runs the default configuration of this checkout and of REV (checked out into a
@@ -28,10 +28,11 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from benchmarks.common import print_figures
+from comic.bench.common import print_figures
 
 
 def physics_only(num_envs: int, steps: int) -> float:
@@ -59,7 +60,7 @@ def bench_train(steps: int = 61440, num_envs: int = 64, unroll: int | None = Non
     unroll = unroll or TrainConfig.unroll_length
     updates = max(steps // (num_envs * unroll) // 5, 1) * 5
     with tempfile.TemporaryDirectory() as d:
-        config = TrainConfig(
+        config: TrainConfig[Any] = TrainConfig(
             vmpo=VMPOConfig(**vmpo),
             num_envs=num_envs,
             unroll_length=unroll,
@@ -80,23 +81,40 @@ def bench_train(steps: int = 61440, num_envs: int = 64, unroll: int | None = Non
     return {"steps_per_s": statistics.median(sps), "wall_s": wall, **{f"{k}_frac": v for k, v in frac.items()}}  # fmt: skip
 
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
+"""The checkout this module lies in (src/comic/bench/train.py), when it lies in one."""
 
 _IN_CHECKOUT = """
-import json, sys
+import importlib, json, sys
 sys.path[:0] = [sys.argv[1] + "/src", sys.argv[1]]
-from benchmarks.train import bench_train
+bench_train = importlib.import_module(sys.argv[4]).bench_train
 r = bench_train(int(sys.argv[2]), int(sys.argv[3]))
 import comic
 assert comic.__file__.startswith(sys.argv[1]), comic.__file__
 print(json.dumps(r))
 """
 
+LAYOUTS = (
+    ("src/comic/bench/train.py", "comic.bench.train"),
+    ("benchmarks/train.py", "benchmarks.train"),
+)
+"""Where a revision keeps this benchmark, and its module: src/comic/bench/ since the benchmarks
+became part of the package, benchmarks/ at the repository root before."""
+
+
+def train_module(checkout: Path) -> str:
+    """The module of this benchmark in `checkout`, by which of the layouts' files it has."""
+    for path, module in LAYOUTS:
+        if (checkout / path).is_file():
+            return module
+    raise SystemExit(f"error: {checkout} has neither {' nor '.join(p for p, _ in LAYOUTS)}")
+
 
 def bench_checkout(checkout: Path, steps: int, num_envs: int) -> dict:
     """`bench_train` of the code in `checkout`, in a fresh process."""
+    module = train_module(checkout)
     out = subprocess.run(
-        [sys.executable, "-c", _IN_CHECKOUT, str(checkout), str(steps), str(num_envs)],
+        [sys.executable, "-c", _IN_CHECKOUT, str(checkout), str(steps), str(num_envs), module],
         capture_output=True, text=True, check=True, cwd=checkout,
         env={**os.environ, "PYTHONPATH": ""},
     )  # fmt: skip
@@ -105,6 +123,10 @@ def bench_checkout(checkout: Path, steps: int, num_envs: int) -> dict:
 
 def versus(rev: str, steps: int, num_envs: int, repeats: int) -> dict:
     """This checkout against git revision `rev`: rounds of (ours, theirs), fresh processes."""
+    if not (ROOT / ".git").exists() or not (ROOT / LAYOUTS[0][0]).is_file():
+        raise SystemExit(
+            f"error: --against runs from a git checkout of comic; {__file__} is not in one"
+        )
     with tempfile.TemporaryDirectory() as d:
         theirs = Path(d) / "rev"
         subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(theirs), rev],

@@ -22,7 +22,7 @@ import argparse
 import time
 from pathlib import Path
 
-from benchmarks.common import print_figures
+from comic.bench.common import print_figures
 
 
 def run(config, label: str) -> dict:

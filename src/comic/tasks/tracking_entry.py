@@ -1,0 +1,67 @@
+"""The tracking task as a training run names it: built on either backend, and its evaluations.
+
+`comic.tasks.tracking` holds the task on the CPU (`TrackingTask`), its options and a run's options
+(`TrackingTaskConfig`); `comic.tasks.tracking_warp` its twin on a device (`WarpTrackingTask`), built
+from the CPU task. This module sits above both: `build` picks the backend a run asks for (importing
+the warp twin only then), and it registers the task (`comic.tasks.registry.MODULES`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from comic.errors import ClipError
+from comic.mocap.data import open_library
+from comic.mocap.library import ClipLibrary
+from comic.sim import mjwarp
+from comic.tasks import registry
+from comic.tasks.tracking import TrackingConfig, TrackingTask, TrackingTaskConfig
+
+
+def build(options: TrackingTaskConfig, num_envs: int, learner_groups: bool = False) -> TrackingTask:
+    """The tracking task of a run: `num_envs` environments; `learner_groups` adds the teacher."""
+    library = open_library(options.data, options.subset)
+    config = dataclasses.replace(
+        options.tracking, num_envs=num_envs, reference_action=learner_groups
+    )
+    if options.backend == "warp":
+        mjwarp.require("--backend warp")
+    try:
+        return _task(library, config, options.backend)
+    except ClipError as e:  # say which option gave the clips
+        raise ClipError(f"--data {options.data}", e.problem) from None
+
+
+def _task(library: ClipLibrary, config: TrackingConfig, backend: str) -> TrackingTask:
+    if backend == "warp":
+        from comic.tasks.tracking_warp import WarpTrackingTask
+
+        return WarpTrackingTask(library, config)  # type: ignore[return-value]
+    return TrackingTask(library, config)
+
+
+def whole_clip_task(task: TrackingTask) -> TrackingTask:
+    """A copy of a tracking task whose episodes start at each clip's first frame, one environment
+    per clip (`TrackingConfig.start_at_clip_start`), on the same backend."""
+    n = task.usable_clips.size
+    config = dataclasses.replace(task.config, num_envs=n, start_at_clip_start=True)
+    return _task(task.library, config, getattr(task, "backend", "cpu"))
+
+
+def whole_clip_evaluation(task: TrackingTask) -> list[registry.Evaluation]:
+    """Every clip once from its first frame ('clip/...'): there the normalised episode length is
+    the fraction of the whole clip tracked (from random starts even an untrained policy scores
+    about 0.5); environment i tracks the i-th usable clip."""
+    names = tuple(task.library.names[c] for c in task.usable_clips)
+    return [registry.Evaluation("clip/", whole_clip_task(task), names)]
+
+
+registry.register(
+    registry.TaskEntry(
+        "tracking",
+        TrackingTaskConfig,
+        build,
+        whole_clip_evaluation,
+        teacher=True,  # type: ignore[arg-type]
+    )
+)
