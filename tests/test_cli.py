@@ -80,8 +80,10 @@ def test_bench_usage_and_unknown_benchmark(capsys):
     assert (
         e.value.code == 2 and "data,env,train,learning,teacher,planner" in capsys.readouterr().out
     )
-    with pytest.raises(SystemExit, match="unknown benchmark 'nope'"):
+    with pytest.raises(SystemExit) as e:
         main(["bench", "nope"])
+    assert e.value.code == 1
+    assert "error: comic bench nope: no such benchmark" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("name", cli.BENCHMARKS)

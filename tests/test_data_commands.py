@@ -125,6 +125,41 @@ def test_fps_only_for_asf_amc(capsys, tmp_path):
     assert "--fps" in line and "bvh files state it" in line
 
 
+@pytest.mark.parametrize("fps", ["0.001", "0", "inf", "nan", "5000", "-120"])
+def test_fps_outside_capture_rates_is_one_option_error(capsys, tmp_path, fps):
+    """--fps 0.001 imported without end, --fps inf divided by zero: each a line, exit status 2."""
+    asf, amc = CMU / "backflip.asf", CMU / "backflip.amc"
+    with pytest.raises(SystemExit) as e:
+        main(["data", "import", "asf_amc", str(asf), str(amc), "--out", str(tmp_path / "o"),
+              f"--fps={fps}"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and err.startswith(f"error: --fps {float(fps)}: must be within "
+                                                "1..1000 frames per second\n"), err  # fmt: skip
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("dt", ["0", "1e-09", "5"])
+def test_dt_outside_frame_times_is_one_option_error(capsys, tmp_path, dt):
+    with pytest.raises(SystemExit) as e:
+        main(["data", "import", "bvh", str(RUN), "--out", str(tmp_path), f"--dt={dt}"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and err == (
+        f"error: --dt {float(dt)}: must be within 0.001..1 seconds per frame\n"
+    )
+
+
+def test_a_wrong_joint_map_file_is_one_line_naming_file_and_keypoint(capsys, tmp_path):
+    """The issue's case: `lknee` sent to `Hips` imported with every report figure in bounds."""
+    from comic.mocap.bvh import KEYPOINT_JOINTS
+
+    kps = {k: v[0] for k, v in KEYPOINT_JOINTS.items()}
+    jmap = tmp_path / "map.json"
+    jmap.write_text(json.dumps({**kps, "chest": "Neck1", "lknee": "Hips"}))
+    line = fails(capsys, "data", "import", "bvh", RUN, "--out", tmp_path, "--joint-map", jmap)
+    assert line.startswith(f"error: {RUN}: joint map: keypoint 'lknee' is joint 'Hips'"), line
+    assert not list(tmp_path.glob("*.npz"))
+
+
 def test_deepmimic_root_far_away_names_file_frame_field(capsys, tmp_path):
     from comic.mocap import deepmimic as D
 

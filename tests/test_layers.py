@@ -1,5 +1,6 @@
-"""The house's layers: src/comic's imports (those inside functions too) form no circle, and no
-module imports from a layer above its own. Only imports under `if TYPE_CHECKING:` are exempt.
+"""The house's layers and sizes: src/comic's imports (those inside functions too) form no
+circle, and no module imports from a layer above its own (only imports under `if TYPE_CHECKING:`
+are exempt); no file or function grows past what a reader takes in at once.
 
     body, errors, arrays  <-  mocap  <-  sim  <-  tasks  <-  agents  <-  viz
         <-  experts, skills, data_commands  <-  bench, cli
@@ -132,3 +133,22 @@ def test_the_check_finds_a_circle_and_an_upward_import():
     graph = {"comic.tasks.a": {"comic.viz.b"}, "comic.viz.b": {"comic.tasks.a"}}
     assert circles(graph) == [["comic.tasks.a", "comic.viz.b"]]
     assert layer("comic.tasks.a") < layer("comic.viz.b")
+
+
+MAX_FILE_LINES = 600
+MAX_FUNCTION_LINES = 80
+
+
+def test_files_and_functions_stay_small():
+    """No file in src over 600 lines and no function over 80: a reader sees a unit at once."""
+    too_long = []
+    for module, path in sorted(modules().items()):
+        text = path.read_text()
+        if text.count("\n") > MAX_FILE_LINES:
+            too_long.append(f"{module}: {text.count(chr(10))} lines")
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                length = node.end_lineno - node.lineno + 1  # type: ignore[operator]
+                if length > MAX_FUNCTION_LINES:
+                    too_long.append(f"{module}.{node.name}: {length} lines")
+    assert too_long == []

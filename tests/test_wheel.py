@@ -111,7 +111,7 @@ def test_the_installed_wheel_runs_bench_and_eval_outside_the_checkout(installed)
     assert "error:" not in bench.stdout + bench.stderr
 
     against = _run([comic, "bench", "train", "--against", "HEAD"], work, env)
-    assert against.returncode == 1 and "--against runs from a git checkout" in against.stderr
+    assert against.returncode == 1 and "runs from a git checkout of comic" in against.stderr
 
     ev = _check(_run([comic, "eval", "pretrained", "--num-envs", "2", "--no-per-clip"], work, env))
     figures = json.loads(ev.stdout.strip().splitlines()[-1])

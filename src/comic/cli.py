@@ -23,8 +23,12 @@ def run_benchmark(name: str, args: list[str]) -> None:
     """`comic bench NAME [ARGS]`: run the benchmark `comic.bench.NAME` with ARGS as its argv."""
     import importlib
 
+    from comic.errors import UserError
+
     if name not in BENCHMARKS:
-        raise SystemExit(f"error: unknown benchmark {name!r}; benchmarks: {', '.join(BENCHMARKS)}")
+        raise UserError(
+            f"comic bench {name}", f"no such benchmark; benchmarks: {', '.join(BENCHMARKS)}"
+        )
     sys.argv = [f"comic bench {name}", *args]
     importlib.import_module(f"comic.bench.{name}").main()
 
@@ -66,8 +70,11 @@ def render(
     """
     from pathlib import Path
 
-    from comic.errors import UserError, check_output_dir, check_output_file
+    from comic.errors import OptionError, UserError, check_output_dir, check_output_file
 
+    for name, pixels in (("width", width), ("height", height)):
+        if not 16 <= pixels <= 4096:  # MuJoCo's offscreen buffer, and a memory a frame fits in
+            raise OptionError(name, pixels, "must be 16..4096 pixels")
     if experts is not None:
         if playback is not None or run is not None or checkpoint is not None:
             raise UserError("--experts", "renders the set's experts: no --playback or --run")
@@ -121,7 +128,7 @@ def view(
         save: Write the shown track to this file instead of serving: .html (one page that plays
             offline) or .viser (viser's recording format).
         live: With a run, follow its training: re-roll when a newer checkpoint appears.
-        port: Port on 127.0.0.1 to serve on (the next free one if it is taken).
+        port: Port on 127.0.0.1 to serve on, 1..65535 (the next free one if it is taken).
     """
     from comic.viz.viewer import view_command
 

@@ -15,11 +15,12 @@ from typing import Annotated, Literal
 import tyro
 
 from comic.body import DEFAULT_VERSION, Body, load_body
-from comic.errors import ClipError, check_output_dir, check_output_file
+from comic.errors import ClipError, OptionError, check_output_dir, check_output_file
 from comic.mocap.cleanup import Cleanup, parse_frame_range
 from comic.mocap.clip import CLIP_SUFFIX, FRAME_TIME, Clip, save_clip
 from comic.mocap.data import DEFAULT_DATA, open_clip, open_library
 from comic.mocap.library import ClipLibrary
+from comic.mocap.limits import fps_problem
 from comic.mocap.report import bounds_summary, format_report, out_of_bounds
 
 Format = Literal["dm_control", "deepmimic", "asf_amc", "bvh"]
@@ -168,6 +169,10 @@ class _ImportOptions:
         return Cleanup(frames=frames, keep_rest_pose=self.keep_rest_pose)
 
 
+MIN_DT, MAX_DT = 0.001, 1.0
+"""The frame times (`--dt`) clips are resampled to, seconds: 1000 to 1 frames per second."""
+
+
 def _import_all(paths: tuple[Path, ...], o: _ImportOptions) -> list[tuple[Path, Clip]]:
     """(input file, clip) for every clip of every input, in order."""
     if not paths:
@@ -176,8 +181,10 @@ def _import_all(paths: tuple[Path, ...], o: _ImportOptions) -> list[tuple[Path, 
         raise ClipError("--fps", f"only asf_amc files lack a frame rate; {o.format} files state it")
     if o.joint_map is not None and o.format not in ("bvh", "asf_amc"):
         raise ClipError("--joint-map", f"only bvh and asf_amc files name joints, not {o.format}")
-    if not (o.dt > 0):
-        raise ClipError("--dt", f"the frame time must be positive, got {o.dt}")
+    if o.fps is not None and fps_problem(o.fps):
+        raise OptionError("fps", o.fps, fps_problem(o.fps) or "")
+    if not (MIN_DT <= o.dt <= MAX_DT):  # False for NaN
+        raise OptionError("dt", o.dt, f"must be within {MIN_DT:g}..{MAX_DT:g} seconds per frame")
     if o.loop_seconds is not None and o.format != "deepmimic":
         raise ClipError(
             "--loop-seconds", f"only deepmimic files mark cyclic motions, not {o.format}"
@@ -210,8 +217,6 @@ def _import_all(paths: tuple[Path, ...], o: _ImportOptions) -> list[tuple[Path, 
     if len(paths) % 2:
         raise ClipError(paths[-1], "asf_amc takes pairs of files: skeleton.asf motion.amc")
     fps = CMU_FPS if o.fps is None else o.fps
-    if not (fps > 0):
-        raise ClipError("--fps", f"the frame rate must be positive, got {fps}")
     return [
         (amc, import_asf_amc(asf, amc, o.body, o.dt, fps, joint_map=joint_map, cleanup=cleanup))
         for asf, amc in zip(paths[::2], paths[1::2], strict=True)

@@ -12,6 +12,7 @@ import pytest
 from comic.agents import actor as ac
 from comic.agents import checkpoints as ckpt
 from comic.agents import evaluation as ev
+from comic.agents import runs
 from comic.agents import train as tr
 from comic.agents.config import TrainConfig
 from comic.agents.networks import ARCHITECTURES, NetworkConfig, make_networks
@@ -183,7 +184,7 @@ def test_rollout_clips_are_the_whole_clip_evaluation_clip_by_clip(
         assert r.max_length == clip.num_frames - 5 - 1  # the last 5 frames are only references
         assert 0.0 < r.tracked <= 1.0
         assert r.terminated == (n < r.max_length)
-    per_clip = ev.evaluate(run, task=eval_task, per_clip=True)
+    per_clip = runs.evaluate(run, task=eval_task, per_clip=True)
     for r in rollouts:
         assert per_clip[f"clip/{r.clip}/tracked"] == r.tracked
         assert per_clip[f"clip/{r.clip}/reward_per_step"] == pytest.approx(r.reward.mean())

@@ -12,7 +12,7 @@ import pytest
 
 from comic.agents import actor as ac
 from comic.agents import checkpoints as ckpt
-from comic.agents import commands
+from comic.agents import commands, runs
 from comic.agents import evaluation as ev
 from comic.agents import train as tr
 from comic.agents.config import TrainConfig, config_from_dict, config_to_dict
@@ -164,7 +164,7 @@ def test_checkpoint_round_trip_and_evaluate(tmp_path, capsys):
     direct = ev.evaluate_policy(
         nets, ck["train_state"].params, ck["train_state"].obs_stats, task, seed=5
     )
-    via_run = ev.evaluate(run, seed=5)
+    via_run = runs.evaluate(run, seed=5)
     assert via_run["env_steps"] == 128
     for k, v in direct.items():
         assert via_run[k] == pytest.approx(v), k

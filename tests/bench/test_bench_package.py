@@ -8,6 +8,8 @@ import sys
 
 import pytest
 
+from comic.errors import UserError
+
 
 def test_every_module_of_the_package_but_common_is_a_benchmark_of_the_cli():
     import comic.bench
@@ -31,7 +33,5 @@ def test_against_finds_the_benchmark_in_either_layout(tmp_path):
     (old / "benchmarks").mkdir(parents=True)
     (old / "benchmarks" / "train.py").write_text("")
     assert train_module(old) == "benchmarks.train"  # revisions before the benchmarks moved
-    with pytest.raises(
-        SystemExit, match="neither src/comic/bench/train.py nor benchmarks/train.py"
-    ):
+    with pytest.raises(UserError, match="neither src/comic/bench/train.py nor benchmarks/train.py"):
         train_module(tmp_path)

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from comic.bench.learning import OUR_COLUMNS, PEER_COLUMNS, read_rows, summary
+from comic.errors import UserError
 
 
 def test_read_rows_keeps_evaluation_rows_in_figure_order(tmp_path):
@@ -56,7 +57,7 @@ def test_teacher_sweep_parses_its_option():
     }
     assert all(parse_teacher(t) for t in GRID)
     for bad in ("2,1", "2,1,1,1", "x,1,1", "1.5,0,0"):
-        with pytest.raises(SystemExit, match=f"--teachers '{bad}'"):
+        with pytest.raises(UserError, match=f"--teachers '{bad}'"):
             parse_teacher(bad)
 
 
@@ -64,7 +65,7 @@ def test_replot_needs_a_finished_run(tmp_path):
     from comic.bench.learning import main
 
     (tmp_path / "ours").mkdir()
-    with pytest.raises(SystemExit, match="metrics.csv is missing"):
+    with pytest.raises(UserError, match="metrics.csv: is missing"):
         main(["--replot", "--out", str(tmp_path)])
 
 

@@ -17,6 +17,7 @@ from the file; the learner and actor state get their structure from a template o
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -28,11 +29,11 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import msgpack
 import numpy as np
 from flax import serialization
 from tyro.conf import Positional
 
+from comic.agents.checkpoint_checks import check_contents, check_task_indices, option_differences
 from comic.agents.config import TrainConfig, config_from_dict, config_to_dict
 from comic.errors import CheckpointError, RunError, RunExistsError, UserError
 from comic.tasks.types import BatchedTask
@@ -62,14 +63,20 @@ actors may be others); any other difference is an error, and so is a resume that
 between one process and Ray (their checkpoints hold different actor state)."""
 
 
-def atomic_write(path: Path, data: bytes) -> None:
-    """Write `path` whole or not at all (a temporary file, then a rename)."""
+def atomic_write(path: Path, data: bytes, note: str = "") -> None:
+    """Write `path` whole or not at all (a temporary file, then a rename); a failed write (a full
+    disk, no permission) is a `UserError` naming the file (with `note` added), the file as it was."""
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+        raise UserError(path, f"cannot write it ({e.strerror or e}){note}") from None
 
 
 LOCK = ".lock"
@@ -199,8 +206,11 @@ def restore_tree(template: Any, state: Any, what: str, check_dtype: bool = True)
 
 
 def write_checkpoint_file(path: Path, tree: dict[str, Any]) -> None:
+    """Write checkpoint `path` whole or not at all; a failed write (a full disk, no permission)
+    is a `UserError` naming the file, with the checkpoints written before it intact."""
     body = serialization.msgpack_serialize(plain(tree))
-    atomic_write(path, MAGIC + hashlib.sha256(body).digest() + body)
+    note = "; the checkpoints written before it are intact"
+    atomic_write(path, MAGIC + hashlib.sha256(body).digest() + body, note)
 
 
 def read_checkpoint_file(path: str | Path) -> dict[str, Any]:
@@ -219,6 +229,8 @@ def read_checkpoint_file(path: str | Path) -> dict[str, Any]:
         raise CheckpointError(path, "no such checkpoint file") from None
     except IsADirectoryError:
         raise CheckpointError(path, "a directory, not a checkpoint file") from None
+    except OSError as e:
+        raise CheckpointError(path, f"cannot read it ({e.strerror or e})") from None
     head, digest, body = (
         data[: len(MAGIC)],
         data[len(MAGIC) : len(MAGIC) + 32],
@@ -229,19 +241,30 @@ def read_checkpoint_file(path: str | Path) -> dict[str, Any]:
     if hashlib.sha256(body).digest() != digest:
         raise CheckpointError(path, f"truncated or corrupt ({len(data)} bytes; checksum mismatch)")
     try:
-        tree = serialization.msgpack_restore(body)
-    except (ValueError, TypeError, msgpack.UnpackException) as e:
-        raise CheckpointError(path, f"corrupt ({e})") from None
+        tree = unplain(serialization.msgpack_restore(body))
+    except Exception as e:  # whatever a crafted body makes the decoder raise (deep nesting...)
+        raise CheckpointError(path, f"corrupt ({type(e).__name__}: {str(e)[:200]})") from None
     if not isinstance(tree, dict) or not {"train_state", "env_steps"} <= set(tree):
         raise CheckpointError(path, "holds no learner state")
-    return unplain(tree)
+    try:
+        check_contents(tree, path)
+    except RecursionError:
+        raise CheckpointError(path, "corrupt (nested too deep)") from None
+    return tree
 
 
 def _header_problem(data: bytes) -> str:
     """Why a file's first bytes are not this format's header."""
     if not data.startswith(HEADER):
         return "not a comic checkpoint (its first bytes are not the header)"
-    version = data[len(HEADER) : len(HEADER) + 12].split(b"\n")[0].decode(errors="replace")
+    line = data[len(HEADER) : len(HEADER) + 12].split(b"\n")[0]
+    if not line.isdigit() or int(line) == FORMAT:
+        return (
+            f"its header line is damaged ({(HEADER + line)!r}): the file was changed after it was "
+            "written (a copy in text mode turns its line end into CRLF); copy it again in binary "
+            "mode, or resume from an earlier checkpoint"
+        )
+    version = line.decode()
     return (
         f"checkpoint format {version}, and this comic reads format {FORMAT} only "
         "(written by another version of comic: use that version, or retrain)"
@@ -354,6 +377,7 @@ def restore_task(task: BatchedTask, snapshot: Any) -> bool:
     kind, data = snapshot
     if kind != "state" or not hasattr(task, "set_state"):
         return False
+    check_task_indices(task, data)
     task.set_state(data)
     return True
 
@@ -373,7 +397,7 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         ck["train_state"] = TrainState(**{**ts, "obs_stats": ObsStats(**ts["obs_stats"])})
         ck["tasks"] = {n: tuple(s) for n, s in ck.get("tasks", {}).items()}
         ck["path"] = str(path)
-    except (TypeError, KeyError, AttributeError) as e:
+    except (TypeError, KeyError, AttributeError, ValueError) as e:
         raise CheckpointError(path, f"holds no learner state of this comic ({e!r})") from None
     return ck
 
@@ -449,11 +473,14 @@ def check_run_dir(run_dir: Path, config: TrainConfig, resume: bool) -> None:
         if not has_config:
             raise RunError(f"--resume {run_dir}", "no run there to resume (no config.json)")
         a, b = config_to_dict(run_config(run_dir)), config_to_dict(config)
-        diff = sorted(k for k in a if k not in RUN_CONTROL_FIELDS and a[k] != b[k])
+        keys = [k for k in a if k not in RUN_CONTROL_FIELDS]
+        diff = option_differences({k: a[k] for k in keys}, {k: b.get(k) for k in keys})
         if diff:
             raise RunError(
-                f"--resume {run_dir}", f"options differ from the run's config.json in {diff}"
-            )
+                f"--resume {run_dir}",
+                "options differ from the run's config.json: " + "; ".join(diff)
+                + " (resume with the run's own options, or start a new --run-dir)",
+            )  # fmt: skip
         was, now = a["cluster"]["ray"], b["cluster"]["ray"]
         if (was is None) != (now is None):
             raise RunError(

@@ -26,13 +26,21 @@ from comic.tasks import registry
 
 T = TypeVar("T")
 
-CONFIG_VERSION = 7
+CONFIG_VERSION = 8
 """The format of config.json: 1 (no 'version' key) before tasks had a registry, 2 since, 3 since
 tracking's `start_priority`, 4 since the cluster options (`--ray`), 5 since the walker's
 `hold_start_pose`, 6 since the learner's `value_learning_rate`, `kl_guard` and `min_alpha`, 7
-since `init_from`. A config of an earlier version gives each field added since the value that
+since `init_from`, 8 since tracking's `experts`. A config of an earlier version gives each field added since the value that
 reproduces the behaviour of the comic that wrote it: its default, except `kl_guard`, 0 (no guard)
 there."""
+
+
+MAX_ENVS = 4096
+"""The most environments a run (or its evaluation) steps together on the CPU backends: each
+takes a MuJoCo model's data, observation and trajectory rows (about 1 MB at the default
+unroll), so a mistyped --num-envs 100000 would grow until the system kills the process."""
+MAX_WARP_ENVS = 65536
+"""... and on the GPU (`--backend warp`), whose worlds share one device's memory."""
 
 
 def _default_task_options() -> Any:
@@ -153,6 +161,10 @@ class TrainConfig(Generic[T]):
         ):
             if getattr(self, name) < 1:
                 raise OptionError(name, getattr(self, name), "must be >= 1")
+        most = MAX_WARP_ENVS if getattr(self.task, "backend", "cpu") == "warp" else MAX_ENVS
+        for name in ("num_envs", "eval_envs"):
+            if getattr(self, name) > most:
+                raise OptionError(name, getattr(self, name), f"must be at most {most}")
         if self.seed < 0:
             raise OptionError("seed", self.seed, "must be >= 0")
         if self.eval_every_steps < 0:

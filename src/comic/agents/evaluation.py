@@ -101,7 +101,13 @@ class Episodes:
 
 def run_episodes(task: BatchedTask, act: Policy, seed: int, max_steps: int = 100_000) -> Episodes:
     """Run `act(obs, first) -> action [B, A]` (flattened observation groups; first [B]: the
-    observation starts an episode) for one episode per environment, from `task.reset(seed)`."""
+    observation starts an episode) for one episode per environment, from `task.reset(seed)`.
+
+    An action row that is not finite (NaN or inf: a diverged policy) is a fault, never tracking:
+    its episode ends there as terminated, that step not counted (no length, no reward: the task
+    steps that row with a zero action, which nothing reads), and its normalised length is the
+    steps it lasted before over the longest it could have been then (the task's
+    info['max_episode_length'] at that state): a policy of NaN parameters scores 0."""
     shapes = obs_shapes(task)
     b = task.num_envs
     ts = task.reset(seed)
@@ -116,6 +122,14 @@ def run_episodes(task: BatchedTask, act: Policy, seed: int, max_steps: int = 100
     steps = 0
     while active.any() and steps < max_steps:
         action = act(flatten_obs(ts.obs, shapes), first)
+        broken = active & ~np.isfinite(np.reshape(action, (b, -1))).all(axis=1)
+        if broken.any():
+            bound = ts.info.get("max_episode_length")
+            if bound is not None:
+                bound = np.maximum(np.asarray(bound, np.float64)[broken], 1.0)
+                norm_len[broken] = np.minimum(length[broken] / bound, 1.0)
+            active &= ~broken
+            action = np.where(broken[:, None], 0.0, np.reshape(action, (b, -1)))
         ts = task.step(np.clip(action, -1.0, 1.0))
         steps += 1
         length += active

@@ -42,6 +42,7 @@ from comic.agents.actor import (
     make_actor,
     restore_actor,
 )
+from comic.agents.checkpoint_checks import check_contents
 from comic.agents.checkpoints import (
     SKILLS_KIND,
     atomic_write,
@@ -70,7 +71,14 @@ from comic.agents.metrics import (
     window_row,
 )
 from comic.agents.networks import Networks, Params, param_counts
-from comic.agents.runs import build_tasks, resolve, source_checkpoint
+from comic.agents.runs import (
+    PRETRAINED,
+    SHIPPED_DIR,
+    build_tasks,
+    is_pretrained,
+    resolve,
+    source_checkpoint,
+)
 from comic.agents.spec import AgentSpec, ObsStats, init_obs_stats, spec_from_tasks, stats_key
 from comic.agents.vmpo import TrainState
 from comic.errors import CheckpointError, RunError, RunExistsError
@@ -184,11 +192,14 @@ def _restore_learner(
     state = restore_tree(template, serialization.to_state_dict(ck["train_state"]), what)
     state = jax.tree_util.tree_map(jnp.asarray, state)
     try:
+        check_contents({**ck, "train_state": {"params": {}}}, what)  # counters in range
         window = window_from(ck["window"])
         progress = Progress(
             ck["env_steps"], ck["updates"], ck["csv_rows"], ck["wall_s"], ck["next_eval"], window
         )
-    except (KeyError, TypeError, ValueError) as e:
+    except CheckpointError:
+        raise
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
         raise CheckpointError(what, f"unreadable counters ({e!r})") from None
     return state, progress
 
@@ -248,6 +259,13 @@ def train(
     `num_envs` summing to `config.num_envs`), each with its own high level and value. With
     `config.cluster.ray` the actors are Ray actors that build their tasks from the config."""
     run_dir = Path(config.run_dir)
+    shipped = (SHIPPED_DIR / PRETRAINED).resolve()
+    if is_pretrained(config.run_dir) or run_dir.resolve() == shipped:
+        raise RunError(
+            f"{'--resume' if resume else '--run-dir'} {config.run_dir}",
+            "names the shipped skills, which are read-only: train into another directory (start "
+            "from them with --init-from pretrained; ./pretrained is a directory of that name)",
+        )
     if run_dir.is_dir():  # a live run holds it (a fresh one is held once it starts)
         check_not_held(run_dir, "--resume" if resume else "--run-dir")
     check_run_dir(run_dir, config, resume)

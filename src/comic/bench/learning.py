@@ -29,6 +29,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from comic.errors import UserError
+
 HERE = Path(__file__).resolve().parent
 
 
@@ -214,7 +216,7 @@ def main(argv: list[str] | None = None) -> None:
 
     out.mkdir(parents=True, exist_ok=True)
     if (out / "ours").exists():
-        raise SystemExit(f"error: {out / 'ours'} exists: choose another --out")
+        raise UserError(f"--out {out}", f"{out / 'ours'} exists: choose another --out")
     from comic.body import load_body
     from comic.mocap.data import open_library
     from comic.mocap.dm_control_h5 import export_h5
@@ -254,7 +256,7 @@ def report(out: Path, seed: int, planner: bool = False) -> None:
     with `planner`, `comic bench planner`'s mean over the clips, about 7 minutes)."""
     for path in (out / "ours" / "metrics.csv", out / "peer.csv"):
         if not path.exists():
-            raise SystemExit(f"error: {path} is missing: {out} holds no finished benchmark run")
+            raise UserError(path, f"is missing: {out} holds no finished benchmark run")
     ours = read_rows(out / "ours" / "metrics.csv", OUR_COLUMNS)
     peer = read_rows(out / "peer.csv", PEER_COLUMNS)
     teacher = teacher_figures(seed)

@@ -13,6 +13,7 @@ import csv
 from pathlib import Path
 
 from comic.bench.common import print_figures
+from comic.errors import UserError
 
 FIGURES = (
     ("eval/clip/normalised_episode_length", "fraction of each clip tracked, whole clips"),
@@ -69,7 +70,7 @@ def main(argv: list[str] | None = None) -> None:
         run, _, label = spec.partition("=")
         rows = read_evaluations(Path(run))
         if not rows:
-            raise SystemExit(f"error: {run}: no evaluation in its metrics.csv yet")
+            raise UserError(run, "no evaluation in its metrics.csv yet")
         curves[label or Path(run).name] = rows
     plot(curves, args.out, tuple(args.goals))
     print(f"wrote {args.out}")

@@ -27,6 +27,7 @@ import numpy as np
 
 from comic.bench.common import print_figures
 from comic.bench.learning import FIGURES, teacher_figures
+from comic.errors import UserError
 
 GRID = ("1,0,0", "1,0.5,0", "2,0.5,0", "2,1,0", "2,0.5,1", "2,1,1", "2,1,2", "3,1,1")
 """lookahead,kp,kd of the default sweep; (2, 1, 1) is `TrackingConfig`'s default."""
@@ -42,9 +43,7 @@ def parse_teacher(text: str) -> dict[str, float]:
             "teacher_kd": float(kd),
         }
     except ValueError:
-        raise SystemExit(
-            f"error: --teachers {text!r}: expected lookahead,kp,kd (e.g. 2,1,1)"
-        ) from None
+        raise UserError(f"--teachers {text!r}", "expected lookahead,kp,kd (e.g. 2,1,1)") from None
     return fields
 
 

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from comic.bench.common import print_figures
+from comic.errors import UserError
 
 
 def physics_only(num_envs: int, steps: int) -> float:
@@ -107,7 +108,7 @@ def train_module(checkout: Path) -> str:
     for path, module in LAYOUTS:
         if (checkout / path).is_file():
             return module
-    raise SystemExit(f"error: {checkout} has neither {' nor '.join(p for p, _ in LAYOUTS)}")
+    raise UserError(checkout, f"has neither {' nor '.join(p for p, _ in LAYOUTS)}")
 
 
 def bench_checkout(checkout: Path, steps: int, num_envs: int) -> dict:
@@ -124,9 +125,7 @@ def bench_checkout(checkout: Path, steps: int, num_envs: int) -> dict:
 def versus(rev: str, steps: int, num_envs: int, repeats: int) -> dict:
     """This checkout against git revision `rev`: rounds of (ours, theirs), fresh processes."""
     if not (ROOT / ".git").exists() or not (ROOT / LAYOUTS[0][0]).is_file():
-        raise SystemExit(
-            f"error: --against runs from a git checkout of comic; {__file__} is not in one"
-        )
+        raise UserError("--against", f"runs from a git checkout of comic; {__file__} is not in one")
     with tempfile.TemporaryDirectory() as d:
         theirs = Path(d) / "rev"
         subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(theirs), rev],

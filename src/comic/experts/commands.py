@@ -33,11 +33,11 @@ from comic.experts.planner import (
 )
 from comic.mocap.clip import atomic_write
 from comic.mocap.data import DEFAULT_DATA
+from comic.tasks.expert_plans import PLANS, read_plan
 
 PROGRESS_SECONDS = 30.0
 """Seconds between the progress lines of a clip being planned."""
 MANIFEST = "manifest.json"
-PLANS = "plans"
 ROLLOUTS = "rollouts"
 
 
@@ -176,12 +176,6 @@ def write_plan(path: Path, plan: Plan, entry: dict[str, Any]) -> None:
     atomic_write(
         path, lambda f: np.savez(f, offsets=plan.offsets, rewards=plan.rewards, figures=figures)
     )
-
-
-def read_plan(path: Path) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
-    """(offsets [steps, nu], rewards [steps], figures) of a clip's plan file."""
-    with np.load(path, allow_pickle=False) as f:
-        return f["offsets"], f["rewards"], json.loads(str(f["figures"]))
 
 
 def _write_manifest(out: Path, config: PlanConfig, names: list[str], done: dict) -> None:

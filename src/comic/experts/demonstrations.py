@@ -125,7 +125,7 @@ def policy_states(
 
 def expert_plans(directory: str, task: BatchedTask) -> dict[int, np.ndarray]:
     """Clip index in `task`'s library -> the expert's offsets, for every planned clip of a set."""
-    from comic.experts.commands import PLANS, read_plan
+    from comic.tasks.expert_plans import PLANS, read_plan
 
     assert isinstance(task, TrackingTask)
     out = {}

@@ -42,7 +42,13 @@ from comic.mocap.kinematic_tree import (
     rotation_product,
     to_source_motion,
 )
-from comic.mocap.limits import ANGLE_LIMIT_DEG, POSITION_LIMIT_M, check_values
+from comic.mocap.limits import (
+    ANGLE_LIMIT_DEG,
+    POSITION_LIMIT_M,
+    check_frame_count,
+    check_values,
+    fps_problem,
+)
 from comic.mocap.source import SourceMotion
 
 CMU_FPS = 120.0
@@ -162,7 +168,7 @@ def _lines(path: Path) -> list[tuple[int, list[str]]]:
     if not path.is_file():
         raise ClipError(path, "no such file")
     try:
-        text = path.read_text(encoding="latin-1")
+        text = path.read_bytes().removeprefix(b"\xef\xbb\xbf").decode("latin-1")  # a UTF-8 BOM
     except OSError as e:
         raise ClipError(path, f"cannot read file ({e})") from None
     out = []
@@ -433,6 +439,7 @@ def parse_amc(path: str | Path, skeleton: Skeleton) -> dict[str, np.ndarray]:
                 )
             if not frames:
                 first = number
+            check_frame_count(path, len(frames) + 1)
             frames.append({})
             frame_lines.append(n)
             continue
@@ -534,8 +541,8 @@ def read_amc(
     default `KEYPOINT_BONES`.
     """
     path = Path(path)
-    if not fps > 0:
-        raise ClipError(path, f"fps must be positive, got {fps}")
+    if fps_problem(fps):
+        raise ClipError(path, f"fps {fps:g}: the capture rate {fps_problem(fps)}")
     values = parse_amc(path, skeleton)
     rest = _check_values(values, skeleton, path)
     tree = joint_tree(skeleton)
@@ -544,7 +551,9 @@ def read_amc(
     keypoints = resolve_keypoints(tree.names, joint_map, KEYPOINT_BONES, path, str.lower)
     source = Source("asf_amc", path.name, path.stem)
     unit = skeleton.metres_per_unit
-    motion = to_source_motion(path.stem, 1.0 / fps, tree, pos, rot, keypoints, unit, "y", source)
+    motion = to_source_motion(
+        path.stem, 1.0 / fps, tree, pos, rot, keypoints, unit, "y", source, path
+    )
     return dataclasses.replace(motion, rest_pose=rest)
 
 

@@ -41,7 +41,13 @@ from comic.mocap.kinematic_tree import (
     rotation_product,
     to_source_motion,
 )
-from comic.mocap.limits import ANGLE_LIMIT_DEG, POSITION_LIMIT_M, check_values
+from comic.mocap.limits import (
+    ANGLE_LIMIT_DEG,
+    POSITION_LIMIT_M,
+    check_frame_count,
+    check_values,
+    fps_problem,
+)
 from comic.mocap.mirror import body_mirror, mirror_pose
 from comic.mocap.source import SourceMotion
 
@@ -139,9 +145,14 @@ def _text_lines(path: Path) -> list[str]:
     if not path.is_file():
         raise ClipError(path, "no such file")
     try:
-        return path.read_text(encoding="latin-1").splitlines()
+        data = path.read_bytes()
     except OSError as e:
         raise ClipError(path, f"cannot read file ({e})") from None
+    return data.removeprefix(UTF8_BOM).decode("latin-1").splitlines()
+
+
+UTF8_BOM = b"\xef\xbb\xbf"
+"""The byte-order mark some editors put at the start of a UTF-8 text file."""
 
 
 def parse_bvh(path: str | Path) -> Bvh:
@@ -242,9 +253,15 @@ def _parse_motion(
     count = frames_line.split(":", 1)[1].strip()
     if not count.isdigit():
         raise ClipError(path, f"line {n_line}: frame count {count!r} is not a whole number")
+    check_frame_count(path, int(count), "frames in its header")
     frame_time = float(_numbers(time_line.split(":", 1)[1].split(), path, t_line, "Frame Time")[0])
     if not frame_time > 0:
         raise ClipError(path, f"line {t_line}: frame time must be positive, got {frame_time}")
+    if fps_problem(1.0 / frame_time):
+        raise ClipError(
+            path, f"line {t_line}: frame time {frame_time:g} s is {1.0 / frame_time:.4g} frames "
+            f"per second; a capture's rate {fps_problem(1.0 / frame_time)}"
+        )  # fmt: skip
     rows = body[2:]
     if len(rows) != int(count):
         hint = " (truncated file?)" if len(rows) < int(count) else ""
@@ -329,7 +346,7 @@ def read_bvh(
     pos, rot = forward_kinematics(tree, trans, local)
     source = Source("bvh", path.name, path.stem)
     motion = to_source_motion(
-        path.stem, bvh.frame_time, tree, pos, rot, keypoints, scale, up, source
+        path.stem, bvh.frame_time, tree, pos, rot, keypoints, scale, up, source, path
     )
     return dataclasses.replace(motion, rest_pose=rest)
 

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from comic.errors import ClipError
-from comic.mocap.limits import check_root_speed
+from comic.mocap.limits import check_frame_count, check_root_speed
 from comic.mocap.rotations import unit
 from comic.mocap.source import SourceMotion
 
@@ -296,6 +296,12 @@ def clean_source(
     """The motion with rest poses and discontinuities at its ends removed and end bones repaired
     (see the module docstring), and the report figures `CLEANUP_FIGURES` of what was found."""
     options = options or Cleanup()
+    n = motion.num_frames
+    if n < 2:
+        raise ClipError(
+            motion.source.file, f"has {n} frame{'' if n == 1 else 's'}; a clip needs at least 2"
+        )
+    check_frame_count(motion.source.file, n)
     if options.frames is not None:
         motion = _frame_range(motion, options.frames)
     figures = dict.fromkeys(CLEANUP_FIGURES, 0.0)

@@ -308,6 +308,7 @@ def to_source_motion(
     unit: float,
     up: str,
     source: Source,
+    where: object = None,
 ) -> SourceMotion:
     """A `SourceMotion` from joint trajectories in file axes and units.
 
@@ -318,9 +319,17 @@ def to_source_motion(
     rotation applied to its rest frame (`rest_frames`; so the rest pose must stand upright, as CMU and
     BVH skeletons do), and likewise each foot's from its ankle joint, but only where the toe keypoint
     is missing.
+
+    Before anything else the keypoints are checked for a wrong joint map (`skeleton_checks`:
+    the hierarchy's order, the rest pose, the bone lengths); errors name `where` (default the
+    source's file).
     """
+    from comic.mocap import skeleton_checks
+
+    where = source.file if where is None else where
     if up not in UP_AXES:
-        raise ClipError(source.file, f"up axis must be one of {sorted(UP_AXES)}, got {up!r}")
+        raise ClipError(where, f"up axis must be one of {sorted(UP_AXES)}, got {up!r}")
+    skeleton_checks.check_chain(tree.names, tree.parents, keypoints, where)
     to_world = UP_AXES[up]
     world_pos = unit * positions @ to_world.T
     world_rot = to_world @ rotations @ to_world.T
@@ -332,7 +341,9 @@ def to_source_motion(
 
     kp_pos = {k: np.ascontiguousarray(point(world_pos, k, j)) for k, j in keypoints.items()}
     rest_kp = {k: point(rest_world, k, j) for k, j in keypoints.items()}
-    frames = rest_frames(rest_kp, source.file)
+    skeleton_checks.check_bone_lengths(rest_kp, where)
+    frames = rest_frames(rest_kp, where)
+    skeleton_checks.check_rest_pose(rest_kp, frames["pelvis"], where, up)
     # With toes, the ankle -> toe bone fixes the foot's two hinges just as on the CMU body; a foot
     # frame built from bones alone would differ from the retargeter's sole frame by the sole's pitch
     # and toe-out (10-15 degrees on the CMU body), so feet get an orientation only without toes.

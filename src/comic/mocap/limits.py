@@ -54,3 +54,28 @@ def check_root_speed(
             f"frame {first + t + 1}: {field} moves at {speed[t]:.3g} m/s, faster than any body "
             f"({ROOT_SPEED_MAX:g} m/s); a corrupt frame?",
         )
+
+
+MAX_FRAMES = 100_000
+"""The most frames an import reads (or resamples to): 14 minutes at 120 fps, 55 at 30. A longer
+file would take gigabytes and hours to retarget; cut it into pieces (`--frames A:B`)."""
+
+MIN_FPS, MAX_FPS = 1.0, 1000.0
+"""The frame rates a capture is taken at, frames per second (motion capture: 30-480)."""
+
+
+def check_frame_count(where: object, frames: int, what: str = "frames") -> None:
+    """`ClipError` naming `where` if `frames` exceeds `MAX_FRAMES`."""
+    if frames > MAX_FRAMES:
+        raise ClipError(
+            where,
+            f"{frames} {what}, more than the {MAX_FRAMES} an import takes; import it in pieces "
+            "(--frames START:STOP)",
+        )
+
+
+def fps_problem(fps: float) -> str | None:
+    """Why `fps` frames per second is no capture's rate (None if it is one)."""
+    if MIN_FPS <= fps <= MAX_FPS:  # False for NaN
+        return None
+    return f"must be within {MIN_FPS:g}..{MAX_FPS:g} frames per second"

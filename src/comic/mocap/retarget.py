@@ -44,6 +44,7 @@ from comic.mocap.cleanup import Cleanup, clean_source
 from comic.mocap.clip import FRAME_TIME, Clip, clip_from_states
 from comic.mocap.figures import limit_pressure, report_figures
 from comic.mocap.ik import IKConfig, frame_targets, solve_frames
+from comic.mocap.limits import check_frame_count
 from comic.mocap.rig import (
     CONTACT_HEIGHT,
     HIPMID,
@@ -142,7 +143,9 @@ def resample(motion: SourceMotion, dt: float) -> SourceMotion:
     """The motion at frame time `dt` (linear keypoints, slerped orientations), same start and end."""
     n = motion.num_frames
     t_src = np.arange(n) * motion.dt
-    t_new = np.arange(int(math.floor(t_src[-1] / dt + 1e-6)) + 1) * dt
+    frames = int(math.floor(t_src[-1] / dt + 1e-6)) + 1
+    check_frame_count(motion.source.file, frames, f"frames at {dt:g} s per frame")
+    t_new = np.arange(frames) * dt
     if len(t_new) < 2:
         raise ClipError(motion.source.file, f"{motion.name} is shorter than two {dt} s frames")
     idx, frac = rot.resample_times(t_src, t_new)

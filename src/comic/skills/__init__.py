@@ -24,7 +24,7 @@ from typing import Any
 
 from comic.agents.checkpoints import strip_checkpoint
 from comic.agents.runs import PRETRAINED, open_run, resolve
-from comic.errors import RunError, UserError
+from comic.errors import RunError, UserError, check_output_dir
 
 INFO = "skills.json"
 
@@ -99,11 +99,12 @@ def export_skills(
     """Write shipped skills made from run `run` (its newest or the given checkpoint) to `out`:
     config.json, checkpoints/step_N.msgpack (parameters and statistics only) and skills.json with
     `command`, this checkout's commit, the data, the run's figures per clip and `check_figures`."""
+    out = Path(out)
+    check_output_dir(out, "--out")  # a file, or a directory nothing can be written in
     source = open_run(run)
     config, ck = source.config, source.checkpoint(checkpoint)
     if config.task_name != "tracking":
         raise RunError(run, f"a {config.task_name} run: shipped skills come from a tracking run")
-    out = Path(out)
     if out.exists():
         if not overwrite:
             raise RunError(out, "exists: pass --overwrite to replace it")
@@ -112,16 +113,23 @@ def export_skills(
             raise RunError(out, f"has no {INFO}: --overwrite replaces only exported skills")
     # everything is written beside `out` first and moved into place at the end, so a stop or an
     # error leaves the old skills whole
-    out.parent.mkdir(parents=True, exist_ok=True)
-    new = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        new = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    except OSError as e:
+        raise UserError(f"--out {out}", f"cannot write there ({e.strerror or e})") from None
+    old = out.with_name(f".{out.name}.old")
     try:
         record = _write_skills(new, config, ck, Path(run), command)
-        old = out.with_name(f".{out.name}.old")
         shutil.rmtree(old, ignore_errors=True)
         if out.exists():
             os.replace(out, old)
         os.replace(new, out)
         shutil.rmtree(old, ignore_errors=True)
+    except OSError as e:  # a full disk: the old skills, if any, stay as they were
+        if old.exists() and not out.exists():
+            os.replace(old, out)
+        raise UserError(f"--out {out}", f"cannot write the skills ({e.strerror or e})") from None
     finally:
         shutil.rmtree(new, ignore_errors=True)
     return record

@@ -184,6 +184,9 @@ class TrackingTask(WalkerTask):
         """[B] current frame of the clip (the reference the reward compares with)."""
         self.start_step = np.zeros(B, dtype=np.int64)
         """[B] frame the episode started at."""
+        self.expert_offsets: np.ndarray | None = None
+        """[frames of all clips, nu] the expert's offsets added to the teacher frame by frame
+        (`comic.tasks.expert_plans.frame_offsets`), or None: the teacher alone."""
         self.obs_layout = self._layout()
         """Group → ((observable, slice into the group's last axis), ...)."""
         self.obs_spec = {
@@ -357,6 +360,9 @@ class TrackingTask(WalkerTask):
             self.tm.model, self.ref.qpos[g], self.ref.qvel[g], sim.qpos[sel, :nq],
             sim.qvel[sel, :nv], c.teacher_kp, c.teacher_kd, self.control_timestep,
         )  # fmt: skip
+        if self.expert_offsets is not None:  # the expert's action: as `planner.expert_action`
+            now = self.ref.offset[clip] + self.time_step[sel]
+            action = np.clip(action + self.expert_offsets[now], -1.0, 1.0)
         return action.astype(self.obs_dtype)
 
     def reference_observations(
@@ -396,12 +402,18 @@ class TrackingTaskConfig:
     """'cpu': MuJoCo's C code on the CPU cores (the exact task); 'warp': MuJoCo Warp on a GPU (or
     warp's CPU device where there is none), the observations, rewards and resets in JAX on the
     same device, float32 (README, "GPU backend"; needs mujoco-warp)."""
+    experts: str | None = None
+    """An expert set of `comic plan` whose experts are the imitation teacher: on a planned clip the
+    'reference_action' is the teacher plus the plan's offset at that frame (the expert's action
+    there), elsewhere the teacher alone. For fine-tuning a distilled policy toward its experts."""
 
     def __post_init__(self) -> None:
         if not self.data:
             raise ValueError("data must name a bundled data set or a file")
         if self.backend not in BACKENDS:
             raise OptionError("backend", self.backend, f"must be one of {', '.join(BACKENDS)}")
+        if self.experts is not None and self.backend != "cpu":
+            raise OptionError("experts", self.experts, "the expert teacher runs on the cpu backend")
 
 
 @dataclass(frozen=True)

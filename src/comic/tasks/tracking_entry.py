@@ -15,6 +15,7 @@ from comic.mocap.data import open_library
 from comic.mocap.library import ClipLibrary
 from comic.sim import mjwarp
 from comic.tasks import registry
+from comic.tasks.expert_plans import frame_offsets
 from comic.tasks.tracking import TrackingConfig, TrackingTask, TrackingTaskConfig
 
 
@@ -27,9 +28,14 @@ def build(options: TrackingTaskConfig, num_envs: int, learner_groups: bool = Fal
     if options.backend == "warp":
         mjwarp.require("--backend warp")
     try:
-        return _task(library, config, options.backend)
+        task = _task(library, config, options.backend)
     except ClipError as e:  # say which option gave the clips
         raise ClipError(f"--data {options.data}", e.problem) from None
+    if options.experts is not None and learner_groups:
+        task.expert_offsets = frame_offsets(
+            options.experts, tuple(library.names), task.ref.num_frames, task.action_size
+        )
+    return task
 
 
 def _task(library: ClipLibrary, config: TrackingConfig, backend: str) -> TrackingTask:

@@ -138,12 +138,76 @@ def free_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
+PORTS_TRIED = 100
+"""A server asked for a port that is taken takes the next free one among this many."""
+
+START_TIMEOUT_S = 60.0
+"""A viser server that has not started within this many seconds is given up on."""
+
+
+def check_port(port: int, option: str = "port") -> None:
+    """An `OptionError` (naming `option`) unless `port` is a TCP port, 1..65535."""
+    from comic.errors import OptionError
+
+    if isinstance(port, bool) or not isinstance(port, int) or not 1 <= port <= 65535:
+        raise OptionError(option, port, "must be a TCP port, 1..65535")
+
+
+def first_free_port(host: str, port: int) -> int:
+    """The first of `PORTS_TRIED` ports from `port` (up to 65535) free on `host` now; a
+    `UserError` if none is."""
+    from comic.errors import UserError
+
+    check_port(port)
+    last = min(port + PORTS_TRIED - 1, 65535)
+    problem = "taken"
+    for p in range(port, last + 1):
+        with socket.socket() as s:
+            try:
+                s.bind((host, p))
+                return p
+            except OSError as e:
+                problem = e.strerror or str(e)
+    raise UserError(f"--port {port}", f"no port of {port}..{last} free on {host} ({problem})")
+
+
 def quiet_server(host: str = "127.0.0.1", port: int | None = None):
-    """A viser server on `host` (loopback by default), z up, its banner not printed."""
+    """A viser server on `host` (loopback by default; `port`, or the next free one if it is
+    taken; any free one for 0 or None), z up, its banner not printed. A server that cannot start is a `UserError` (viser's
+    server thread would die and leave this one waiting for it forever)."""
+    import threading
+    import time
+
     import viser
 
-    with contextlib.redirect_stdout(io.StringIO()):
-        server = viser.ViserServer(host=host, port=port or free_port(host), verbose=False)
+    from comic.errors import UserError
+
+    port = first_free_port(host, port) if port else free_port(host)  # 0, None: any free one
+    made: dict = {}
+
+    def start() -> None:
+        try:
+            made["server"] = viser.ViserServer(host=host, port=port, verbose=False)
+        except Exception as e:
+            made["error"] = e
+
+    failed: list[BaseException | None] = []
+    hook = threading.excepthook
+    threading.excepthook = lambda args: failed.append(args.exc_value)
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):
+            starter = threading.Thread(target=start, daemon=True)
+            starter.start()
+            deadline = time.monotonic() + START_TIMEOUT_S
+            while starter.is_alive() and not failed and time.monotonic() < deadline:
+                starter.join(0.05)
+    finally:
+        threading.excepthook = hook
+    if "server" not in made:
+        e = made.get("error") or (failed[0] if failed else None)
+        why = f"{type(e).__name__}: {e}" if e is not None else "it did not start in time"
+        raise UserError(f"--port {port}", f"the viewer's server cannot start on {host} ({why})")
+    server = made["server"]
     server.scene.set_up_direction("+z")
     return server
 
@@ -160,8 +224,7 @@ def save_recording(track: Track, path: str | Path) -> Path:
     """Write `track` played once as a recording: PATH.viser (viser's static client) or PATH.html
     (one self-contained page); returns the path."""
     path = Path(path)
-    if path.suffix not in (".html", ".viser"):
-        raise ValueError(f"{path}: a recording is a .html or a .viser file")
+    check_recording_path(path)
     server = quiet_server()
     try:
         player = Player(server.scene, track.model)
@@ -179,6 +242,16 @@ def save_recording(track: Track, path: str | Path) -> Path:
     finally:
         stop(server)
     return path
+
+
+def check_recording_path(path: str | Path, option: str = "--save") -> None:
+    """A `UserError` (naming `option`) unless `path` is a .html or .viser file that can be
+    written: not a directory, in a directory that exists or can be made, and writable."""
+    from comic.errors import UserError, check_output_file
+
+    if Path(path).suffix not in (".html", ".viser"):
+        raise UserError(f"{option} {path}", "a recording is a .html or a .viser file")
+    check_output_file(path, option)
 
 
 def stop(server) -> None:

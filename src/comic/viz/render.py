@@ -75,12 +75,7 @@ def render_poses(
     scaled up to the frame's height, is drawn to the right of each frame."""
     import imageio.v2 as imageio
 
-    qpos = np.asarray(qpos)
-    nq = (model or body.model).nq
-    if qpos.ndim != 2 or qpos.shape[1] != nq or len(qpos) == 0:
-        raise ValueError(f"qpos must be [T >= 1, {nq}], got {qpos.shape}")
-    if ghost_qpos is not None and np.shape(ghost_qpos) != qpos.shape:
-        raise ValueError(f"ghost_qpos must be {qpos.shape} like qpos, got {np.shape(ghost_qpos)}")
+    qpos = _checked_poses(qpos, ghost_qpos, (model or body.model).nq)
     model = _framebuffer_model(body, model, width, height)
     data = mujoco.MjData(model)
     ghost = mujoco.MjData(model)
@@ -127,6 +122,16 @@ def render_poses(
     if strip is not None:
         imageio.imwrite(strip, np.concatenate(kept, axis=1))
     return path
+
+
+def _checked_poses(qpos: np.ndarray, ghost_qpos: np.ndarray | None, nq: int) -> np.ndarray:
+    """`qpos` as an array [T >= 1, nq], and `ghost_qpos` (if any) of its shape, or an error."""
+    qpos = np.asarray(qpos)
+    if qpos.ndim != 2 or qpos.shape[1] != nq or len(qpos) == 0:
+        raise ValueError(f"qpos must be [T >= 1, {nq}], got {qpos.shape}")
+    if ghost_qpos is not None and np.shape(ghost_qpos) != qpos.shape:
+        raise ValueError(f"ghost_qpos must be {qpos.shape} like qpos, got {np.shape(ghost_qpos)}")
+    return qpos
 
 
 def _framebuffer_model(

@@ -258,8 +258,11 @@ def view_command(
     """`comic view` (see `comic.cli.view`): serve until Ctrl-C, or write --save's file."""
     from comic.agents.checkpoints import latest_checkpoint
     from comic.errors import ClipError, UserError
-    from comic.viz.recording import save_recording, stop
+    from comic.viz.recording import check_port, check_recording_path, save_recording, stop
 
+    check_port(port)  # before anything is loaded or started
+    if save is not None:
+        check_recording_path(save, "--save")
     try:
         shown = latest_checkpoint(resolve(target)) if live and target is not None else None
         loaders, first, is_run = open_viewer(target, data, show, checkpoint)
