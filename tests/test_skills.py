@@ -223,3 +223,20 @@ def test_pretrained_names_the_package_directory(monkeypatch, tmp_path):
     monkeypatch.setattr(runs, "SHIPPED_DIR", tmp_path / "nothing")
     with pytest.raises(UserError, match="ships no trained skills"):
         open_run("pretrained")
+
+
+def test_export_to_a_file_is_one_error_line(exported, tmp_path, capsys):
+    """`comic skills export RUN --out FILE --overwrite`: one line naming --out, the file kept."""
+    from comic.cli import main
+
+    run, _ = exported
+    afile = tmp_path / "afile"
+    afile.write_text("mine\n")
+    for out, problem in ((afile, "is a file, not a directory"),
+                         (afile / "skills", f"{afile} is a file, not a directory")):  # fmt: skip
+        for extra in ([], ["--overwrite"]):
+            with pytest.raises(SystemExit) as e:
+                main(["skills", "export", str(run), "--command", "x", "--out", str(out), *extra])
+            err = capsys.readouterr().err
+            assert e.value.code == 1 and err == f"error: --out {out}: {problem}\n", err
+    assert afile.read_text() == "mine\n"

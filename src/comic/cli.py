@@ -13,7 +13,7 @@ from comic.mocap.data import DEFAULT_DATA
 
 BENCHMARKS = (
     "data", "env", "train", "learning", "teacher", "planner", "joint", "transfer", "skills",
-    "warp", "ray", "routes",
+    "warp", "ray", "routes", "gym",
 )  # fmt: skip
 """Modules `comic.bench.<name>` (src/comic/bench/<name>.py), each with a `main()` whose last line is
 JSON."""
@@ -128,7 +128,7 @@ def view(
         save: Write the shown track to this file instead of serving: .html (one page that plays
             offline) or .viser (viser's recording format).
         live: With a run, follow its training: re-roll when a newer checkpoint appears.
-        port: Port on 127.0.0.1 to serve on, 1..65535 (the next free one if it is taken).
+        port: Port on 127.0.0.1 to serve on, 1..65535 (the next free one if it is taken; 0: any).
     """
     from comic.viz.viewer import view_command
 

@@ -180,6 +180,7 @@ def _snapshot(root: Path) -> dict[str, str]:
     }
 
 
+PORT = "must be a TCP port, 1..65535 (or 0: any free one)"
 PICKLE_HINT = (
     "a pickle checkpoint of an earlier comic (loading it could run code in it); if you trust it, "
     "convert the run's checkpoints with: comic checkpoint convert pickled --trust-pickle"
@@ -202,7 +203,34 @@ BAD_INPUTS = [
     (["train", "--resume", "--run-dir", "nockpt"], "--resume nockpt: the run saved no checkpoint "
      "to resume from; start it again without --resume", 1),
     (["train", "--resume", "--run-dir", "run", "--seed", "9"],
-     "--resume run: options differ from the run's config.json in ['seed']", 1),
+     "--resume run: options differ from the run's config.json: --seed (the run's 3, now 9) "
+     "(resume with the run's own options, or start a new --run-dir)", 1),
+    (["train", "--resume", "--run-dir", "run", "--beta", "0.5"],
+     "--resume run: options differ from the run's config.json: --beta (the run's 0.0001, now "
+     "0.5) (", 1),
+    (["train", "--task", "toy", "--run-dir", "pretrained"], "--run-dir pretrained: names the "
+     "shipped skills, which are read-only: train into another directory (", 1),
+    (["train", "--task", "toy", "--num-envs", "100000"], "--num-envs 100000: must be at most 4096",
+     2),
+    (["train", "--task", "toy", "--eval-envs", "5000"], "--eval-envs 5000: must be at most 4096",
+     2),
+    (["eval", "crlf"], "crlf/checkpoints/step_000000000128.msgpack: its header line is damaged (",
+     1),
+    (["eval", "diverged"], "diverged/checkpoints/step_000000000128.msgpack: the policy's "
+     "parameters are not finite (the run diverged): lower --learning-rate", 1),
+    (["eval", "huge"], "huge/checkpoints/step_000000000128.msgpack: malformed: env_steps is "
+     "1000000000000000000, not a whole number in 0..2**53", 1),
+    (["render", "--playback", "deepmimic_backflip", "--width", "5"],
+     "--width 5: must be 16..4096 pixels", 2),
+    (["render", "--playback", "deepmimic_backflip", "--height", "10000"],
+     "--height 10000: must be 16..4096 pixels", 2),
+    (["view", "--port", "99999"], f"--port 99999: {PORT}", 2),
+    (["view", "--port", "65536"], f"--port 65536: {PORT}", 2),
+    (["view", "--port=-5"], f"--port -5: {PORT}", 2),
+    (["view", "--save", "dir.html"], "--save dir.html: is a directory, not a file", 1),
+    (["view", "--save", "afile/x.html"], "--save afile/x.html: afile is a file, not a directory",
+     1),
+    (["view", "--save", "x.txt"], "--save x.txt: a recording is a .html or a .viser file", 1),
     (["train", "--resume", "--run-dir", "pickled"],
      f"pickled/checkpoints/step_000000000064.pkl: {PICKLE_HINT}", 1),
     (["train", "--task", "toy", "--run-dir", "new", "--low-level-from", "missing"],
@@ -263,7 +291,33 @@ def workspace(runs, tmp_path_factory) -> Path:
     shutil.copy(ws / "run" / "config.json", ws / "pickled")
     bait = pickle.dumps({"train_state": SideEffect(ws / "ran"), "env_steps": 64})
     (ws / "pickled" / "checkpoints" / "step_000000000064.pkl").write_bytes(bait)
+    (ws / "dir.html").mkdir()
+    for name, edit in (("crlf", None), ("diverged", _nan_params), ("huge", _huge_steps)):
+        shutil.copytree(ws / "run", ws / name)  # its one checkpoint damaged
+        (ws / name / "checkpoints" / CK64).unlink()
+        _damage(ws / name / "checkpoints" / CK128, edit)
     return ws
+
+
+def _nan_params(tree: dict) -> None:
+    tree["train_state"]["params"] = jax.tree_util.tree_map(
+        lambda a: np.full_like(a, np.nan), tree["train_state"]["params"]
+    )
+
+
+def _huge_steps(tree: dict) -> None:
+    tree["env_steps"] = 10**18
+
+
+def _damage(path: Path, edit) -> None:
+    """Rewrite checkpoint `path` with its plain data changed by `edit(tree)` (None: its
+    header's line end made CRLF, as a copy in text mode does)."""
+    if edit is None:
+        path.write_bytes(path.read_bytes().replace(ckpt.MAGIC, ckpt.MAGIC[:-1] + b"\r\n", 1))
+        return
+    tree = ckpt.read_checkpoint_file(path)
+    edit(tree)
+    ckpt.write_checkpoint_file(path, tree)
 
 
 @pytest.mark.parametrize("argv,line,status", BAD_INPUTS, ids=[" ".join(c[0]) for c in BAD_INPUTS])
@@ -280,3 +334,108 @@ def test_a_bad_input_gets_one_error_line_and_nothing_changes(
     if not line.endswith("("):
         assert err == f"error: {line}\n"
     assert _snapshot(workspace) == before  # nothing written, nothing lost, no code run
+
+
+def _deep(tree: dict) -> bytes:
+    """A body nested 100000 lists deep (msgpack: 0x91 is a list of one)."""
+    return b"\x82\xabtrain_state" + b"\x91" * 100_000 + b"\x00" + b"\xa9env_steps\x00"
+
+
+def _raw(body: bytes):
+    return lambda tree: body
+
+
+MALFORMED = {
+    "deep nesting": _raw(_deep({})),
+    "a 5000-digit integer": lambda t: t.update(env_steps={"__int__": "9" * 5000}),
+    "a chunked array without a shape": lambda t: t["train_state"].update(
+        params={"__msgpack_chunked_array__": True, "chunks": {}}
+    ),
+    "env_steps a string": lambda t: t.update(env_steps="128"),
+    "env_steps 1e18": lambda t: t.update(env_steps=10**18),
+    "env_steps -1e6": lambda t: t.update(env_steps=-(10**6)),
+    "updates a float": lambda t: t.update(updates=2.5),
+    "csv_rows a bool": lambda t: t.update(csv_rows=True),
+    "wall_s infinite": lambda t: t.update(wall_s=float("inf")),
+    "next_eval NaN": lambda t: t.update(next_eval=float("nan")),
+    "params a list": lambda t: t["train_state"].update(params=[1, 2]),
+    "params NaN": _nan_params,
+    "tasks a list": lambda t: t.update(tasks=[1]),
+    "a clip index -1": lambda t: t["tasks"]["toy"][1].update(_clip=np.full(8, -1)),
+    "a frame index a float": lambda t: t["tasks"]["toy"][1].update(_frame=np.zeros(8)),
+}
+
+
+@pytest.mark.parametrize("name", MALFORMED)
+def test_a_malformed_checkpoint_is_unreadable_and_passed_over(runs, tmp_path, capsys, name):
+    """Every kind of malformed content is a CheckpointError (never another exception), so that
+    `load_newest` passes over it to the previous checkpoint as it does over a truncated one."""
+    import hashlib
+
+    run = tmp_path / "run"
+    shutil.copytree(runs / "run", run)
+    newest = run / "checkpoints" / CK128
+    tree = ckpt.read_checkpoint_file(newest)
+    body = MALFORMED[name](tree)
+    if isinstance(body, bytes):
+        newest.write_bytes(ckpt.MAGIC + hashlib.sha256(body).digest() + body)
+    else:
+        ckpt.write_checkpoint_file(newest, tree)
+    with pytest.raises(ckpt.CheckpointError):
+        ckpt.load_checkpoint(newest)
+    path, ck = ckpt.load_newest(run)
+    assert path.name == CK64 and ck["env_steps"] == 64
+    assert f"using the previous checkpoint {CK64}" in capsys.readouterr().err
+
+
+def test_a_resume_passes_over_a_huge_counter(runs, tmp_path, capsys):
+    """env_steps 1e18 in the newest checkpoint ended a resumed run at once: now it resumes from
+    the previous one, as the uninterrupted run."""
+    broken = tmp_path / "broken"
+    shutil.copytree(runs / "run", broken)
+    _damage(broken / "checkpoints" / CK128, _huge_steps)
+    main(["train", "--run-dir", str(broken), "--resume", "--steps", "128"])
+    assert "malformed: env_steps is 1000000000000000000" in capsys.readouterr().err
+    _same_run(broken, runs / "run")
+
+
+def test_task_indices_beyond_the_clips_are_refused():
+    from comic.agents.checkpoint_checks import check_task_indices
+    from comic.tasks.toy import ToyTrackingTask
+
+    task = ToyTrackingTask(8)
+    task.reset(0)
+    state = task.get_state()
+    check_task_indices(task, state)
+    for name, value, problem in (("_clip", 99, "clip index"), ("_frame", 10**6, "_frame")):
+        bad = {**state, name: np.full(8, value)}
+        with pytest.raises(ValueError, match=problem):
+            check_task_indices(task, bad)
+
+
+def test_a_full_disk_while_checkpointing_names_the_file_and_keeps_the_others(
+    runs, tmp_path, monkeypatch
+):
+    import errno
+    import os
+
+    from comic.errors import UserError
+
+    run = tmp_path / "run"
+    shutil.copytree(runs / "run", run)
+    before = _snapshot(run)
+    ck = ckpt.load_checkpoint(run / "checkpoints" / CK128)
+    payload = {**{k: ck[k] for k in ("train_state", "updates", "csv_rows", "wall_s")},
+               "actor": None, "tasks": ck["tasks"], "env_steps": 192}  # fmt: skip
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(ckpt.os, "fsync", full)
+    with pytest.raises(UserError) as e:
+        ckpt.save_checkpoint(run, payload, keep=1)
+    assert str(e.value) == (
+        f"{run}/checkpoints/step_000000000192.msgpack: cannot write it (No space left on "
+        "device); the checkpoints written before it are intact"
+    )
+    assert _snapshot(run) == before  # the older ones kept, no temporary file left

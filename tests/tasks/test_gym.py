@@ -120,11 +120,15 @@ def test_a_task_registered_later_gets_an_environment():
     from comic.tasks import registry, toy
 
     registry.register(registry.TaskEntry("gym_test_toy", toy.ToyTaskConfig, toy.build))
-    assert cgym.register() == ["comic/GymTestToy-v0"] and cgym.register() == []
-    env = gymnasium.make("comic/GymTestToy-v0", num_clips=2)
-    obs, _ = env.reset(seed=0)
-    assert obs["clip_id"].shape == (2,)
-    env.step(np.zeros(2, np.float32))
+    try:
+        assert cgym.register() == ["comic/GymTestToy-v0"] and cgym.register() == []
+        env = gymnasium.make("comic/GymTestToy-v0", num_clips=2)
+        obs, _ = env.reset(seed=0)
+        assert obs["clip_id"].shape == (2,)
+        env.step(np.zeros(2, np.float32))
+    finally:
+        registry._TASKS.pop("gym_test_toy")
+        gymnasium.registry.pop("comic/GymTestToy-v0", None)
 
 
 def test_unknown_options_are_refused():

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from comic.errors import UserError
 from comic.viz.recording import Track, read_recording, save_recording
 from comic.viz.scene import geom_poses
 
@@ -62,7 +63,7 @@ def test_a_page_plays_offline_a_file_is_compact(lib2020, walker, tmp_path):
     page = save_recording(_clip_track(lib2020, walker), tmp_path / "a.html").read_text()
     assert "__VISER_EMBED_DATA__" in page and "<html" in page.lower()
     assert re.findall(r"(?:src|href)=[\"']https?://", page) == []
-    with pytest.raises(ValueError, match="a .html or a .viser file"):
+    with pytest.raises(UserError, match="a .html or a .viser file"):
         save_recording(_clip_track(lib2020, walker), tmp_path / "a.mp4")
 
 

@@ -183,3 +183,48 @@ def test_per_step_figures_align_with_frames():
 
     np.testing.assert_array_equal(_per_frame(np.array([1.0, 2.0]), 2), [1.0, 2.0])
     np.testing.assert_array_equal(_per_frame(np.array([1.0, 2.0]), 3), [1.0, 2.0, np.nan])
+
+
+def test_a_port_outside_1_to_65535_is_refused_before_anything_starts():
+    """`comic view --port 99999` (also 65536, -5): the server thread died with a traceback and
+    the command waited forever; now an OptionError before a clip is read or a server started."""
+    from comic.errors import OptionError
+    from comic.viz.viewer import view_command
+
+    for port in (99999, 65536, -5):
+        with pytest.raises(OptionError) as e:
+            view_command("no-such-clip", "no-such-data", None, None, None, False, port)
+        assert str(e.value) == f"port must be a TCP port, 1..65535 (or 0: any free one), got {port}"
+
+
+def test_a_server_that_cannot_start_is_one_error(monkeypatch):
+    """A server whose thread dies starting (here: port 65535 taken, so viser tries 65536) is a
+    UserError at once, not a wait for ever."""
+    import socket
+    import time
+
+    from comic.viz import recording
+
+    with socket.socket() as held:
+        try:
+            held.bind(("127.0.0.1", 65535))
+            held.listen()
+        except OSError:
+            pass  # taken by someone else already: as good
+        monkeypatch.setattr(recording, "first_free_port", lambda host, port: 65535)
+        start = time.monotonic()
+        with pytest.raises(UserError, match="the viewer's server cannot start on 127.0.0.1"):
+            recording.quiet_server("127.0.0.1", 8080)
+        assert time.monotonic() - start < 30
+
+
+def test_a_taken_port_gives_the_next_free_one():
+    import socket
+
+    from comic.viz.recording import first_free_port, free_port
+
+    port = free_port()
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", port))
+        held.listen()
+        assert first_free_port("127.0.0.1", port) > port

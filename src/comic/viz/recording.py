@@ -146,11 +146,11 @@ START_TIMEOUT_S = 60.0
 
 
 def check_port(port: int, option: str = "port") -> None:
-    """An `OptionError` (naming `option`) unless `port` is a TCP port, 1..65535."""
+    """An `OptionError` (naming `option`) unless `port` is a TCP port, 1..65535, or 0 (any)."""
     from comic.errors import OptionError
 
-    if isinstance(port, bool) or not isinstance(port, int) or not 1 <= port <= 65535:
-        raise OptionError(option, port, "must be a TCP port, 1..65535")
+    if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+        raise OptionError(option, port, "must be a TCP port, 1..65535 (or 0: any free one)")
 
 
 def first_free_port(host: str, port: int) -> int:
