@@ -71,3 +71,19 @@ def test_environment_counts_are_bounded():
     for field in ("num_envs", "eval_envs"):
         with pytest.raises(OptionError, match=f"{field} must be at most 4096, got 100000"):
             TrainConfig(task=ToyTaskConfig(), **{field: 100_000})
+
+
+@pytest.mark.slow  # a toy run's compile: about 20 s
+@pytest.mark.parametrize("lr", [1e30])
+def test_a_diverging_run_is_one_line_naming_the_learning_rate(lr, tmp_path, capsys):
+    """A learning rate that sends the parameters to infinity ends in one line, not a traceback
+    about the reward's terms."""
+    from comic.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["train", "--task", "toy", "--learning-rate", str(lr), "--steps", "2048",
+              "--num-envs", "8", "--eval-every-steps", "0", "--no-progress",
+              "--run-dir", str(tmp_path / "r")])  # fmt: skip
+    err = capsys.readouterr().err
+    assert e.value.code == 1 and "Traceback" not in err
+    assert "diverged): lower --learning-rate" in err.strip().splitlines()[-1]

@@ -231,6 +231,7 @@ BAD_INPUTS = [
     (["view", "--save", "afile/x.html"], "--save afile/x.html: afile is a file, not a directory",
      1),
     (["view", "--save", "x.txt"], "--save x.txt: a recording is a .html or a .viser file", 1),
+    (["view", "--save", "/proc/x.html"], "--save /proc/x.html: cannot write in /proc (", 1),
     (["train", "--resume", "--run-dir", "pickled"],
      f"pickled/checkpoints/step_000000000064.pkl: {PICKLE_HINT}", 1),
     (["train", "--task", "toy", "--run-dir", "new", "--low-level-from", "missing"],

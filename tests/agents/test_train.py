@@ -206,7 +206,7 @@ def test_config_json_round_trip_and_validation(tmp_path):
     # a config of this format missing a field names it and the version
     current = config_to_dict(cfg)
     del current["vmpo"]["beta"]
-    with pytest.raises(ValueError, match=r"format version 7\) lacks VMPOConfig fields \['beta'\]"):
+    with pytest.raises(ValueError, match=r"format version 8\) lacks VMPOConfig fields \['beta'\]"):
         config_from_dict(current)
     # formats 2 (before start_priority), 3 (before the cluster options), 4 (before
     # hold_start_pose) and 5 (before the learner's guard): the fields added since take the

@@ -29,7 +29,7 @@ from comic.agents.learner import make_update
 from comic.agents.networks import NetworkConfig, Networks, Params, make_networks, reset_carry
 from comic.agents.spec import AgentSpec, ObsStats, concat_rows, flatten_obs, normalize_obs
 from comic.agents.vmpo import TrainState, Trajectory, VMPOConfig
-from comic.errors import CheckpointError
+from comic.errors import CheckpointError, RunError
 from comic.tasks.types import HIGH, LEARNER, LOW, BatchedTask, TimeStep, obs_shapes
 
 
@@ -153,6 +153,11 @@ def stack_terms(reward_terms: dict[str, Any], terms: tuple[str, ...], xp: Any = 
 def reward_contributions(ts: TimeStep, terms: tuple[str, ...], name: str = "task") -> np.ndarray:
     """Each term's contribution to the reward, [B, K]; they must sum to the reward."""
     r = stack_terms(ts.reward_terms, terms)
+    if not (np.isfinite(r).all() and np.isfinite(ts.reward).all()):
+        raise RunError(
+            f"task {name!r}", "its reward is not finite: the policy's parameters are not finite "
+            "(the run diverged): lower --learning-rate",
+        )  # fmt: skip
     if not np.allclose(r.sum(-1), ts.reward, atol=1e-4):
         raise ValueError(
             f"the reward of task {name!r} is not the sum of its reward terms {terms}: the terms "

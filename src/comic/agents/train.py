@@ -532,7 +532,9 @@ class _Loop:
             )
             window = new_window(bool(self.actors.columns))
         if not np.isfinite(diag.loss):
-            raise FloatingPointError(f"non-finite loss at update {p.updates}: {diag}")
+            raise RunError(
+                f"update {p.updates}", "the loss is not finite (the run diverged): lower --learning-rate"
+            )  # fmt: skip
         return window
 
 

@@ -66,8 +66,9 @@ def nbytes(tree) -> int:
 def sizes_and_rates(unrolls: int, learner_steps: int) -> dict:
     """Bytes of a batch and of the policy; the actor's and the learner's rates in this process."""
     from comic.agents.actor import Actor, agent_functions
+    from comic.agents.runs import build_tasks
     from comic.agents.spec import spec_from_tasks
-    from comic.agents.train import _fresh_state, build_tasks
+    from comic.agents.train import _fresh_state
 
     config = _config("unused", 0)
     tasks = build_tasks(config, True, config.task_rows(config.num_envs))

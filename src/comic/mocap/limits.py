@@ -58,7 +58,8 @@ def check_root_speed(
 
 MAX_FRAMES = 100_000
 """The most frames an import reads (or resamples to): 14 minutes at 120 fps, 55 at 30. A longer
-file would take gigabytes and hours to retarget; cut it into pieces (`--frames A:B`)."""
+file would take gigabytes and hours to retarget: it is refused as soon as its length is known
+(a BVH file's header), to be split into shorter files."""
 
 MIN_FPS, MAX_FPS = 1.0, 1000.0
 """The frame rates a capture is taken at, frames per second (motion capture: 30-480)."""
@@ -69,8 +70,8 @@ def check_frame_count(where: object, frames: int, what: str = "frames") -> None:
     if frames > MAX_FRAMES:
         raise ClipError(
             where,
-            f"{frames} {what}, more than the {MAX_FRAMES} an import takes; import it in pieces "
-            "(--frames START:STOP)",
+            f"{frames} {what}, more than the {MAX_FRAMES} an import takes (it would take "
+            "gigabytes and hours to retarget): split the file into shorter ones",
         )
 
 
