@@ -232,3 +232,30 @@ def test_mixed_batch_trains_through_the_loop(tmp_path):
     assert {"reward/a/position", "reward/b/velocity", "eval/b/reward_per_step"} <= set(header)
     state = ckpt.load_checkpoint(ckpt.latest_checkpoint(tmp_path / "mixed"))["train_state"]
     assert set(state.params["high_level"]) == set(state.duals) == {"a", "b"}
+
+
+def test_eval_of_a_joint_run_reports_every_task(lib2020, tmp_path, capsys):
+    """`comic eval` of a joint run gives each of its tasks' figures under '<task>/', as the run's
+    own evaluations do, not the tracking task's alone."""
+    import json
+
+    from comic.agents.commands import eval_cli, train_cli
+
+    lib2020.save(tmp_path / "clips")
+    run = tmp_path / "joint"
+    train_cli(
+        ["--data", str(tmp_path / "clips"), "--joint", "get_up=0.25", "--num-envs", "8",
+         "--steps", "64", "--eval-every-steps", "0", "--eval-envs", "2", "--width", "16",
+         "--latent-size", "8", "--no-progress", "--run-dir", str(run)]
+    )  # fmt: skip
+    own = json.loads((run / "final_eval.json").read_text())
+    capsys.readouterr()
+    eval_cli(str(run), num_envs=2)
+    figures = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for key in ("tracking/reward_per_step", "tracking/clip/normalised_episode_length",
+                "get_up/reward_per_step", "get_up/episode_length"):  # fmt: skip
+        assert f"eval/{key}" in own and key in figures, key
+    assert (
+        figures["tracking/clip/normalised_episode_length"]
+        == own["eval/tracking/clip/normalised_episode_length"]
+    )  # the whole clips are fixed episodes: the same figure
