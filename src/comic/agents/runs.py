@@ -164,15 +164,23 @@ class Run:
     ) -> Acting:
         """The policy of checkpoint `ck` (default: the newest) in task `name` (default: its main
         task), `task` being one of the run's tasks of that name (any number of environments)."""
-        from comic.agents.actor import agent_functions
-        from comic.agents.checkpoints import policy_of
-        from comic.agents.spec import spec_from_task
-
         name = name or self.config.task_name
         ck = self.checkpoint() if ck is None else ck
-        fns = agent_functions(self.config.network, spec_from_task(task, name), None)
-        params, obs_stats = policy_of(ck, fns.networks)
+        fns, params, obs_stats = self.agent({name: task}, ck)
         return Acting(fns, params, obs_stats, name, int(ck["env_steps"]))
+
+    def agent(
+        self, tasks: dict[str, BatchedTask], ck: dict[str, Any]
+    ) -> tuple[AgentFunctions, Params, ObsStats]:
+        """The agent of `tasks` (some of the run's, by name) with checkpoint `ck`'s parameters and
+        statistics, checked against the structure those tasks give them (`policy_of`)."""
+        from comic.agents.actor import agent_functions
+        from comic.agents.checkpoints import policy_of
+        from comic.agents.spec import spec_from_tasks
+
+        fns = agent_functions(self.config.network, spec_from_tasks(tasks), None)
+        params, obs_stats = policy_of(ck, fns.networks)
+        return fns, params, obs_stats
 
 
 def open_run(run: str | Path) -> Run:
@@ -214,54 +222,29 @@ def evaluate(
     per_clip: bool = False,
     hold_start_pose: bool | None = None,
 ) -> dict[str, float]:
-    """Evaluate the mean policy of a run's newest (or the given) checkpoint on its task and the
-    task's fixed evaluations (`evaluate_task`; `per_clip` adds them environment by environment);
-    a joint run on each of its tasks, their figures under '<task>/' as its own evaluations log
-    them. `hold_start_pose` (True or False) overrides the walker option of that name in the run's
+    """Evaluate the mean policy of a run's newest (or the given) checkpoint on each of its tasks
+    and their fixed evaluations (`evaluate_agent`, as its training loop evaluates them: one
+    task's figures as they are, several under '<task>/'; `per_clip` adds the fixed evaluations
+    environment by environment). `task`: the main task alone, on that task object.
+    `hold_start_pose` (True or False) overrides the walker option of that name in the run's
     tasks, to compare runs trained with and without it under one rule."""
-    from comic.agents.evaluation import evaluate_task, replace_walker_options
+    from comic.agents.evaluation import evaluate_agent, replace_walker_options
     from comic.tasks import registry
 
     if num_envs is not None and num_envs < 1:
         raise OptionError("num_envs", num_envs, "must be >= 1")
     run = open_run(run_dir)
     ck = run.checkpoint(checkpoint)
-    if task is None and len(run.task_names) > 1:
-        return {"env_steps": float(ck["env_steps"]), **_evaluate_joint(
-            run, ck, num_envs or run.config.eval_envs, seed, per_clip, hold_start_pose
-        )}  # fmt: skip
-    if task is None:
-        options = run.config.task
-        if hold_start_pose is not None:
-            options = replace_walker_options(options, hold_start_pose=hold_start_pose)
-        task = run.task(num_envs=num_envs or run.config.eval_envs, options=options)
-    acting = run.policy(task, ck)
-    evaluations = registry.entry_of(run.config.task).evaluations(task)
-    figures = evaluate_task(
-        acting.fns, acting.params, acting.obs_stats, task, evaluations, seed, per_clip
-    )
-    return {"env_steps": float(ck["env_steps"]), **figures}
-
-
-def _evaluate_joint(
-    run: Run, ck: dict[str, Any], num_envs: int, seed: int, per_clip: bool,
-    hold_start_pose: bool | None,
-) -> dict[str, float]:  # fmt: skip
-    """`evaluate` of a run of several tasks: each with `num_envs` environments, as its training
-    loop evaluates them (`evaluate_agent`)."""
-    from comic.agents.actor import agent_functions
-    from comic.agents.checkpoints import policy_of
-    from comic.agents.evaluation import evaluate_agent, replace_walker_options
-    from comic.agents.spec import spec_from_tasks
-    from comic.tasks import registry
-
-    tasks = {}
-    for name in run.task_names:
-        options = task_options(run.config, name)
-        if hold_start_pose is not None:
-            options = replace_walker_options(options, hold_start_pose=hold_start_pose)
-        tasks[name] = run.task(name, num_envs=num_envs, options=options)
-    fns = agent_functions(run.config.network, spec_from_tasks(tasks), None)
-    params, obs_stats = policy_of(ck, fns.networks)
+    if task is not None:
+        tasks = {run.config.task_name: task}
+    else:
+        tasks = {}
+        for name in run.task_names:
+            options = task_options(run.config, name)
+            if hold_start_pose is not None:
+                options = replace_walker_options(options, hold_start_pose=hold_start_pose)
+            tasks[name] = run.task(name, num_envs or run.config.eval_envs, options=options)
+    fns, params, obs_stats = run.agent(tasks, ck)
     evaluations = {name: registry.get(name).evaluations(t) for name, t in tasks.items()}
-    return evaluate_agent(fns, params, obs_stats, tasks, evaluations, seed, per_clip)
+    figures = evaluate_agent(fns, params, obs_stats, tasks, evaluations, seed, per_clip)
+    return {"env_steps": float(ck["env_steps"]), **figures}

@@ -42,7 +42,6 @@ from comic.agents.actor import (
     make_actor,
     restore_actor,
 )
-from comic.agents.checkpoint_checks import check_contents
 from comic.agents.checkpoints import (
     SKILLS_KIND,
     atomic_write,
@@ -191,14 +190,11 @@ def _restore_learner(
     template = init_train_state(fns.networks, config.vmpo, key, config.train_low_level)
     state = restore_tree(template, serialization.to_state_dict(ck["train_state"]), what)
     state = jax.tree_util.tree_map(jnp.asarray, state)
-    try:
-        check_contents({**ck, "train_state": {"params": {}}}, what)  # counters in range
+    try:  # the counters' ranges were checked as the file was read (`check_contents`)
         window = window_from(ck["window"])
         progress = Progress(
             ck["env_steps"], ck["updates"], ck["csv_rows"], ck["wall_s"], ck["next_eval"], window
         )
-    except CheckpointError:
-        raise
     except (KeyError, TypeError, ValueError, AttributeError) as e:
         raise CheckpointError(what, f"unreadable counters ({e!r})") from None
     return state, progress

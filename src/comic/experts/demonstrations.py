@@ -125,14 +125,10 @@ def policy_states(
 
 def expert_plans(directory: str, task: BatchedTask) -> dict[int, np.ndarray]:
     """Clip index in `task`'s library -> the expert's offsets, for every planned clip of a set."""
-    from comic.tasks.expert_plans import PLANS, read_plan
+    from comic.tasks.expert_plans import planned_offsets
 
     assert isinstance(task, TrackingTask)
-    out = {}
-    for path in sorted((Path(directory) / PLANS).glob("*.npz")):
-        if path.stem in task.library.names:
-            out[task.library.index(path.stem)] = read_plan(path)[0]
-    return out
+    return planned_offsets(directory, tuple(task.library.names))
 
 
 def sample_sequences(

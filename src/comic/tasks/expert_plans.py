@@ -26,30 +26,37 @@ def read_plan(path: Path) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
         return f["offsets"], f["rewards"], json.loads(str(f["figures"]))
 
 
-def frame_offsets(
-    directory: str | Path, names: tuple[str, ...], num_frames: np.ndarray, nu: int
-) -> np.ndarray:
-    """The expert's offsets frame by frame over clips `names` of `num_frames` frames each, laid
-    end to end [sum(num_frames), nu] (a `Reference`'s rows): each planned clip's plan from its
-    first frame, zeros past a plan's end and on clips the set did not plan (the teacher alone)."""
+def planned_offsets(directory: str | Path, names: tuple[str, ...]) -> dict[int, np.ndarray]:
+    """Index in `names` -> the expert's offsets [steps, nu], for every clip of `names` the set
+    planned (none where it holds no plans/)."""
     folder = Path(directory) / PLANS
-    if not folder.is_dir():
+    return {
+        names.index(path.stem): read_plan(path)[0]
+        for path in sorted(folder.glob("*.npz"))
+        if path.stem in names
+    }
+
+
+def frame_offsets(
+    directory: str | Path, names: tuple[str, ...], starts: np.ndarray, num_frames: np.ndarray,
+    nu: int,
+) -> np.ndarray:  # fmt: skip
+    """The expert's offsets frame by frame over clips `names`, clip c's frames being rows
+    `starts[c]` to `starts[c] + num_frames[c]` (a `Reference`'s rows) [sum(num_frames), nu]:
+    each planned clip's plan from its first frame, zeros past a plan's end and on clips the set
+    did not plan (the teacher alone)."""
+    if not (Path(directory) / PLANS).is_dir():
         raise UserError(f"--experts {directory}", "is not an expert set of comic plan (no plans/)")
-    starts = np.concatenate([[0], np.cumsum(num_frames)[:-1]]).astype(int)
+    planned = planned_offsets(directory, names)
+    if not planned:
+        raise UserError(f"--experts {directory}", "plans none of the run's clips")
     out = np.zeros((int(np.sum(num_frames)), nu), np.float32)
-    found = 0
-    for start, n, name in zip(starts, num_frames, names, strict=True):
-        path = folder / f"{name}.npz"
-        if not path.is_file():
-            continue
-        offsets = read_plan(path)[0]
+    for c, offsets in planned.items():
         if offsets.ndim != 2 or offsets.shape[1] != nu:
+            path = Path(directory) / PLANS / f"{names[c]}.npz"
             raise UserError(
                 path, f"holds offsets of shape {offsets.shape}, the body has {nu} actions"
             )
-        steps = min(len(offsets), int(n))
-        out[start : start + steps] = offsets[:steps]
-        found += 1
-    if found == 0:
-        raise UserError(f"--experts {directory}", "plans none of the run's clips")
+        steps = min(len(offsets), int(num_frames[c]))
+        out[starts[c] : starts[c] + steps] = offsets[:steps]
     return out

@@ -32,8 +32,9 @@ def build(options: TrackingTaskConfig, num_envs: int, learner_groups: bool = Fal
     except ClipError as e:  # say which option gave the clips
         raise ClipError(f"--data {options.data}", e.problem) from None
     if options.experts is not None and learner_groups:
+        ref = task.ref
         task.expert_offsets = frame_offsets(
-            options.experts, tuple(library.names), task.ref.num_frames, task.action_size
+            options.experts, tuple(library.names), ref.offset, ref.num_frames, task.action_size
         )
     return task
 
