@@ -240,3 +240,99 @@ def test_export_to_a_file_is_one_error_line(exported, tmp_path, capsys):
             err = capsys.readouterr().err
             assert e.value.code == 1 and err == f"error: --out {out}: {problem}\n", err
     assert afile.read_text() == "mine\n"
+
+
+KILLED_EXPORT = """
+import os, signal, sys, json, shutil
+from pathlib import Path
+from comic import skills
+mode, out = sys.argv[1], Path(sys.argv[2])
+die = lambda: os.kill(os.getpid(), signal.SIGKILL)
+def write(new, *args):  # the new skills, quickly: the old ones with another command
+    if mode == "writing":
+        (new / "config.json").write_text("{")
+        die()
+    shutil.copytree(out, new, dirs_exist_ok=True)
+    record = json.loads((new / skills.INFO).read_text())
+    record["made_by"]["command"] = "new"
+    (new / skills.INFO).write_text(json.dumps(record))
+    return record
+skills._write_skills = write
+replace = os.replace
+def swap(a, b):  # kill -9 just before or just after the new skills move in
+    if Path(b) == out and mode == "before":
+        die()
+    replace(a, b)
+    if Path(b) == out and mode == "after":
+        die()
+skills.os.replace = swap
+from comic.cli import main
+main(["skills", "export", sys.argv[3], "--command", "new", "--out", str(out), "--overwrite"])
+"""
+
+
+def _quick_write(new, config, ck, run, command):
+    """`_write_skills` without the evaluations: the skills of `new`'s sibling 'skills' again."""
+    import shutil
+
+    shutil.copytree(new.parent / "skills", new, dirs_exist_ok=True)
+    record = {**skills.info(new), "made_by": {**skills.info(new)["made_by"], "command": command}}
+    (new / skills.INFO).write_text(json.dumps(record))
+    return record
+
+
+@pytest.mark.parametrize("mode", ["writing", "before", "after"])
+def test_kill_9_during_an_export_loses_no_skills(exported, tmp_path, capsys, monkeypatch, mode):
+    """`kill -9` of `comic skills export --overwrite` while it writes the new skills, just before
+    they move in (the old ones moved aside) and just after: `comic skills show` then finds the
+    old skills, or the new ones, or names where the old ones are; the next export says what it
+    found and put right, and leaves nothing beside the skills."""
+    import os
+    import shutil
+    import signal
+    import subprocess
+    import sys
+
+    from comic.cli import main
+
+    run, shipped = exported
+    out = tmp_path / "skills"
+    shutil.copytree(shipped, out)
+    old = (out / skills.INFO).read_text()
+    proc = subprocess.Popen(
+        [sys.executable, "-c", KILLED_EXPORT, mode, str(out), str(run)],
+        env={**os.environ, "JAX_PLATFORMS": "cpu"}, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    _, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == -signal.SIGKILL, stderr
+    writing = f".skills.{proc.pid}."  # the directory it wrote the new skills in
+    left = {n if not n.startswith(writing) else writing for n in os.listdir(tmp_path)} - {"skills"}
+    assert left == {"writing": {writing}, "before": {writing, ".skills.old"},
+                    "after": {".skills.old"}}[mode]  # fmt: skip
+    capsys.readouterr()
+    if mode == "before":  # the old skills are whole, moved aside: show says where
+        with pytest.raises(SystemExit):
+            main(["skills", "show", str(out)])
+        assert capsys.readouterr().err == (
+            f"error: {out}: an export into it was stopped: its skills are in "
+            f"{tmp_path / '.skills.old'}; `comic skills export` puts them back\n"
+        )
+        assert (tmp_path / ".skills.old" / skills.INFO).read_text() == old
+    else:
+        main(["skills", "show", str(out)])
+        command = skills.info(out)["made_by"]["command"]
+        assert command == ("new" if mode == "after" else "comic train --tiny")
+    monkeypatch.setattr(skills, "_write_skills", _quick_write)
+    main(["skills", "export", str(run), "--command", "again", "--out", str(out), "--overwrite"])
+    err = capsys.readouterr().err
+    notes = {
+        "writing": [f"note: deleted {tmp_path / writing}"],
+        "before": [f"note: put back {out}, which an interrupted export had moved aside",
+                   f"note: deleted {tmp_path / writing}"],
+        "after": [f"note: deleted {tmp_path / '.skills.old'}, the skills an interrupted export "
+                  "replaced"],
+    }[mode]  # fmt: skip
+    for note in notes:
+        assert note in err, err
+    assert skills.info(out)["made_by"]["command"] == "again"
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []

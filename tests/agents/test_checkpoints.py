@@ -400,6 +400,43 @@ def test_a_resume_passes_over_a_huge_counter(runs, tmp_path, capsys):
     _same_run(broken, runs / "run")
 
 
+def test_a_resume_passes_over_a_clip_index_beyond_the_clips(runs, tmp_path, capsys):
+    """A clip index as large as the toy task's number of clips (4) in the newest checkpoint
+    stopped the resume with an error: now it resumes from the previous one, saying so, as the
+    uninterrupted run."""
+    broken = tmp_path / "broken"
+    shutil.copytree(runs / "run", broken)
+    newest = broken / "checkpoints" / CK128
+    _damage(newest, lambda t: t["tasks"]["toy"][1].update(_clip=np.full(8, 4)))
+    main(["train", "--run-dir", str(broken), "--resume", "--steps", "128"])
+    assert (
+        f"warning: {newest}: malformed: task 'toy': a clip index of the task's snapshot is "
+        f"outside 0..3; using the previous checkpoint {CK64}" in capsys.readouterr().err
+    )
+    _same_run(broken, runs / "run")
+
+
+@pytest.mark.parametrize(
+    "key,value,problem",
+    [("_clip", 4, "clip index"), ("_clip", 10**6, "clip index"), ("_clip", -1, "_clip holds"),
+     ("_frame", 60, "_frame"), ("_start", -5, "_start holds")],
+)  # fmt: skip
+def test_task_indices_out_of_range_are_passed_over(runs, tmp_path, capsys, key, value, problem):
+    """Each index of the toy task's snapshot beyond its 4 clips of 60 frames, or below 0, makes
+    the checkpoint unreadable to a resume of that task: `load_newest` takes the previous one."""
+    from comic.tasks.toy import ToyTrackingTask
+
+    run = tmp_path / "run"
+    shutil.copytree(runs / "run", run)
+    _damage(run / "checkpoints" / CK128, lambda t: t["tasks"]["toy"][1].update(
+        **{key: np.full(8, value)}))  # fmt: skip
+    path, ck = ckpt.load_newest(run, {"toy": ToyTrackingTask(8)})
+    assert path.name == CK64 and ck["env_steps"] == 64
+    err = capsys.readouterr().err
+    assert f"{CK128}: malformed: task 'toy': " in err and problem in err, err
+    assert f"using the previous checkpoint {CK64}" in err, err
+
+
 def test_task_indices_beyond_the_clips_are_refused():
     from comic.agents.checkpoint_checks import check_task_indices
     from comic.tasks.toy import ToyTrackingTask
@@ -440,3 +477,65 @@ def test_a_full_disk_while_checkpointing_names_the_file_and_keeps_the_others(
         "device); the checkpoints written before it are intact"
     )
     assert _snapshot(run) == before  # the older ones kept, no temporary file left
+
+
+KILLED_TRAIN = """
+import os, signal, sys
+from comic.agents import checkpoints as ckpt
+from comic.agents import train as tr
+die = lambda: os.kill(os.getpid(), signal.SIGKILL)
+update, fsync = tr._Loop._update, os.fsync
+def after_update(self, *args):  # kill -9 once the update to 192 steps is done, before its checkpoint
+    window = update(self, *args)
+    if sys.argv[1] == "update" and self.progress.env_steps == 192:
+        die()
+    return window
+def half_written(fd):  # kill -9 with half the checkpoint at 192 steps written
+    if sys.argv[1] == "write" and os.readlink(f"/proc/self/fd/{fd}").endswith("192.msgpack.tmp"):
+        os.ftruncate(fd, os.fstat(fd).st_size // 2)
+        die()
+    fsync(fd)
+tr._Loop._update, ckpt.os.fsync = after_update, half_written
+from comic.cli import main
+main(["train", "--run-dir", sys.argv[2], "--resume", "--steps", "192"])
+"""
+
+
+@pytest.mark.parametrize("when", ["update", "write"])
+def test_kill_9_during_a_resume_or_a_checkpoint_write_loses_nothing(runs, tmp_path, capsys, when):
+    """`kill -9` of a `comic train --resume` mid-run (after an update, before its checkpoint) and
+    in the middle of writing a checkpoint (half of it in the temporary file): the checkpoints
+    before stay whole, and the next resume says what it found (the killed process's lock, the
+    half-written file, which it deletes) and ends as the uninterrupted run."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    run = tmp_path / "run"
+    shutil.copytree(runs / "run", run)
+    before = {p.name: p.read_bytes() for p in (run / "checkpoints").iterdir()}
+    proc = subprocess.Popen(
+        [sys.executable, "-c", KILLED_TRAIN, when, str(run)],
+        env={**os.environ, "JAX_PLATFORMS": "cpu"}, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    _, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == -signal.SIGKILL, stderr
+    tmp = run / "checkpoints" / "step_000000000192.msgpack.tmp"
+    assert tmp.exists() == (when == "write")
+    found = {p.name: p.read_bytes() for p in (run / "checkpoints").iterdir() if p != tmp}
+    assert found == before  # the checkpoints at 64 and 128 as they were
+    assert (run / ckpt.LOCK).read_text() == f"{proc.pid}\n"  # unlocked: the kernel let go
+    capsys.readouterr()
+    main(["train", "--run-dir", str(run), "--resume", "--steps", "192"])
+    err = capsys.readouterr().err
+    assert (
+        f"note: {run} was held by PID {proc.pid}, which ended without letting go of it (killed, "
+        "or it crashed): taking it over" in err
+    ), err
+    wrote = f"note: removed what an interrupted write left in {run}: checkpoints/{tmp.name}"
+    assert (wrote in err) == (when == "write"), err
+    assert not tmp.exists() and (run / ckpt.LOCK).read_text() == f"{os.getpid()}\n"
+    ckpt.release_run_dir(run)  # as at exit: a lock let go of names no holder
+    assert (run / ckpt.LOCK).read_text() == ""
+    _same_run(run, runs / "straight")

@@ -21,7 +21,8 @@ float64 stops counting in ones): a larger one is damage, not progress."""
 COUNTERS = ("env_steps", "updates", "csv_rows")
 INDEX_ARRAYS = ("clip_index", "time_step", "start_step", "_clip", "_frame", "_start")
 """Task snapshot arrays that index clips and frames (tracking's, the toy task's): whole numbers
->= 0 (`restore_task` bounds them above by the task's clips)."""
+>= 0 (`check_task_snapshots` bounds them above by the task's clips as a resume
+reads the file, and `restore_task` again as it restores them)."""
 
 
 def check_contents(tree: dict[str, Any], path: object) -> None:
@@ -134,3 +135,21 @@ def option_differences(was: Any, now: Any) -> list[str]:
             option = "--" + OPTION_NAMES.get(k, k).replace("_", "-")
             out.append(f"{option} (the run's {a!r}, now {b!r})")
     return out
+
+
+def check_task_snapshots(ck: dict[str, Any], tasks: dict[str, BatchedTask]) -> None:
+    """Refuse (`CheckpointError`) checkpoint `ck` (`load_checkpoint`'s) where it keeps no snapshot
+    of one of `tasks` or one whose clip or frame indices lie beyond that task's clips
+    (`check_task_indices`): the bounds come from the task, so `read_checkpoint_file` cannot see
+    them, and a resume passes over such a file as over a truncated one. A checkpoint of another
+    kind (skills, distill: no tasks) passes, for the resume to refuse as what it is."""
+    path = ck.get("path", "checkpoint")
+    for name, task in tasks.items() if ck.get("kind") is None else ():
+        snapshot = ck["tasks"].get(name)
+        if snapshot is None or len(snapshot) != 2:
+            raise CheckpointError(path, f"malformed: it keeps no snapshot of task {name!r}")
+        if snapshot[0] == "state" and hasattr(task, "set_state"):
+            try:
+                check_task_indices(task, snapshot[1])
+            except ValueError as e:
+                raise CheckpointError(path, f"malformed: task {name!r}: {e}") from None

@@ -17,6 +17,7 @@ from the file; the learner and actor state get their structure from a template o
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import dataclasses
 import hashlib
@@ -33,7 +34,12 @@ import numpy as np
 from flax import serialization
 from tyro.conf import Positional
 
-from comic.agents.checkpoint_checks import check_contents, check_task_indices, option_differences
+from comic.agents.checkpoint_checks import (
+    check_contents,
+    check_task_indices,
+    check_task_snapshots,
+    option_differences,
+)
 from comic.agents.config import TrainConfig, config_from_dict, config_to_dict
 from comic.errors import CheckpointError, RunError, RunExistsError, UserError
 from comic.tasks.types import BatchedTask
@@ -81,15 +87,33 @@ def atomic_write(path: Path, data: bytes, note: str = "") -> None:
 
 LOCK = ".lock"
 """RUN/.lock: locked (flock) by the process that trains in RUN, for as long as it lives; it holds
-that process's PID."""
+that process's PID, emptied as the process lets go or exits (a PID left in an unlocked file is
+that of a process that was killed or crashed)."""
 _HELD: dict[str, Any] = {}
+
+
+def _let_go(f: Any) -> None:
+    """Empty a held lock file (it names no holder any more) and close it, which unlocks it."""
+    with contextlib.suppress(OSError, ValueError):
+        f.truncate(0)
+    f.close()
+
+
+def _let_go_all() -> None:
+    """At exit: let go of every run directory this process holds."""
+    while _HELD:
+        _let_go(_HELD.popitem()[1])
+
+
+atexit.register(_let_go_all)
 
 
 def hold_run_dir(run_dir: Path, flag: str) -> None:
     """Lock `run_dir` (made if missing) for the life of this process, so that no other comic
     process trains, resumes or distils in it meanwhile; the kernel releases the lock when the
     process ends, however it ends. A directory another process holds is a `RunError` naming its
-    PID. Holding one this process holds already is a no-op."""
+    PID; one whose last holder was killed (its PID left in the lock) is taken over, saying so.
+    Holding one this process holds already is a no-op."""
     import fcntl
 
     key = str(Path(run_dir).resolve())
@@ -97,17 +121,15 @@ def hold_run_dir(run_dir: Path, flag: str) -> None:
         return
     run_dir.mkdir(parents=True, exist_ok=True)
     f = open(run_dir / LOCK, "a+")  # noqa: SIM115 (held open for the life of the process)
-    try:
-        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        f.seek(0)
-        holder = f.read().strip() or "unknown"
-        f.close()
-        raise RunError(
-            f"{flag} {run_dir}",
-            f"is in use by another comic process (PID {holder}): wait for it to end, or stop "
-            "it (Ctrl-C or kill PID checkpoints it), then try again",
-        ) from None
+    _lock(f, fcntl.LOCK_EX, run_dir, flag)
+    f.seek(0)
+    last = f.read().strip()
+    if last and last != str(os.getpid()):
+        print(
+            f"note: {run_dir} was held by PID {last}, which ended without letting go of it "
+            "(killed, or it crashed): taking it over",
+            file=sys.stderr,
+        )
     f.seek(0)
     f.truncate()
     f.write(f"{os.getpid()}\n")
@@ -119,15 +141,36 @@ def release_run_dir(run_dir: Path) -> None:
     """Let go of a `hold_run_dir` lock before this process ends."""
     f = _HELD.pop(str(Path(run_dir).resolve()), None)
     if f is not None:
+        _let_go(f)
+
+
+def _lock(f: Any, how: int, run_dir: Path, flag: str) -> None:
+    """flock the open lock file `f` (`how`: exclusive or shared); a `RunError` naming the PID in
+    it if another process holds it."""
+    import fcntl
+
+    try:
+        fcntl.flock(f, how | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        holder = f.read().strip() or "unknown"
         f.close()
+        raise RunError(
+            f"{flag} {run_dir}",
+            f"is in use by another comic process (PID {holder}): wait for it to end, or stop "
+            "it (Ctrl-C or kill PID checkpoints it), then try again",
+        ) from None
 
 
 def check_not_held(run_dir: Path, flag: str) -> None:
-    """A `RunError` if another process holds `run_dir` (`hold_run_dir`); nothing is kept held."""
+    """A `RunError` if another process holds `run_dir` (`hold_run_dir`); nothing is kept held,
+    nothing written."""
+    import fcntl
+
     if not (run_dir / LOCK).is_file() or str(Path(run_dir).resolve()) in _HELD:
         return
-    hold_run_dir(run_dir, flag)
-    release_run_dir(run_dir)
+    with open(run_dir / LOCK) as f:
+        _lock(f, fcntl.LOCK_SH, run_dir, flag)
 
 
 def clean_tmp(run_dir: str | Path) -> list[Path]:
@@ -442,8 +485,12 @@ def run_config(run_dir: str | Path) -> TrainConfig:
         raise UserError(cfg_path, f"unreadable ({e})") from None
 
 
-def load_newest(run_dir: str | Path) -> tuple[Path, dict[str, Any]]:
-    """The newest readable checkpoint of a run; an unreadable newer one is passed over, saying so."""
+def load_newest(
+    run_dir: str | Path, tasks: dict[str, BatchedTask] | None = None
+) -> tuple[Path, dict[str, Any]]:
+    """The newest readable checkpoint of a run; an unreadable newer one is passed over, saying so.
+    With `tasks` (those the run resumes with), one whose task snapshots do not fit them
+    (`check_task_snapshots`) is unreadable too."""
     run_dir = Path(run_dir)
     found = checkpoint_files(run_dir)
     if not found:
@@ -454,7 +501,10 @@ def load_newest(run_dir: str | Path) -> tuple[Path, dict[str, Any]]:
         )
     for i, path in enumerate(reversed(found)):
         try:
-            return path, load_checkpoint(path)
+            ck = load_checkpoint(path)
+            if tasks is not None:
+                check_task_snapshots(ck, tasks)
+            return path, ck
         except CheckpointError as e:
             older = found[-2 - i] if i + 1 < len(found) else None
             if older is None:

@@ -287,9 +287,12 @@ def train(
                 config, False, dict.fromkeys(config.task_rows(config.num_envs), config.eval_envs)
             )
         )
-    if run_dir.is_dir():
-        clean_tmp(run_dir)
-    ck_path, ck = load_newest(run_dir) if resume else (None, None)
+    if run_dir.is_dir() and (stale := clean_tmp(run_dir)):
+        names = ", ".join(str(p.relative_to(run_dir)) for p in stale)
+        print(
+            f"note: removed what an interrupted write left in {run_dir}: {names}", file=sys.stderr
+        )
+    ck_path, ck = load_newest(run_dir, tasks) if resume else (None, None)
     if tasks is None:
         from comic.agents.distributed import RayActors
 

@@ -18,6 +18,7 @@ import json
 import os
 import shutil
 import subprocess
+import sys
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -42,6 +43,11 @@ def info(run: str | Path = PRETRAINED) -> dict[str, Any]:
     """skills.json of shipped skills (how they were made, what they reach)."""
     path = resolve(run) / INFO
     if not path.is_file():
+        if _moved_aside(path.parent).is_dir() and not path.parent.exists():
+            raise UserError(
+                path.parent, f"an export into it was stopped: its skills are in "
+                f"{_moved_aside(path.parent)}; `comic skills export` puts them back"
+            )  # fmt: skip
         raise UserError(path, "no skills.json: not a directory written by `comic skills export`")
     return json.loads(path.read_text())
 
@@ -89,6 +95,44 @@ def _commit() -> str:
     return head
 
 
+def _moved_aside(out: Path) -> Path:
+    """Where an export keeps the skills it replaces in `out` while it moves the new ones in."""
+    return out.with_name(f".{out.name}.old")
+
+
+def _writing(out: Path, pid: int | str = "*") -> str:
+    """The name pattern of the directories process `pid` writes new skills for `out` in."""
+    return f".{out.name}.{pid}.*.tmp"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's
+        return True
+    return True
+
+
+def recover_export(out: Path) -> None:
+    """Put right what an export into `out` that was killed (kill -9, a power cut) left beside
+    it, saying so: its old skills, moved aside, back where no new ones took their place (else
+    deleted), and the directories a process no longer alive was writing them in deleted."""
+    old = _moved_aside(out)
+    if old.is_dir() and not out.exists():
+        os.replace(old, out)
+        print(f"note: put back {out}, which an interrupted export had moved aside", file=sys.stderr)
+    elif old.is_dir():
+        shutil.rmtree(old)
+        print(f"note: deleted {old}, the skills an interrupted export replaced", file=sys.stderr)
+    for tmp in sorted(out.parent.glob(_writing(out))) if out.parent.is_dir() else ():
+        pid = tmp.name.removeprefix(f".{out.name}.").split(".")[0]
+        if pid.isdigit() and not _alive(int(pid)):
+            shutil.rmtree(tmp, ignore_errors=True)
+            print(f"note: deleted {tmp}, left by an interrupted export", file=sys.stderr)
+
+
 def export_skills(
     run: str | Path,
     out: str | Path,
@@ -101,6 +145,7 @@ def export_skills(
     `command`, this checkout's commit, the data, the run's figures per clip and `check_figures`."""
     out = Path(out)
     check_output_dir(out, "--out")  # a file, or a directory nothing can be written in
+    recover_export(out)
     source = open_run(run)
     config, ck = source.config, source.checkpoint(checkpoint)
     if config.task_name != "tracking":
@@ -115,10 +160,11 @@ def export_skills(
     # error leaves the old skills whole
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
-        new = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+        prefix, suffix = _writing(out, os.getpid()).split("*")
+        new = Path(tempfile.mkdtemp(prefix=prefix, suffix=suffix, dir=out.parent))
     except OSError as e:
         raise UserError(f"--out {out}", f"cannot write there ({e.strerror or e})") from None
-    old = out.with_name(f".{out.name}.old")
+    old = _moved_aside(out)
     try:
         record = _write_skills(new, config, ck, Path(run), command)
         shutil.rmtree(old, ignore_errors=True)
