@@ -3,7 +3,7 @@ circle, and no module imports from a layer above its own (only imports under `if
 are exempt); no file or function grows past what a reader takes in at once.
 
     body, errors, arrays  <-  mocap  <-  sim  <-  tasks  <-  agents  <-  viz
-        <-  experts, skills, data_commands  <-  bench, cli
+        <-  experts, skills, data_commands  <-  studies  <-  bench, cli
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ LAYERS = (
     ("comic.agents",),
     ("comic.viz",),
     ("comic.experts", "comic.skills", "comic.data_commands"),
+    ("comic.studies",),
     ("comic.bench", "comic.cli"),
 )
 """Lowest first: a module may import from its own layer and those below it."""

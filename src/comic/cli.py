@@ -1,5 +1,5 @@
 """The `comic` command: `comic train | transfer | eval | render | view | report | plan | distill |
-data | checkpoint | skills | bench`.
+study | data | checkpoint | skills | bench`.
 
 Each subcommand is a function whose typed, documented arguments tyro turns into options; the functions
 live beside the code they drive (`comic.mocap.commands`, ...), this module only lists them.
@@ -135,6 +135,30 @@ def view(
     view_command(target, data, show, checkpoint, save, live, port)
 
 
+def report(target: str, /, out: str | None = None, html: bool = False) -> None:
+    """Report on a run (how its learner behaved: each V-MPO KL beside its bound, the multipliers,
+    the best evaluation beside what the run kept, and a plot) or on a study of `comic study` (the
+    paper's tables with ours beside them, learning curves and which setting won).
+
+    Args:
+        target: A run directory of comic train or transfer, or a study directory.
+        out: A run's plot (PNG; default RUN/report.png).
+        html: A study's report also as one HTML page (STUDY/report.html).
+    """
+    from pathlib import Path
+
+    from comic.studies.runner import MANIFEST
+
+    if (Path(target) / MANIFEST).is_file():
+        from comic.studies.report import write_report
+
+        print(f"wrote {write_report(Path(target), html)}{' and report.html' if html else ''}")
+        return
+    from comic.agents.report import report as run_report
+
+    run_report(target, out=out)
+
+
 COMMANDS = {
     "train": None,
     "transfer": None,
@@ -144,6 +168,7 @@ COMMANDS = {
     "report": None,
     "plan": None,
     "distill": None,
+    "study": None,
     "data": ("list", "import", "show", "export", "experts"),
     "checkpoint": ("convert",),
     "skills": ("show", "export"),
@@ -172,9 +197,11 @@ def _command(name: str) -> object:
 
         return distill
     if name == "report":
-        from comic.agents.report import report
-
         return report
+    if name == "study":
+        from comic.studies.commands import study
+
+        return study
     if name == "checkpoint":
         from comic.agents.checkpoints import convert_checkpoints
 

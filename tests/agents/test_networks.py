@@ -153,3 +153,25 @@ def test_observation_statistics_merge_and_normalise():
     z = sp.normalize_obs(obs, stats, TINY)["task"]["proprio"]
     np.testing.assert_allclose(np.mean(z, 0), 0.0, atol=1e-5)
     np.testing.assert_allclose(np.std(z, 0), 1.0, rtol=1e-4)
+
+
+def test_one_value_head_and_a_value_blind_to_the_clip():
+    """Figure 5's comparison: `value_heads='single'` gives one output; a clip id that no network
+    reads (tracking's `value_clip_id=False`) leaves the value the same on every clip."""
+    config = nw.NetworkConfig(width=16, latent_size=4, value_heads="single")
+    n = nw.make_networks(config, TINY)
+    params = n.init(jax.random.PRNGKey(0))
+    obs = {
+        "proprio": jnp.zeros((4, 3)),
+        "reference": jnp.zeros((4, 4)),
+        "clip_id": jax.nn.one_hot(jnp.arange(4) % 3, 3),
+    }
+    assert n.value(params, "task", obs).shape == (4, 1)
+    groups = dict(TINY.tasks[0].groups, clip_id=ObsGroup((3,), ()))
+    blind = nw.make_networks(
+        nw.NetworkConfig(width=16, latent_size=4), sp.single_task_spec(2, ("a", "b"), groups)
+    )
+    v = blind.value(blind.init(jax.random.PRNGKey(0)), "task", obs)
+    np.testing.assert_allclose(v[0], v[1])
+    with pytest.raises(OptionError, match="value_heads"):
+        nw.NetworkConfig(value_heads="both")  # type: ignore[arg-type]

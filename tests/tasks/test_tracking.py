@@ -417,3 +417,15 @@ def test_hold_start_pose_activations_hold_the_start_pose(lib2020):
     act = dict(held.obs_layout["proprio"])["actuator_activation"]
     np.testing.assert_allclose(ts.obs["proprio"][:, act], held.sim.act, atol=1e-6)
     assert (ts0.obs["proprio"][:, act] == 0).all()
+
+
+def test_the_value_may_go_without_the_clip_id(lib2020):
+    """`value_clip_id=False` (figure 5's comparison): the clip id is still observed, read by no
+    network."""
+    from comic.tasks.types import VALUE
+
+    seen = TrackingTask(lib2020, TrackingConfig(num_envs=1, nthread=1))
+    blind = TrackingTask(lib2020, TrackingConfig(num_envs=1, nthread=1, value_clip_id=False))
+    assert VALUE in seen.obs_spec["clip_id"].roles
+    assert blind.obs_spec["clip_id"].roles == ()
+    assert "clip_id" in blind.reset(0).obs

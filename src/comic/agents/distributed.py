@@ -71,13 +71,19 @@ def _ray() -> Any:
 
 
 def connect(cluster: ClusterConfig) -> bool:
-    """Join the cluster of `cluster.ray` (or start Ray on this machine for 'local'); True when this
-    call started the connection (and `close` should end it). A process already connected (tests,
-    a notebook) keeps its connection."""
+    """Join the cluster of `cluster.ray` (or start Ray on this machine for 'local', with CPUs for
+    all its actors); True when this call started the connection (and `close` should end it). A
+    process already connected (tests, a notebook) keeps its connection."""
+    return connect_ray(str(cluster.ray), cluster.actors * cluster.actor_cpus)
+
+
+def connect_ray(address: str, num_cpus: int = 1) -> bool:
+    """Join the Ray cluster at `address` ('local': start Ray here, with this process's CPUs or
+    `num_cpus`, whichever is more; 'auto' or HOST:PORT: a running one); True when this call
+    started the connection. `comic study` runs its grid here too."""
     ray = _ray()
     if ray.is_initialized():
         return False
-    address = str(cluster.ray)
     where = f"--ray {address}"
     common = {"include_dashboard": False, "logging_level": "warning", "log_to_driver": True}
     if address == "local":
@@ -85,12 +91,14 @@ def connect(cluster: ClusterConfig) -> bool:
             cpus = len(os.sched_getaffinity(0))
         except AttributeError:  # not Linux
             cpus = os.cpu_count() or 1
-        num_cpus = max(cpus, cluster.actors * cluster.actor_cpus)
         with warnings.catch_warnings():
             # Ray starts its processes with fork + exec, which Python warns about once JAX runs
             # threads; nothing runs between the two
             warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
-            ray.init(address="local", num_cpus=num_cpus, _node_ip_address="127.0.0.1", **common)
+            ray.init(
+                address="local", num_cpus=max(cpus, num_cpus), _node_ip_address="127.0.0.1",
+                **common,
+            )  # fmt: skip
         return True
     if address != "auto":
         host, _, port = address.removeprefix("ray://").rpartition(":")

@@ -11,7 +11,8 @@ groups each network reads (`comic.tasks.types`); nothing here names a task.
   `mlp`, `lstm`, `mixture` (eq. 2) and `product` (eq. 3). The mixture and product have a torso on
   s shared by C components, one hidden layer per component head, components that do not see z, and
   weights computed from (torso(s), z).
-- Value: one per task, one output per reward term (their sum is the value of the total reward),
+- Value: one per task, one output per reward term (their sum is the value of the total reward;
+  `value_heads='single'`: one output, for the total reward),
   fed the task's value groups (tracking: proprioception, reference, the clip id one-hot and the
   time in clip, section 5.2).
 
@@ -51,6 +52,7 @@ from comic.tasks.types import HIGH, VALUE
 
 Architecture = Literal["mlp", "lstm", "mixture", "product"]
 Preset = Literal["paper", "cpu"]
+ValueHeads = Literal["per_term", "single"]
 ARCHITECTURES: tuple[str, ...] = ("mlp", "lstm", "mixture", "product")
 PRESET_WIDTH: dict[str, int] = {"paper": 1024, "cpu": 128}
 """Hidden width of every network for each size preset."""
@@ -82,6 +84,9 @@ class NetworkConfig:
     """Floor on the encoder's standard deviation."""
     min_product_weight: float = 0.01
     """Floor on each product exponent w_i in (min, 1], so the product precision stays positive."""
+    value_heads: ValueHeads = "per_term"
+    """'per_term': one value head per reward term, their sum the value of the total reward (section
+    5.2); 'single': one head for the total reward (figure 5's comparison)."""
     normalize_observations: bool = True
     """Standardise the groups the task marks `normalize` (tracking: 'proprio' and 'reference') by
     running mean and variance (`ObsStats`)."""
@@ -90,6 +95,8 @@ class NetworkConfig:
         require_finite(self)
         if self.architecture not in ARCHITECTURES:
             raise OptionError("architecture", self.architecture, f"must be one of {ARCHITECTURES}")
+        if self.value_heads not in ("per_term", "single"):
+            raise OptionError("value_heads", self.value_heads, "must be 'per_term' or 'single'")
         if self.preset not in PRESET_WIDTH:
             raise OptionError("preset", self.preset, f"must be one of {tuple(PRESET_WIDTH)}")
         if self.latent_size < 1:
@@ -257,7 +264,10 @@ def make_networks(config: NetworkConfig, spec: AgentSpec) -> Networks:
         config.num_components,
     )
     high = HighLevel((w, w), d, config.init_latent_std, config.min_latent_std)
-    values = {t.name: ValueNet((w, w), len(t.reward_terms)) for t in spec.tasks}
+    heads = {
+        t.name: len(t.reward_terms) if config.value_heads == "per_term" else 1 for t in spec.tasks
+    }
+    values = {t.name: ValueNet((w, w), heads[t.name]) for t in spec.tasks}
     mlp_widths = (w, w, w)
     target = _dense_params((s + d, *mlp_widths, 2 * a))
     std, min_std = config.init_action_std, config.min_action_std

@@ -275,10 +275,13 @@ def _task_loss(
 ) -> _TaskLoss:
     """Values, per-term returns, advantages and the high level's posterior of task `name`."""
     obs = traj.obs[name]
-    values = networks.value(params, name, obs)  # [T, B, K]
+    values = networks.value(params, name, obs)  # [T, B, K] (K = 1: one head for the total)
     next_values = networks.value(params, name, traj.next_obs[name])
+    rewards = traj.reward_terms[name]
+    if values.shape[-1] != rewards.shape[-1]:  # a single value head learns the total reward
+        rewards = jnp.sum(rewards, axis=-1, keepdims=True)
     returns = lambda_returns(
-        traj.reward_terms[name],
+        rewards,
         next_values,
         traj.terminated[name],
         traj.truncated[name],

@@ -25,8 +25,11 @@ def open_library(
     subset: str | Sequence[str] | None = None,
     body: Body | None = None,
 ) -> ClipLibrary:
-    """The clips named by `data`, restricted to `subset` (a subset name for .h5 files, or clip ids)."""
+    """The clips named by `data`, restricted to `subset` (a subset name for .h5 files, or clip ids:
+    a sequence, or one string of them joined by commas)."""
     body = body or load_body()
+    if isinstance(subset, str) and "," in subset:
+        subset = [s.strip() for s in subset.split(",") if s.strip()]
     if str(data) in DATASETS:
         lib = load_dataset(str(data), body)
         return (

@@ -88,6 +88,9 @@ class TrackingConfig(WalkerConfig):
     imitation loss (`VMPOConfig`; the policy does not see it): the action whose position targets
     are `teacher_actions` of the reference frame `teacher_lookahead` ahead, with feedback on the
     current joint angles and speeds (`teacher_kp`, `teacher_kd`)."""
+    value_clip_id: bool = True
+    """The value sees the clip id (a one-hot; section 5.2); False: it does not (figure 5's
+    comparison), the group still observed."""
     teacher_lookahead: int = 2
     """The teacher targets the reference frame this many control steps ahead (1: the frame the
     step leads to)."""
@@ -196,7 +199,9 @@ class TrackingTask(WalkerTask):
             "reference": ObsGroup(
                 (self.obs_layout["reference"][-1][1].stop,), (HIGH, VALUE), normalize=True
             ),
-            "clip_id": ObsGroup((1,), (VALUE,), onehot=len(library)),
+            "clip_id": ObsGroup(
+                (1,), (VALUE,) if config.value_clip_id else (), onehot=len(library)
+            ),
             "time_in_clip": ObsGroup((1,), (VALUE,)),
         }
         """The groups' roles: the reference encoder (high level) sees proprio and reference, the
@@ -395,7 +400,8 @@ class TrackingTaskConfig:
     """A bundled data set name ('deepmimic') or a path to clips (a directory of .npz, a .npz, or
     dm_control's cmu_2020 HDF5)."""
     subset: str | None = None
-    """Clip subset of the data (e.g. 'walk_tiny', 'locomotion_small'); None takes all clips."""
+    """Clip subset of the data: a subset of dm_control's file (e.g. 'walk_tiny',
+    'locomotion_small') or clip ids joined by commas; None takes all clips."""
     tracking: TrackingConfig = TrackingConfig()
     """The tracking task: termination, reference frames, the imitation teacher, physics."""
     backend: str = "cpu"

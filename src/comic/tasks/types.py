@@ -36,7 +36,8 @@ class ObsGroup:
     shape: tuple[int, ...]
     """Per-environment shape; networks see it flattened."""
     roles: tuple[str, ...]
-    """Which of `ROLES` read the group."""
+    """Which of `ROLES` read the group (none: observed, read by no network, as the clip id with
+    `TrackingConfig.value_clip_id` off)."""
     normalize: bool = False
     """Standardise by running mean and variance (the learner keeps them, `ObsStats`)."""
     onehot: int = 0
@@ -44,7 +45,7 @@ class ObsGroup:
 
     def __post_init__(self) -> None:
         bad = [r for r in self.roles if r not in ROLES]
-        if bad or not self.roles:
+        if bad:
             raise ValueError(f"observation roles must be some of {ROLES}, got {self.roles}")
         if LEARNER in self.roles and len(self.roles) > 1:
             raise ValueError("a 'learner' group is read by the losses only: no other role")
