@@ -178,3 +178,22 @@ def test_rollouts_label_the_clean_expert_action_at_each_rows_own_state(strict_ta
     np.testing.assert_allclose(ro.label[ro.alive], expected[ro.alive], atol=1e-6)
     # the rows see their own states: the noisy rows' teachers differ from the expert's
     assert np.abs(teacher[1:, 1:] - teacher[:1, 1:])[noisy[:, 1:]].max() > 0
+
+
+def test_noise_in_bursts_leaves_the_expert_alone_around_them(strict_task):
+    """`noise_steps`: each noisy row's noise in one burst, the bursts spread from the clip's first
+    step to its last; outside its burst a row executes the expert's own (labelled) action."""
+    from comic.experts.planner import expert_rollouts
+
+    plan = plan_clip(strict_task, 1, PlannerConfig(method="cem", iterations=1))
+    steps, burst = len(plan.offsets), 3
+    ro = expert_rollouts(strict_task, 1, plan.offsets, noise=0.2, seed=3, noise_steps=burst)
+    starts = np.round(np.linspace(0, steps - burst, 7)).astype(int)
+    np.testing.assert_array_equal(ro.executed[0], ro.label[0])
+    for row, start in enumerate(starts, 1):
+        inside = np.zeros(steps, bool)
+        inside[start : start + burst] = True
+        alive = ro.alive[row]
+        gap = np.abs(ro.executed[row] - ro.label[row]).max(axis=-1)
+        assert gap[alive & ~inside].max(initial=0.0) == 0.0
+        assert gap[alive & inside].max() > 0.05

@@ -62,6 +62,12 @@ class PlanConfig:
     others, its actions plus noise, each labelled with the expert's clean action (0: none)."""
     noise: float = 0.1
     """Std of the noise added to the executed actions of the noisy rollouts."""
+    noise_steps: int = 0
+    """> 0: each noisy rollout gets its noise in one burst of this many steps, the bursts spread
+    over the clip, the expert alone around them (0: noise at every step)."""
+    remake_rollouts: bool = False
+    """Make the rollouts of the clips planned in --out again from their saved plans, with these
+    --rollouts, --noise and --noise-steps (the plans, the costly part, are kept)."""
     search: PlannerConfig = field(default_factory=PlannerConfig)
     """The search and its backtracking."""
 
@@ -69,24 +75,31 @@ class PlanConfig:
         for name in ("samples", "workers"):
             if getattr(self, name) < 1:
                 raise OptionError(name, getattr(self, name), "must be >= 1")
-        if self.rollouts < 0 or not self.noise >= 0:
-            raise OptionError("rollouts/noise", (self.rollouts, self.noise), "must be >= 0")
+        if self.rollouts < 0 or not self.noise >= 0 or self.noise_steps < 0:
+            raise OptionError(
+                "rollouts/noise/noise_steps",
+                (self.rollouts, self.noise, self.noise_steps),
+                "must be >= 0",
+            )
         if self.samples <= self.search.elites:
             raise OptionError(
                 "samples", self.samples, f"must exceed --elites ({self.search.elites})"
             )
 
 
-def _identity(config: PlanConfig) -> dict[str, Any]:
-    """What makes two plans of a clip the same: the data, samples, seed and search."""
-    return {
+def _identity(config: PlanConfig, rollouts: bool = True) -> dict[str, Any]:
+    """What makes two plans of a clip the same: the data, samples, seed and search; and, with
+    `rollouts`, the rollouts' options (noise_steps only where set: sets made before it had none)."""
+    plans = {
         "data": config.data,
         "samples": config.samples,
         "seed": config.seed,
         "search": dataclasses.asdict(config.search),
-        "rollouts": config.rollouts,
-        "noise": config.noise,
     }
+    if not rollouts:
+        return plans
+    burst = {"noise_steps": config.noise_steps} if config.noise_steps else {}
+    return {**plans, "rollouts": config.rollouts, "noise": config.noise, **burst}
 
 
 def _plan_one(config: PlanConfig, name: str) -> dict[str, Any]:
@@ -121,18 +134,31 @@ def _plan_one(config: PlanConfig, name: str) -> dict[str, Any]:
         "wall_seconds": time.perf_counter() - t0,
         "core_seconds_per_clip_second": core_s / clip_s if clip_s else float("nan"),
     }
-    if config.rollouts:
-        rows = TrackingTask(
-            lib, TrackingConfig(num_envs=config.rollouts, nthread=1, reference_action=True)
-        )
-        ro = expert_rollouts(rows, lib.index(name), plan.offsets, config.noise, config.seed)
-        clip = lib.index(name)
-        bound = int(rows.ref.num_frames[clip]) - rows.max_ref_step - 1  # the episode's steps
-        entry["rollouts_tracked"] = float(np.mean(ro.alive[1:].sum(axis=1) / bound))
-        entry["rollout_steps"] = int(ro.alive.sum())
-        write_rollouts(Path(config.out) / ROLLOUTS / f"{name}.npz", ro)
+    entry |= _write_rollouts_of(config, lib, name, plan.offsets)
     write_plan(Path(config.out) / PLANS / f"{name}.npz", plan, entry)
     return entry
+
+
+def _write_rollouts_of(
+    config: PlanConfig, lib: Any, name: str, offsets: np.ndarray
+) -> dict[str, Any]:
+    """Write the rollouts of clip `name`'s expert (`offsets`), if the config asks for any; their
+    figures for the manifest."""
+    from comic.tasks.tracking import TrackingConfig, TrackingTask
+
+    if not config.rollouts:
+        return {}
+    rows = TrackingTask(
+        lib, TrackingConfig(num_envs=config.rollouts, nthread=1, reference_action=True)
+    )
+    clip = lib.index(name)
+    ro = expert_rollouts(rows, clip, offsets, config.noise, config.seed, config.noise_steps)
+    bound = int(rows.ref.num_frames[clip]) - rows.max_ref_step - 1  # the episode's steps
+    write_rollouts(Path(config.out) / ROLLOUTS / f"{name}.npz", ro)
+    return {
+        "rollouts_tracked": float(np.mean(ro.alive[1:].sum(axis=1) / bound)),
+        "rollout_steps": int(ro.alive.sum()),
+    }
 
 
 def write_labelled(path: Path, obs: dict[str, np.ndarray], **arrays: np.ndarray) -> None:
@@ -213,7 +239,8 @@ def plan(config: OmitArgPrefixes[PlanConfig]) -> None:  # type: ignore[valid-typ
     done: dict[str, Any] = {}
     if (out / MANIFEST).is_file():
         old = json.loads((out / MANIFEST).read_text())
-        if {k: old.get(k) for k in _identity(config)} != _identity(config):
+        same = _identity(config, rollouts=not config.remake_rollouts)
+        if {k: old.get(k) for k in same} != same:
             raise UserError(
                 f"--out {out}",
                 "holds an expert set planned with other options (its manifest.json): use "
@@ -222,6 +249,8 @@ def plan(config: OmitArgPrefixes[PlanConfig]) -> None:  # type: ignore[valid-typ
         done = {n: e for n, e in old.get("clips", {}).items() if e is not None}
     done = {n: e for n, e in done.items() if (out / PLANS / f"{n}.npz").is_file()}
     todo = [n for n in names if n not in done]
+    if config.remake_rollouts:
+        _remake_rollouts(config, lib, out, [n for n in names if n in done], done)
     print(
         f"comic plan: {len(names)} clips of {config.data} into {out} "
         f"({len(done)} planned before, {len(todo)} to plan, {config.workers} workers)",
@@ -255,6 +284,18 @@ def plan(config: OmitArgPrefixes[PlanConfig]) -> None:  # type: ignore[valid-typ
         f"  {'mean over clips':28s} tracked {np.mean([e['tracked'] for e in mean.values()]):.3f}"
         f"  reward per step {np.mean([e['reward_per_step'] for e in mean.values()]):.3f}"
     )
+
+
+def _remake_rollouts(
+    config: PlanConfig, lib: Any, out: Path, names: list[str], done: dict[str, Any]
+) -> None:
+    """The rollouts of the planned clips `names` made again from their saved plans."""
+    print(f"comic plan: the rollouts of {len(names)} planned clips made again", flush=True)
+    for name in names:
+        with np.load(out / PLANS / f"{name}.npz") as f:
+            offsets = f["offsets"]
+        done[name] = {**done[name], **_write_rollouts_of(config, lib, name, offsets)}
+        print(f"  {name:28s} rollouts tracked {done[name].get('rollouts_tracked', 0):.3f}")
 
 
 def show_set(directory: str, /) -> None:

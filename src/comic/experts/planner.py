@@ -401,13 +401,25 @@ class Rollouts(NamedTuple):
 
 
 def expert_rollouts(
-    task: TrackingTask, clip: int, offsets: np.ndarray, noise: float, seed: int = 0
+    task: TrackingTask,
+    clip: int,
+    offsets: np.ndarray,
+    noise: float,
+    seed: int = 0,
+    noise_steps: int = 0,
 ) -> Rollouts:
     """`task.num_envs` episodes of the expert (the teacher plus `offsets` [T, nu]) on clip `clip`
     from its first frame, with N(0, noise^2) added to every executed action except in row 0,
     which is the expert itself. The expert is asked at each row's own state: its teacher part is
-    feedback on that state, its offsets are those of the step."""
+    feedback on that state, its offsets are those of the step. `noise_steps` > 0 adds the noise
+    in one burst of that many steps per row, the rows' bursts spread evenly over the clip, the
+    expert alone before and after: rows that leave the expert's path late in the clip and
+    recover onto it (or fall), where noise at every step ends every row early."""
     r, steps = task.num_envs, len(offsets)
+    burst = min(noise_steps, steps)
+    first = np.zeros(r, np.int64)
+    if burst and r > 1:
+        first[1:] = np.round(np.linspace(0, steps - burst, r - 1)).astype(np.int64)
     rng = np.random.default_rng(seed)
     task.reset(seed)
     task.reset_to(np.arange(r), np.full(r, clip), np.zeros(r, np.int64))
@@ -421,7 +433,8 @@ def expert_rollouts(
         for k, v in task.obs.items():
             obs[k].append(v.copy())
         label[:, t] = expert_action(task, np.broadcast_to(offsets[t], (r, task.action_size)))
-        scale = np.full((r, 1), noise)
+        noisy = (first <= t) & (t < first + burst) if burst else np.ones(r, bool)
+        scale = np.where(noisy, noise, 0.0)[:, None]
         scale[0] = 0.0
         executed[:, t] = np.clip(
             label[:, t] + scale * rng.standard_normal(label[:, t].shape), -1, 1
