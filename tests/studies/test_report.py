@@ -69,3 +69,14 @@ def test_report_tables_put_the_papers_numbers_beside_ours(tmp_path):
     assert (tmp_path / "figures" / "table_1__tracking_reward_per_step.png").is_file()
     page = (tmp_path / "report.html").read_text()
     assert "<td>514 ± 6</td>" in page and "data:image/png;base64," in page
+
+
+def test_a_joint_runs_tracking_reward_is_per_tracking_step(tmp_path):
+    """A joint run's reward/tracking/* terms are shares of all its environments' steps: with
+    get_up=0.1 of 32 environments (3 rows), tracking has 29, so 0.1 + 0.05 over 29/32."""
+    (tmp_path / "config.json").write_text(json.dumps({"num_envs": 32, "joint": ["get_up=0.1"]}))
+    with open(tmp_path / "metrics.csv", "w") as f:
+        f.write("env_steps,reward_per_step,reward/tracking/a,reward/tracking/b,reward/get_up/c\n")
+        f.write("256,0.2,0.1,0.05,0.05\n")
+    steps, values = report.run_curve(tmp_path, "tracking")
+    assert steps == [256.0] and math.isclose(values[0], 0.15 * 32 / 29)

@@ -41,7 +41,8 @@ class Table:
 
     @property
     def column(self) -> str:
-        return "reward_per_step" if self.kind == "tracking" else "episode_return"
+        """What ours is: the tracking reward per tracking step, or the episode return."""
+        return "tracking reward per step" if self.kind == "tracking" else "episode return"
 
     @property
     def slug(self) -> str:
@@ -129,6 +130,52 @@ def curve(rows: list[dict[str, str]], column: str) -> tuple[list[float], list[fl
     return steps, values
 
 
+def tracking_curve(path: Path, rows: list[dict[str, str]]) -> tuple[list[float], list[float]]:
+    """(env steps, tracking reward per tracking step): `reward_per_step`, or in a joint run
+    (whose `reward_per_step` mixes its tasks) the sum of its `reward/tracking/*` terms, which are
+    shares of all the environments' steps, over the tracking task's share of the environments."""
+    terms = [k for k in (rows[0] if rows else {}) if k.startswith("reward/tracking/")]
+    if not terms:
+        return curve(rows, "reward_per_step")
+    config = json.loads((path / "config.json").read_text())
+    envs = int(config["num_envs"])
+    fractions = [float(j.partition("=")[2]) for j in config.get("joint", [])]
+    share = (envs - sum(max(1, round(f * envs)) for f in fractions)) / envs
+    steps, values = [], []
+    for row in rows:
+        try:
+            x = sum(float(row[k]) for k in terms) / share
+        except (KeyError, ValueError):
+            continue
+        if math.isfinite(x):
+            steps.append(float(row["env_steps"]))
+            values.append(x)
+    return steps, values
+
+
+def run_curve(path: Path, table_kind: str) -> tuple[list[float], list[float]]:
+    """The curve a table reads from the run in `path`."""
+    rows = read_rows(path)
+    if table_kind == "tracking":
+        return tracking_curve(path, rows)
+    return curve(rows, "episode_return")
+
+
+def whole_clips_tracked(path: Path) -> float | None:
+    """The final evaluation's fraction of whole clips tracked (a joint run's tracking task's)."""
+    final = path / "final_eval.json"
+    if not final.is_file():
+        return None
+    figures = json.loads(final.read_text())
+    for key in (
+        "eval/clip/normalised_episode_length",
+        "eval/tracking/clip/normalised_episode_length",
+    ):
+        if key in figures:
+            return float(figures[key])
+    return None
+
+
 def mean_se(xs: list[float]) -> tuple[float, float]:
     """The mean and its standard error (sample standard deviation over sqrt(n); 0 for one)."""
     n = len(xs)
@@ -179,14 +226,12 @@ def table_rows(study_dir: Path, runs: list[RunSpec], table: Table, window: float
         per_run, tracked = [], []
         for r in members:
             path = study_dir / r.name
-            values = window_values(*curve(read_rows(path), table.column), window)
+            values = window_values(*run_curve(path, table.kind), window)
             if values:
                 per_run.append(mean_se(values))
-            final = path / "final_eval.json"
-            if table.kind == "tracking" and final.is_file():
-                t = json.loads(final.read_text()).get("eval/clip/normalised_episode_length")
-                if t is not None:
-                    tracked.append(float(t))
+            t = whole_clips_tracked(path) if table.kind == "tracking" else None
+            if t is not None:
+                tracked.append(t)
         if per_run:
             m, se = combine(per_run)
             t_mean = sum(tracked) / len(tracked) if tracked else None
@@ -269,7 +314,7 @@ def plot_curves(
     for r in runs:
         if r.kind != table.kind or any(r.factors.get(k) != v for k, v in table.select.items()):
             continue
-        steps, values = curve(read_rows(study_dir / r.name), table.column)
+        steps, values = run_curve(study_dir / r.name, table.kind)
         if not steps:
             continue
         key = tuple(r.factors.get(k, "") for k in table.keys)
