@@ -15,10 +15,14 @@ from comic.agents import checkpoints as ckpt
 from comic.agents import runs
 from comic.agents.runs import PRETRAINED, open_run
 
-BAND = 0.05
-"""How far a figure of the check may move from the recorded one (other CPUs, other BLAS): a
-broken checkpoint, observation or task falls far outside it (an untrained low level survives
-about half the steps the shipped one does)."""
+BAND = 2e-3
+"""How far the check's reward per step may move from the recorded one, and STEPS how many steps
+each clip's survival: floating-point noise of another CPU or BLAS, which a falling body amplifies
+by a few steps, and no more. The clips are the shipped files on every machine
+(`comic.mocap.datasets`), and two runs here give the recorded figures bit for bit (measured on
+2026-12-22: a spread of 0.0); a change of the policy, the observations, the task or the data moves
+them far more (an untrained low level survives about half the steps the shipped one does)."""
+STEPS = 3
 
 
 def test_shipped_skills_reach_their_recorded_figures():
@@ -27,8 +31,12 @@ def test_shipped_skills_reach_their_recorded_figures():
     record = skills.info(PRETRAINED)
     check = record["check"]
     figures = skills.check_figures(PRETRAINED, tuple(check["clips"]), check["steps"])
-    for key in ("survived", "reward_per_step"):
-        assert figures[key] == pytest.approx(check["figures"][key], abs=BAND), key
+    assert figures["reward_per_step"] == pytest.approx(
+        check["figures"]["reward_per_step"], abs=BAND
+    )
+    steps = {k: v for k, v in check["figures"].items() if k.endswith("/steps")}
+    assert steps and all(abs(figures[k] - v) <= STEPS for k, v in steps.items()), steps
+    assert figures["survived"] == pytest.approx(check["figures"]["survived"], abs=0.02)
     made = record["made_by"]
     # made by RL (comic train, env steps > 0) or by distillation (comic plan, then comic distill)
     assert made["env_steps"] > 0 or "comic distill" in made["command"]
@@ -209,6 +217,23 @@ def test_comic_skills_show_prints_the_record(exported, capsys):
     printed = capsys.readouterr().out
     assert "made by: comic train --tiny" in printed
     assert json.loads(printed.strip().splitlines()[-1]) == skills.info(out)
+
+
+def test_eval_prints_the_headline_that_skills_show_prints(exported, capsys):
+    """`comic eval` of a tracking run ends in its headline, then its JSON; the exported skills'
+    record (evaluated the same way) gives `comic skills show` the same line."""
+    from comic.cli import main
+
+    _, out = exported
+    main(["eval", str(out)])
+    printed = capsys.readouterr().out.strip().splitlines()
+    figures = json.loads(printed[-1])
+    clips = (figures["clip/group/clips/tracked"], figures["clip/group/clips/reward_per_step"])
+    assert printed[-2] == f"2 clips: tracked {clips[0]:.3f}, reward per step {clips[1]:.3f}"
+    assert "clip/group/loops/count" not in figures  # no loops: no line for them
+    assert clips == (figures["clip/normalised_episode_length"], figures["clip/reward_per_step"])
+    main(["skills", "show", str(out)])
+    assert printed[-2] in capsys.readouterr().out.splitlines()
 
 
 def test_pretrained_names_the_package_directory(monkeypatch, tmp_path):

@@ -32,9 +32,14 @@ SHIPPED = (
     "comic/bench/peer/sb3_tracking.py",
     "comic/skills/pretrained/config.json",
     "comic/skills/pretrained/skills.json",
+    "comic/mocap/bundled/deepmimic/manifest.json",
+    "comic/mocap/bundled/deepmimic/deepmimic_walk.npz",
+    "comic/mocap/bundled/deepmimic_loops/manifest.json",
+    "comic/mocap/bundled/deepmimic_loops/deepmimic_run_loop.npz",
 )
-"""Files the wheel must carry: the benchmarks with their peer, and the shipped skills that
-`comic eval pretrained` reads (its clips are built from pybullet_data's, a dependency)."""
+"""Files the wheel must carry: the benchmarks with their peer, the shipped skills that
+`comic eval pretrained` reads, and the shipped clips it evaluates them on (retargeted from
+pybullet_data's, a dependency, by `comic data build-bundled`)."""
 
 
 def _run(cmd: list[str], cwd: Path, env: dict[str, str] | None = None, timeout: float = 600):
@@ -113,7 +118,11 @@ def test_the_installed_wheel_runs_bench_and_eval_outside_the_checkout(installed)
     against = _run([comic, "bench", "train", "--against", "HEAD"], work, env)
     assert against.returncode == 1 and "runs from a git checkout of comic" in against.stderr
 
-    ev = _check(_run([comic, "eval", "pretrained", "--num-envs", "2", "--no-per-clip"], work, env))
+    cache = work.parent / "cache"  # the shipped clips are read as they are: no cache written
+    env_cache = {**env, "COMIC_CACHE": str(cache)}
+    ev = _run([comic, "eval", "pretrained", "--num-envs", "2", "--no-per-clip"], work, env_cache)
+    _check(ev)
+    assert not cache.exists()
     figures = json.loads(ev.stdout.strip().splitlines()[-1])
     assert figures["episodes"] == 2 and 0 < figures["normalised_episode_length"] <= 1, figures
     assert not list(work.iterdir())  # nothing written where it ran

@@ -169,7 +169,7 @@ COMMANDS = {
     "plan": None,
     "distill": None,
     "study": None,
-    "data": ("list", "import", "show", "export", "experts"),
+    "data": ("list", "import", "show", "export", "experts", "build-bundled"),
     "checkpoint": ("convert",),
     "skills": ("show", "export"),
     "bench": BENCHMARKS,
@@ -220,6 +220,7 @@ def _command(name: str) -> object:
             "show": data.show_clip,
             "export": data.export_clips,
             "experts": show_set,
+            "build-bundled": data.build_bundled,
         }
     raise KeyError(name)
 

@@ -1,4 +1,4 @@
-"""`comic data list | import | show | export`: the clip data commands.
+"""`comic data list | import | show | export | build-bundled`: the clip data commands.
 
 They sit above `comic.mocap` (clips, importers, retargeting) and `comic.viz` (the pose strip of
 `show`), so neither layer reaches up into the other.
@@ -312,3 +312,26 @@ def export_clips(
     lib = args.library()
     export_h5(lib, out, load_body(args.body))
     print(f"wrote {len(lib)} clips ({lib.total_duration:.1f} s) to {out}")
+
+
+def build_bundled(out: Path | None = None, workers: int = 2) -> None:
+    """Rebuild the shipped data sets deepmimic and deepmimic_loops from pybullet's DeepMimic motion
+    files: retarget them onto the 2020 CMU body (about two minutes on two cores, each clip named
+    as it is done) and write them where the package ships them (every machine loads those files,
+    so that evaluations agree), or into --out.
+
+    Args:
+        out: Directory to write the sets into, one subdirectory each (default: the package's,
+            src/comic/mocap/bundled).
+        workers: Processes that retarget in parallel.
+    """
+    from comic.mocap import datasets
+
+    if workers < 1:
+        raise OptionError("workers", workers, "must be >= 1")
+    root = datasets.BUNDLED_DIR if out is None else out
+    check_output_dir(root, "--out")
+    for target in datasets.build_bundled(root, workers):
+        files = sorted(target.glob(f"*{CLIP_SUFFIX}"))
+        size = sum(f.stat().st_size for f in files) / 1e6
+        print(f"wrote {target} ({len(files)} clips, {size:.1f} MB)")

@@ -1,5 +1,6 @@
-"""The bundled `deepmimic` data set: built once, cached by content, rebuilt when the cache is bad,
-the same clips from worker processes as in-process."""
+"""The bundled `deepmimic` data set built rather than read as shipped (`shipped=False`, or another
+body): built once, cached by content, rebuilt when the cache is bad, the same clips from worker
+processes as in-process."""
 
 from __future__ import annotations
 
@@ -30,7 +31,7 @@ def test_cache_root_from_environment(monkeypatch, tmp_path):
 
 
 def test_built_once_then_read_from_cache(two_files, tmp_path, body2020, monkeypatch):
-    lib = DS.load_dataset("deepmimic", body2020, cache_dir=tmp_path, workers=1)
+    lib = DS.load_dataset("deepmimic", body2020, shipped=False, cache_dir=tmp_path, workers=1)
     assert lib.names == ("deepmimic_run", "deepmimic_walk")
     assert all(c.report["bone_direction_error_deg"] < 5 for c in lib.clips)
     (entry,) = [p for p in tmp_path.iterdir() if not p.name.startswith(".")]
@@ -40,18 +41,18 @@ def test_built_once_then_read_from_cache(two_files, tmp_path, body2020, monkeypa
         raise AssertionError("rebuilt although cached")
 
     monkeypatch.setattr(DS, "retarget_files", no_build)
-    again = DS.load_dataset("deepmimic", body2020, cache_dir=tmp_path)
+    again = DS.load_dataset("deepmimic", body2020, shipped=False, cache_dir=tmp_path)
     assert again.names == lib.names
     for a, b in zip(lib.clips, again.clips, strict=True):
         assert np.array_equal(a.qpos, b.qpos) and a.report == b.report
 
 
 def test_bad_cache_entry_is_rebuilt(two_files, tmp_path, body2020):
-    DS.load_dataset("deepmimic", body2020, cache_dir=tmp_path, workers=1)
+    DS.load_dataset("deepmimic", body2020, shipped=False, cache_dir=tmp_path, workers=1)
     (entry,) = [p for p in tmp_path.iterdir() if not p.name.startswith(".")]
     clip_file = entry / "deepmimic_walk.npz"
     clip_file.write_bytes(clip_file.read_bytes()[:100])
-    lib = DS.load_dataset("deepmimic", body2020, cache_dir=tmp_path, workers=1)
+    lib = DS.load_dataset("deepmimic", body2020, shipped=False, cache_dir=tmp_path, workers=1)
     assert lib.names == ("deepmimic_run", "deepmimic_walk")
     assert clip_file.stat().st_size > 1000
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no scratch left
@@ -95,7 +96,7 @@ def test_unknown_data_set():
 @pytest.mark.slow
 def test_whole_data_set_under_a_minute(tmp_path, body2020):
     start = time.perf_counter()
-    lib = DS.load_dataset("deepmimic", body2020, cache_dir=tmp_path, workers=2)
+    lib = DS.load_dataset("deepmimic", body2020, shipped=False, cache_dir=tmp_path, workers=2)
     seconds = time.perf_counter() - start
     assert len(lib) == 15 and lib.dt == 0.03
     assert seconds < 60.0
@@ -106,14 +107,15 @@ def test_whole_data_set_under_a_minute(tmp_path, body2020):
 def test_deepmimic_loops_adds_ten_second_walk_and_run(tmp_path, body2020):
     from comic.mocap.datasets import load_dataset
 
-    lib = load_dataset("deepmimic_loops", body2020, cache_dir=tmp_path)
+    lib = load_dataset("deepmimic_loops", body2020, shipped=False, cache_dir=tmp_path)
     assert len(lib) == 17
     for name in ("deepmimic_walk_loop", "deepmimic_run_loop"):
         clip = lib[name]
         assert 10.0 <= clip.duration < 11.5
         assert clip.report["joint_speed_max_rad_s"] < 20.0
         assert clip.report["loop_cycles"] > 5
-    again = load_dataset("deepmimic_loops", body2020, cache_dir=tmp_path)  # from the cache
+    # from the cache
+    again = load_dataset("deepmimic_loops", body2020, shipped=False, cache_dir=tmp_path)
     np.testing.assert_array_equal(again["deepmimic_run_loop"].qpos, lib["deepmimic_run_loop"].qpos)
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -20,7 +21,7 @@ from tyro.conf import FlagCreatePairsOff, OmitArgPrefixes, Positional
 
 from comic.agents.checkpoints import json_safe, latest_checkpoint, run_config
 from comic.agents.config import TrainConfig
-from comic.agents.runs import evaluate
+from comic.agents.runs import evaluate, headlines
 from comic.errors import OptionError, Stopped, runnable
 from comic.tasks import registry
 
@@ -148,7 +149,8 @@ def eval_cli(
     per_clip: bool = True,
     hold_start_pose: bool | None = None,
 ) -> None:
-    """Evaluate a run's mean policy; the last line printed is a JSON object of the figures.
+    """Evaluate a run's mean policy; the last line printed is a JSON object of the figures, the
+    lines before it a tracking run's headline (its clips' and its loops' whole-clip figures).
 
     Args:
       run: the run directory.
@@ -156,11 +158,15 @@ def eval_cli(
       num_envs: evaluation environments, one episode each (default: the run's eval_envs).
       seed: seed of the evaluation episodes' starts.
       per_clip: also each clip's tracked fraction and reward per step from its first frame
-        (the task's fixed evaluations, environment by environment: clip/<name>/...).
+        (the task's fixed evaluations, environment by environment: clip/<name>/...), and the
+        headline before the JSON line: the clips' whole-clip figures and, on their own line,
+        the loops' (clip/group/...: '15 clips: tracked 0.853, reward per step 0.378').
       hold_start_pose: evaluate with the walker's start activations holding the start pose
         (True) or at zero, as dm_control (False), whatever the run trained with (default: as it
         trained).
     """
+    print(f"evaluating the mean policy of {run}, on each of its tasks and their fixed "
+          "evaluations (a tracking run: every clip from its first frame)...", file=sys.stderr)  # fmt: skip
     out = evaluate(
         run,
         checkpoint=checkpoint,
@@ -171,4 +177,6 @@ def eval_cli(
     )
     for k, v in out.items():
         print(f"{k:32s} {v:.4f}")
+    for line in headlines(out):
+        print(line)
     print(json.dumps(json_safe(out)))

@@ -81,6 +81,16 @@ class Episodes:
     finished: np.ndarray
     """[B] bool: the episode ended within the step limit."""
 
+    def subset(self, envs: np.ndarray | tuple[int, ...]) -> Episodes:
+        """The episodes of environments `envs` alone."""
+        idx = np.asarray(envs, np.int64)
+        arrays = {
+            f.name: getattr(self, f.name)[idx]
+            for f in dataclasses.fields(self)
+            if f.name != "term_sums"
+        }
+        return Episodes(**arrays, term_sums={k: v[idx] for k, v in self.term_sums.items()})
+
     def figures(self) -> dict[str, float]:
         """The averages over all episodes' steps (reward and terms per step, body position error
         in cm) and over episodes (length, normalised length); see `evaluate_actions`."""
@@ -197,7 +207,8 @@ def evaluate_task(
     """`evaluate_policy` on `task`, and each fixed evaluation (whose episodes are fixed, so it takes
     no seed) with its headline figures added under its prefix; `per_env` adds each of its
     environments' episodes: the fraction tracked and the reward per step ('<prefix><name>/tracked',
-    '<prefix><name>/reward_per_step')."""
+    '<prefix><name>/reward_per_step'), and the same of its groups' episodes together, with their
+    number ('<prefix>group/<group>/tracked', '.../reward_per_step', '.../count')."""
     networks = fns.networks
     name = networks.spec.names[0] if name is None else name
     step = fns.act_mean_by_task[name]
@@ -208,6 +219,11 @@ def evaluate_task(
         whole = episodes.figures()
         out |= {f"{ev.prefix}{k}": whole[k] for k in EVAL_FIGURES}
         if per_env:
+            for group, envs in ev.groups:
+                part = episodes.subset(envs).figures()
+                out[f"{ev.prefix}group/{group}/tracked"] = part["normalised_episode_length"]
+                out[f"{ev.prefix}group/{group}/reward_per_step"] = part["reward_per_step"]
+                out[f"{ev.prefix}group/{group}/count"] = float(len(envs))
             for i, env_name in enumerate(ev.names):
                 out[f"{ev.prefix}{env_name}/tracked"] = float(episodes.normalised_length[i])
                 per_step = episodes.reward_sum[i] / max(episodes.length[i], 1.0)

@@ -213,6 +213,28 @@ def source_checkpoint(source: str, where: str, config: TrainConfig) -> dict[str,
     return run.checkpoint(file)
 
 
+def headline(label: str, tracked: float, reward_per_step: float) -> str:
+    """One line of whole-clip figures, as `comic eval`, `comic skills show` and the README give
+    them: '15 clips: tracked 0.853, reward per step 0.378'."""
+    return f"{label}: tracked {tracked:.3f}, reward per step {reward_per_step:.3f}"
+
+
+def headlines(figures: dict[str, float]) -> list[str]:
+    """The headline lines of a tracking evaluation with per-clip figures (`evaluate`,
+    `per_clip`): its clips' whole-clip figures and, on a line of their own, its loops'
+    ('<task>/' before them where a run has several tasks)."""
+    lines = []
+    for key in figures:
+        head, sep, group = key.removesuffix("/count").rpartition("clip/group/")
+        if not sep or not key.endswith("/count"):
+            continue
+        n = int(figures[key])
+        label = f"{head[:-1]} " * bool(head) + f"{n} {group if n != 1 else group[:-1]}"
+        base = f"{head}clip/group/{group}/"
+        lines.append(headline(label, figures[f"{base}tracked"], figures[f"{base}reward_per_step"]))
+    return lines
+
+
 def evaluate(
     run_dir: str | Path,
     checkpoint: str | Path | None = None,

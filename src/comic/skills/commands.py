@@ -6,7 +6,7 @@ import json
 
 from tyro.conf import Positional
 
-from comic.agents.runs import PRETRAINED, SHIPPED_DIR
+from comic.agents.runs import PRETRAINED, SHIPPED_DIR, headline, headlines
 from comic.mocap.data import DEFAULT_DATA
 from comic.skills import export_skills, info
 
@@ -22,19 +22,28 @@ def show(run: Positional[str] = PRETRAINED) -> None:
     print(f"made by: {made['command']}")
     print(f"commit {made['commit']}, data {made['data']}, {made['env_steps']:,} env steps, "
           f"{made['hours']} h")  # fmt: skip
-    for prefix in ("", f"{DEFAULT_DATA}/"):
-        if f"{prefix}clip/normalised_episode_length" in figures:
-            print(
-                f"whole clips{' of ' + DEFAULT_DATA if prefix else ''}: tracked "
-                f"{figures[f'{prefix}clip/normalised_episode_length']:.3f}, "
-                f"reward per step {figures[f'{prefix}clip/reward_per_step']:.3f}"
-            )
+    for line in headlines(figures) or _older_headlines(figures):
+        print(line)
     for key in sorted(figures):
-        if key.startswith("clip/") and key.endswith("/tracked"):
+        if key.startswith("clip/") and key.endswith("/tracked") and key.count("/") == 2:
             clip = key.split("/")[1]
             reward = figures.get(f"clip/{clip}/reward_per_step", float("nan"))
             print(f"  {clip:28s} tracked {figures[key]:.2f}  reward per step {reward:.3f}")
     print(json.dumps(record))
+
+
+def _older_headlines(figures: dict[str, float]) -> list[str]:
+    """The headline of a record made before evaluations counted the clips and the loops apart:
+    the 15 clips evaluated alone (a run on the loops), and all its clips together."""
+    clips = [k for k in figures if k.startswith("clip/") and k.endswith("/tracked")]
+    loops = [k for k in clips if k.endswith("_loop/tracked")]
+    lines = []
+    for prefix, n in ((f"{DEFAULT_DATA}/", len(clips) - len(loops)), ("", len(clips))):
+        if f"{prefix}clip/normalised_episode_length" in figures:
+            label = f"{n} clips" if prefix or not loops else f"{n} clips and loops"
+            tracked = figures[f"{prefix}clip/normalised_episode_length"]
+            lines.append(headline(label, tracked, figures[f"{prefix}clip/reward_per_step"]))
+    return lines
 
 
 def export(

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -109,17 +111,26 @@ def random_quats(rng: np.random.Generator, n: int) -> np.ndarray:
 
 
 def drop_states(
-    standing: np.ndarray, n: int, seed: int = 0, seconds: float = 3.0, nthread: int = 0
+    standing: np.ndarray,
+    n: int,
+    seed: int = 0,
+    seconds: float = 3.0,
+    nthread: int = 0,
+    progress: bool = False,
 ) -> np.ndarray:
     """[n, nq] rest states of the body dropped from `standing` poses with random root orientations,
-    1 m above the ground, under uniformly random actions for `seconds`."""
+    1 m above the ground, under uniformly random actions for `seconds`; `progress` shows a bar of
+    the control steps on a terminal."""
+    from tqdm import tqdm
+
     rng = np.random.default_rng(seed)
     task = _Drop(WalkerConfig(num_envs=n, nthread=nthread))
     qpos = standing[rng.integers(0, len(standing), n)].copy()
     qpos[:, 3:7] = quat_mul(random_quats(rng, n), qpos[:, 3:7])
     qpos[:, 2] = 1.0
     task._place(np.arange(n), qpos, np.zeros((n, task.body.nv)))
-    for _ in range(int(round(seconds / task.control_timestep))):
+    steps = range(int(round(seconds / task.control_timestep)))
+    for _ in tqdm(steps, "dropping bodies", unit="step", leave=False, disable=not progress or None):
         task.sim.step(rng.uniform(-1, 1, (n, task.action_size)), task.n_substeps)
     return task.sim.qpos[:, : task.body.nq].copy()
 
@@ -145,7 +156,11 @@ def lying_bank(
     if path.exists():
         dropped = np.load(path)
     else:
-        dropped = drop_states(standing, size)
+        print(f"get_up: making its bank of {size} lying states, once: bodies dropped from standing "
+              f"poses, 3 s under random actions each, cached in {path}", file=sys.stderr)  # fmt: skip
+        start = time.perf_counter()
+        dropped = drop_states(standing, size, progress=True)
+        print(f"get_up: bank made in {time.perf_counter() - start:.0f} s", file=sys.stderr)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".tmp.npy")
         np.save(tmp, dropped)

@@ -38,6 +38,10 @@ class Evaluation:
     task: Any
     """A `BatchedTask`."""
     names: tuple[str, ...] = ()
+    groups: tuple[tuple[str, tuple[int, ...]], ...] = ()
+    """(name, environments) of groups whose episodes are also counted together, beside the
+    per-environment figures: '<prefix>group/<name>/' tracked, reward_per_step and count
+    (tracking: the clips and the loops)."""
 
 
 @dataclass(frozen=True)

@@ -60,7 +60,19 @@ def whole_clip_evaluation(task: TrackingTask) -> list[registry.Evaluation]:
     the fraction of the whole clip tracked (from random starts even an untrained policy scores
     about 0.5); environment i tracks the i-th usable clip."""
     names = tuple(task.library.names[c] for c in task.usable_clips)
-    return [registry.Evaluation("clip/", whole_clip_task(task), names)]
+    return [registry.Evaluation("clip/", whole_clip_task(task), names, clip_groups(task))]
+
+
+def clip_groups(task: TrackingTask) -> tuple[tuple[str, tuple[int, ...]], ...]:
+    """The whole-clip evaluation's environments of the clips and of the loops (clips repeated
+    cycle after cycle, `deepmimic_loops`'), each group where it has any: the headline figures of
+    `comic eval` and `comic skills show`."""
+    looped = [task.library.clips[c].report.get("loop_cycles", 1.0) > 1 for c in task.usable_clips]
+    groups = (
+        ("clips", tuple(i for i, loop in enumerate(looped) if not loop)),
+        ("loops", tuple(i for i, loop in enumerate(looped) if loop)),
+    )
+    return tuple((name, envs) for name, envs in groups if envs)
 
 
 registry.register(
