@@ -80,8 +80,11 @@ def test_a_started_run_resumes(tmp_path):
     train, transfer = grid.build("latent-kl", MINI)[:2]
     assert "--resume" not in command_line(tmp_path, transfer)
     for r in (train, transfer):
-        (tmp_path / r.name).mkdir(parents=True)
+        (tmp_path / r.name / "checkpoints").mkdir(parents=True)
         (tmp_path / r.name / "config.json").write_text("{}")
+    assert "--resume" not in command_line(tmp_path, train)  # stopped before its first checkpoint
+    for r in (train, transfer):
+        (tmp_path / r.name / "checkpoints" / "step_256.msgpack").write_bytes(b"")
     assert command_line(tmp_path, train)[-1] == "--resume"
     resumed = command_line(tmp_path, transfer)
     assert resumed[-1] == "--resume" and "--skills" not in resumed  # it keeps its saved skills

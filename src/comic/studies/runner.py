@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -46,10 +47,15 @@ def log_path(study_dir: Path, run: RunSpec) -> Path:
     return study_dir / "logs" / (run.name.replace("/", "__") + ".log")
 
 
+def started(study_dir: Path, run: RunSpec) -> bool:
+    """The run began before and saved a checkpoint to resume from."""
+    return any((run_dir(study_dir, run) / "checkpoints").glob("*.msgpack"))
+
+
 def command_line(study_dir: Path, run: RunSpec) -> list[str]:
     """`comic ARGV` of the run: as declared, or resuming the run it started before."""
     argv = run.argv(str(study_dir))
-    if run.command in RESUMABLE and (run_dir(study_dir, run) / "config.json").is_file():
+    if run.command in RESUMABLE and started(study_dir, run):
         if run.command == "transfer":  # a resumed transfer keeps the skills it saved
             i = argv.index("--skills")
             argv = argv[:i] + argv[i + 2 :]
@@ -74,6 +80,13 @@ def execute(spec: dict[str, Any]) -> None:
     log's last lines when the command fails; leaves DONE when it succeeds."""
     study_dir, name = Path(spec["study"]), spec["name"]
     run = RunSpec(**spec["run"])
+    path = run_dir(study_dir, run)
+    if (
+        run.command in RESUMABLE
+        and (path / "config.json").is_file()
+        and not started(study_dir, run)
+    ):
+        shutil.rmtree(path)  # stopped while it set up: nothing to keep, and it starts afresh
     argv = command_line(study_dir, run)
     log = log_path(study_dir, run)
     log.parent.mkdir(parents=True, exist_ok=True)
@@ -92,9 +105,9 @@ def execute(spec: dict[str, Any]) -> None:
             env=env, cwd=spec["cwd"], check=False,
         ).returncode  # fmt: skip
     if rc != 0:
-        tail = log.read_text(errors="replace").strip().splitlines()[-3:]
-        raise RuntimeError(f"{name}: comic {run.command} exited {rc}: " + " | ".join(tail))
-    path = run_dir(study_dir, run)
+        lines = log.read_text(errors="replace").strip().splitlines() or ["no output"]
+        said = [line for line in lines if line.startswith(("error:", "stopped", "interrupted"))]
+        raise RuntimeError(f"{name}: comic {run.command} exited {rc}: {(said or lines)[-1]}")
     path.mkdir(parents=True, exist_ok=True)
     done = {"argv": argv, "wall_s": time.time() - start}
     (path / DONE).write_text(json.dumps(done, indent=2))
