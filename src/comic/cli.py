@@ -114,6 +114,7 @@ def view(
     save: str | None = None,
     live: bool = False,
     port: int = 8080,
+    follow: bool = True,
 ) -> None:
     """View in the browser (served on 127.0.0.1 only): reference clips, or a run's mean policy on
     its clips with the reference as a translucent ghost and the reward over time; or --save the
@@ -129,10 +130,12 @@ def view(
             offline) or .viser (viser's recording format).
         live: With a run, follow its training: re-roll when a newer checkpoint appears.
         port: Port on 127.0.0.1 to serve on, 1..65535 (the next free one if it is taken; 0: any).
+        follow: The camera follows the body (--no-follow: it stays put; the viewer's panel
+            toggles it).
     """
     from comic.viz.viewer import view_command
 
-    view_command(target, data, show, checkpoint, save, live, port)
+    view_command(target, data, show, checkpoint, save, live, port, follow)
 
 
 def report(target: str, /, out: str | None = None, html: bool = False) -> None:

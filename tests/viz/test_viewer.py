@@ -140,6 +140,9 @@ def test_comic_view_save_and_bad_input(clips_dir, lib2020, tmp_path, capsys):
     assert f"{name}: {lib2020[0].num_frames} frames" in capsys.readouterr().out
     nodes = read_recording(tmp_path / "clip.viser", 1.0 / lib2020[0].dt)
     assert {len(p) for p, _ in nodes.values()} == {lib2020[0].num_frames}
+    assert "/world" in nodes  # the camera follows the body: the scene moves under it
+    view(name, data=str(clips_dir), save=str(tmp_path / "fixed.viser"), follow=False)
+    assert "/world" not in read_recording(tmp_path / "fixed.viser", 1.0 / lib2020[0].dt)
     with pytest.raises(UserError, match="--live follows a run"):
         view(name, data=str(clips_dir), live=True)
     with pytest.raises(UserError, match="no clip 'nope'"):
@@ -176,6 +179,42 @@ def test_comic_view_serves_until_ctrl_c(clips_dir, lib2020):
         assert proc.wait(timeout=60) == 0, proc.stdout.read()
     finally:
         proc.kill()
+
+
+def test_the_camera_follows_the_body_and_the_panel_fixes_it(lib2020):
+    """The body's root stays where it started as a clip carries it 7 m (the scene moves under
+    the camera); unticking "Follow the body" puts the scene back where MuJoCo has it."""
+    from comic.sim.model import build_model
+    from comic.viz.recording import Track
+
+    model = build_model().model
+    clip = lib2020[0]
+    qpos = np.array(clip.qpos)
+    qpos[:, 0] += np.linspace(0.0, 7.0, len(qpos))
+    track = Track("far", model, qpos, 1.0 / clip.dt)
+    server, viewer = serve({"far": lambda: track}, "far", port=0)
+    try:
+        assert viewer.follow_body.value is True
+        last = len(qpos) - 1
+        viewer.frame.value = last
+        pos, _ = geom_poses(model, qpos[[0, last]])
+        g = next(m.geom for m in viewer.player.meshes if m.moving)
+        world = np.asarray(viewer.player.frames[0].position)
+        travel = qpos[last, :2] - qpos[0, :2]
+        np.testing.assert_allclose(world[:2], -travel, atol=1e-9)
+        np.testing.assert_allclose(_body_pose(viewer, g)[0] + world, pos[1, g] - [*travel, 0])
+        viewer.follow_body.value = False
+        np.testing.assert_allclose(np.asarray(viewer.player.frames[0].position), 0.0)
+        np.testing.assert_allclose(_body_pose(viewer, g)[0], pos[1, g], atol=1e-6)
+        viewer.select("far")  # a track picked again keeps the choice
+        assert viewer.player.follow is False
+    finally:
+        stop(server)
+    _, fixed = serve({"far": lambda: track}, "far", port=0, follow=False)
+    try:
+        assert fixed.follow_body.value is False and fixed.player.follow is False
+    finally:
+        stop(fixed.server)
 
 
 def test_per_step_figures_align_with_frames():

@@ -1,10 +1,15 @@
 """Poses per frame in a viser scene, and recordings of them that play with no server.
 
 `Player` puts a model's geoms into a viser scene (the body, the arena; optionally the reference
-as a translucent ghost) and poses them frame by frame from recorded qpos. `save_recording` plays
-a `Track` once into viser's scene serializer: a `.viser` file (for viser's static client) or one
-self-contained `.html` page (viser's client with the recording inside; it fetches nothing).
-`read_recording` decodes either back into the poses per frame (the round trip the tests check).
+as a translucent ghost) and poses them frame by frame from recorded qpos. A camera that follows the
+body is the scene moved under a camera that stays put: everything but the floor hangs under
+`WORLD`, shifted each frame by the body's horizontal travel since the first frame, and the floor
+under `FLOOR`, shifted by the same modulo its grid's period, so the body stays where the camera
+looks and the floor (a plane, endless to MuJoCo) under it. `save_recording` plays a `Track` once
+into viser's scene serializer: a `.viser` file (for viser's static client) or one self-contained
+`.html` page (viser's client with the recording inside; it fetches nothing), which opens at the
+first frame. `read_recording` decodes either back into the poses per frame (the round trip the
+tests check).
 """
 
 from __future__ import annotations
@@ -50,30 +55,64 @@ class Track:
                 raise ValueError(f"{self.name}: curve {k!r} must be [{shape[0]}]")
 
 
+WORLD = "/world"
+"""The scene node the body, the ghost and the arena's props hang under (moved to follow the body)."""
+FLOOR = "/floor"
+"""The scene node the floor planes and their grids hang under."""
+FLOOR_PERIOD = 5.0
+"""Metres after which a floor's grid repeats (its section lines, `Player._grid`)."""
+
+
+def root_xy(model: mujoco.MjModel, qpos: np.ndarray) -> np.ndarray:
+    """[T, 2] the x, y of the model's first free joint (the walker's root) at each frame of
+    `qpos` [T, nq]; zeros for a model with no free joint."""
+    free = np.flatnonzero(np.asarray(model.jnt_type) == mujoco.mjtJoint.mjJNT_FREE)
+    if not len(free):
+        return np.zeros((len(qpos), 2))
+    adr = int(model.jnt_qposadr[free[0]])
+    return np.asarray(qpos[:, adr : adr + 2], np.float64)
+
+
+def follow_offsets(travel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The positions of `WORLD` and `FLOOR` that keep a body `travel` [2] (x, y) from where it
+    started where it started: minus the travel, and minus the travel less whole grid periods
+    (within half a period), so the floor's lines move as the world's would."""
+    d = np.asarray(travel, np.float64)
+    r = d - FLOOR_PERIOD * np.round(d / FLOOR_PERIOD)
+    return np.array([-d[0], -d[1], 0.0]), np.array([-r[0], -r[1], 0.0])
+
+
 def _rgb(rgba: tuple[float, ...]) -> tuple[int, int, int]:
     return (int(255 * rgba[0]), int(255 * rgba[1]), int(255 * rgba[2]))
 
 
 class Player:
-    """A model's geoms in a viser scene (under /body and /ghost), posed per frame of a track."""
+    """A model's geoms in a viser scene (`WORLD`/body/..., `WORLD`/ghost/...; the floor's under
+    `FLOOR`), posed per frame of a track; with `follow`, the scene moves so that the body's root
+    stays where it was at the track's first frame (a camera that follows the body)."""
 
-    def __init__(self, scene, model: mujoco.MjModel, ghost: bool = False):
-        self.scene, self.model = scene, model
+    def __init__(self, scene, model: mujoco.MjModel, ghost: bool = False, follow: bool = True):
+        self.scene, self.model, self.follow = scene, model, follow
         self.meshes = model_meshes(model)
+        self.frames = [scene.add_frame(n, show_axes=False) for n in (WORLD, FLOOR)]
         moving = [m for m in self.meshes if m.moving]
-        self.body = [self._add(f"/body/{m.geom}_{_safe(m.name)}", m, m.rgba) for m in self.meshes]
-        self.ghost = [self._add(f"/ghost/{m.geom}_{_safe(m.name)}", m, GHOST_RGBA) for m in moving]
+        self.body = [self._add(self._parent(m) + "/body", m, m.rgba) for m in self.meshes]
+        self.ghost = [self._add(f"{WORLD}/ghost", m, GHOST_RGBA) for m in moving]
         self._moving = np.array([m.geom for m in moving], np.intp)
         self.grids = [self._grid(m) for m in self.meshes if _is_plane(model, m)]
         Poses = tuple[np.ndarray, np.ndarray] | None
         self._poses: Poses = None
         self._ghost_poses: Poses = None
+        self._root = np.zeros((1, 2))
         self.set_ghost_visible(ghost)
 
-    def _add(self, name: str, m: GeomMesh, rgba: tuple[float, ...]):
+    def _parent(self, m: GeomMesh) -> str:
+        return FLOOR if _is_plane(self.model, m) else WORLD
+
+    def _add(self, layer: str, m: GeomMesh, rgba: tuple[float, ...]):
         opacity = float(rgba[3]) if rgba[3] < 1 else None
         return self.scene.add_mesh_simple(
-            name, m.vertices, m.faces, color=_rgb(rgba), opacity=opacity,
+            f"{layer}/{m.geom}_{_safe(m.name)}", m.vertices, m.faces, color=_rgb(rgba), opacity=opacity,
             side="front" if m.moving else "double",  # a floor seen from below too
         )  # fmt: skip
 
@@ -82,7 +121,7 @@ class Player:
         size = np.ptp(m.vertices, axis=0)
         pos, wxyz = (p[0, m.geom] for p in geom_poses(self.model, self.model.qpos0[None]))
         return self.scene.add_grid(
-            f"/grid/{m.geom}", float(size[0]), float(size[1]), cell_size=1.0, section_size=5.0,
+            f"{FLOOR}/grid/{m.geom}", float(size[0]), float(size[1]), cell_size=1.0, section_size=5.0,
             position=pos + 1e-3 * _z_axis(wxyz), wxyz=wxyz,
         )  # fmt: skip
 
@@ -98,12 +137,21 @@ class Player:
         self._ghost_poses = None
         if track.ghost_qpos is not None:
             self._ghost_poses = geom_poses(self.model, track.ghost_qpos)
+        self._root = root_xy(self.model, track.qpos)
         self.set_ghost_visible(track.ghost_qpos is not None)
         self.show(0)
 
+    def offsets(self, t: int) -> tuple[np.ndarray, np.ndarray]:
+        """The positions of `WORLD` and `FLOOR` at frame `t`: zeros unless `follow`."""
+        travel = self._root[t] - self._root[0] if self.follow else np.zeros(2)
+        return follow_offsets(travel)
+
     def show(self, t: int) -> None:
-        """Pose the body (and the ghost) as at frame `t` of the loaded track."""
+        """Pose the body (and the ghost) as at frame `t` of the loaded track, and the scene
+        under the camera (`offsets`)."""
         assert self._poses is not None, "load a track first"
+        for h, p in zip(self.frames, self.offsets(t), strict=True):
+            h.position = p
         pos, wxyz = self._poses[0][t], self._poses[1][t]
         for m, h in zip(self.meshes, self.body, strict=True):
             h.position, h.wxyz = pos[m.geom], wxyz[m.geom]
@@ -113,7 +161,7 @@ class Player:
                 h.position, h.wxyz = gpos[g], gwxyz[g]
 
     def remove(self) -> None:
-        for h in (*self.body, *self.ghost, *self.grids):
+        for h in (*self.body, *self.ghost, *self.grids, *self.frames):
             h.remove()
 
 
@@ -220,20 +268,25 @@ def aim(server, track: Track) -> None:
     server.initial_camera.up = (0.0, 0.0, 1.0)
 
 
-def save_recording(track: Track, path: str | Path) -> Path:
+def save_recording(track: Track, path: str | Path, follow: bool = True) -> Path:
     """Write `track` played once as a recording: PATH.viser (viser's static client) or PATH.html
-    (one self-contained page); returns the path."""
+    (one self-contained page), the camera following the body unless not `follow`; returns the
+    path. It starts, and ends, at the track's first frame."""
     path = Path(path)
     check_recording_path(path)
     server = quiet_server()
     try:
-        player = Player(server.scene, track.model)
+        player = Player(server.scene, track.model, follow=follow)
         player.load(track)
         aim(server, track)
         recorder = server.get_scene_serializer()
         for t in range(len(track.qpos)):
             player.show(t)
             recorder.insert_sleep(1.0 / track.fps)
+        # viser's client, reaching the end, applies every update up to there and then shows time
+        # 0.0 (it starts over at the next tick, or never when a slow tick is a whole loop): the
+        # first frame again at the end keeps it from showing the last frame at time 0.0
+        player.show(0)
         path.parent.mkdir(parents=True, exist_ok=True)
         if path.suffix == ".html":
             path.write_text(recorder.as_html())
@@ -277,14 +330,21 @@ def _decode(path: Path) -> dict:
     return msgspec.msgpack.decode(inner[8 : 8 + n])
 
 
-def read_recording(path: str | Path, fps: float) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Per scene node of a recording played at `fps` frames per second, its pose at each frame:
-    (positions [T, 3], orientations [T, 4] w x y z), T the recording's duration times `fps`;
-    what a player of the file shows frame by frame. A node keeps its pose until an update moves
-    it (viser sends only the changes)."""
+NodePoses = dict[str, tuple[np.ndarray, np.ndarray]]
+"""Scene node -> (positions [T, 3], orientations [T, 4] w x y z) at T times."""
+
+
+def read_recording(path: str | Path, fps: float, at: np.ndarray | None = None) -> NodePoses:
+    """Per scene node of a recording played at `fps` frames per second, its pose (in its parent
+    node's frame) at each frame, T the recording's duration times `fps`: what a player of the
+    file shows frame by frame; or at the times `at` [T] (seconds, ascending; inf: after every
+    update, what viser's client shows when it loops). A node keeps its pose until an update
+    moves it (viser sends only the changes)."""
     payload = _decode(Path(path))
     frames = int(round(float(payload["durationSeconds"]) * fps))
     times = (np.arange(frames) + 0.5) / fps  # mid-frame: after the frame's updates, before the next
+    if at is not None:
+        times = np.asarray(at, np.float64)
     updates: dict[str, list[tuple[float, str, list[float]]]] = {}
     for time, message in payload["messages"]:
         kind = {"SetPositionMessage": "position", "SetOrientationMessage": "wxyz"}.get(
@@ -309,3 +369,32 @@ def _replay(
         pos.append(state["position"])
         wxyz.append(state["wxyz"])
     return np.array(pos), np.array(wxyz)
+
+
+def in_world(poses: NodePoses) -> NodePoses:
+    """`poses` (each node's in its parent's frame, as `read_recording` gives them) in the world:
+    each composed with those of the nodes above it (a node with no pose is where its parent is)."""
+    out: NodePoses = {}
+    for name, (pos, wxyz) in poses.items():
+        parts = name.strip("/").split("/")
+        for i in range(len(parts) - 1, 0, -1):
+            parent = poses.get("/" + "/".join(parts[:i]))
+            if parent is not None:
+                pos = parent[0] + _rotate(parent[1], pos)
+                wxyz = _qmul(parent[1], wxyz)
+        out[name] = (pos, wxyz)
+    return out
+
+
+def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """[T, 4] the products a b of quaternions (w x y z) [T, 4]."""
+    aw, av, bw, bv = a[:, :1], a[:, 1:], b[:, :1], b[:, 1:]
+    w = aw * bw - np.sum(av * bv, axis=1, keepdims=True)
+    return np.concatenate([w, aw * bv + bw * av + np.cross(av, bv)], axis=1)
+
+
+def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """[T, 3] vectors v [T, 3] rotated by unit quaternions q [T, 4] (w x y z)."""
+    u, w = q[:, 1:], q[:, :1]
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)

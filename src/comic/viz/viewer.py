@@ -4,8 +4,9 @@ A clip set plays with play, pause, scrub, speed and a clip picker. A run shows i
 a clip from the clip's first frame (`comic.viz.rollouts.rollout_clips`, the whole-clip
 evaluation) with the reference as a translucent ghost, or one episode of its other tasks, and
 beside it the reward, its terms and the fraction of the clip tracked so far, over time. `--live`
-re-rolls when a newer checkpoint appears. Poses come from our CPU simulation; the browser only
-draws them.
+re-rolls when a newer checkpoint appears. The camera follows the body (the scene moves under it,
+`comic.viz.recording.Player`) unless "Follow the body" is unticked in the panel (or `--no-follow`).
+Poses come from our CPU simulation; the browser only draws them.
 """
 
 from __future__ import annotations
@@ -106,9 +107,10 @@ def _per_frame(per_step: np.ndarray, frames: int) -> np.ndarray:
 
 
 class Viewer:
-    """The GUI of one viser server: a picker over `loaders`, play/pause, frame, speed, a plot."""
+    """The GUI of one viser server: a picker over `loaders`, play/pause, frame, speed, whether
+    the camera follows the body, a plot."""
 
-    def __init__(self, server, loaders: Loaders, first: str):
+    def __init__(self, server, loaders: Loaders, first: str, follow: bool = True):
         self.server, self.loaders = server, loaders
         self._lock = threading.RLock()
         self._cache: dict[str, Track] = {}
@@ -123,9 +125,13 @@ class Viewer:
         self.playing = gui.add_checkbox("Play", True)
         self.frame = gui.add_slider("Frame", 0, 1, 1, 0)
         self.speed = gui.add_slider("Speed", 0.1, 4.0, 0.1, 1.0)
+        self.follow_body = gui.add_checkbox(
+            "Follow the body", follow, hint="The camera moves with the body (off: it stays put)"
+        )
         self.info = gui.add_markdown("")
         self.picker.on_update(lambda _: self.select(self.picker.value))
         self.frame.on_update(lambda _: self._show(int(self.frame.value)))
+        self.follow_body.on_update(lambda _: self.set_follow(bool(self.follow_body.value)))
         self.select(first)
 
     def select(self, name: str) -> None:
@@ -139,6 +145,7 @@ class Viewer:
                 if self.player is not None:
                     self.player.remove()
                 self.player = Player(self.server.scene, track.model)
+            self.player.follow = bool(self.follow_body.value)
             self.player.load(track)
             aim(self.server, track)
             self.track, self._clock = track, 0.0
@@ -146,6 +153,23 @@ class Viewer:
             self.frame.value = 0
             self._set_plot(track)
             self._show(0)
+
+    def set_follow(self, on: bool) -> None:
+        """Let the camera follow the body (`on`) or stay put; the cameras of the browsers
+        connected move with the scene, so that what they show does not jump."""
+        with self._lock:
+            if self.player is None:
+                return
+            t = int(self.frame.value)
+            before = self.player.offsets(t)[0]
+            self.player.follow = on
+            shift = self.player.offsets(t)[0] - before
+            for client in self.server.get_clients().values():
+                try:  # position moves the camera and the point it looks at together
+                    client.camera.position = np.asarray(client.camera.position) + shift
+                except AssertionError:  # a browser that has not sent its camera yet
+                    pass
+            self._show(t)
 
     def reload(self, note: str = "") -> None:
         """Forget the tracks made so far and show the picked one anew (a newer checkpoint)."""
@@ -243,17 +267,18 @@ def open_viewer(
     return loaders, first, is_run
 
 
-def serve(loaders: Loaders, first: str, port: int = 8080):
-    """A viser server on 127.0.0.1:`port` (the next free one if taken) with a `Viewer`."""
+def serve(loaders: Loaders, first: str, port: int = 8080, follow: bool = True):
+    """A viser server on 127.0.0.1:`port` (the next free one if taken) with a `Viewer` (its
+    camera following the body to begin with unless not `follow`)."""
     from comic.viz.recording import quiet_server
 
     server = quiet_server("127.0.0.1", port)
-    return server, Viewer(server, loaders, first)
+    return server, Viewer(server, loaders, first, follow)
 
 
 def view_command(
     target: str | None, data: str, show: str | None, checkpoint: str | None,
-    save: str | None, live: bool, port: int,
+    save: str | None, live: bool, port: int, follow_body: bool = True,
 ) -> None:  # fmt: skip
     """`comic view` (see `comic.cli.view`): serve until Ctrl-C, or write --save's file."""
     from comic.agents.checkpoints import latest_checkpoint
@@ -272,10 +297,10 @@ def view_command(
             raise ValueError("--live follows the newest checkpoint: drop --checkpoint")
         if save is not None:
             track = loaders[first]()
-            path = save_recording(track, save)
+            path = save_recording(track, save, follow_body)
             print(f"wrote {path} ({first}: {len(track.qpos)} frames at {track.fps:g} fps)")
             return
-        server, viewer = serve(loaders, first, port)
+        server, viewer = serve(loaders, first, port, follow_body)
     except ClipError:
         raise
     except (FileNotFoundError, ValueError) as e:
