@@ -61,8 +61,19 @@ def test_out_of_bounds_warns_and_strict_fails(capsys, tmp_path):
 
 def test_clip_file_is_accepted_as_the_clip(capsys, tmp_path, run_clip):
     png = tmp_path / "strip.png"
-    out, _ = run(capsys, "data", "show", run_clip, "--png", png, "--poses", "2")
+    out, _ = run(capsys, "data", "show", run_clip, "--out", png, "--poses", "2")
     assert "clip      09_01" in out and "frames    41 at 0.030 s" in out and png.is_file()
+    assert f"wrote {png}" in out
+    # without --out the strip goes beside the clip file, and says so
+    beside = tmp_path / "beside" / "09_01.npz"
+    beside.parent.mkdir()
+    beside.write_bytes(Path(run_clip).read_bytes())
+    out, _ = run(capsys, "data", "show", beside, "--poses", "2")
+    assert f"wrote {beside.with_suffix('.png')} (the pose strip)" in out
+    assert beside.with_suffix(".png").is_file()
+    old_name = tmp_path / "by_its_old_name.png"  # --png, the option's name before --out
+    run(capsys, "data", "show", beside, "--png", old_name, "--poses", "2")
+    assert old_name.is_file()
     assert "joint speed, fastest" in out
     mp4 = tmp_path / "run.mp4"
     out, _ = run(capsys, "render", "--playback", run_clip, "--out", mp4, "--width", "64",

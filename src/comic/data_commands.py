@@ -270,14 +270,15 @@ def _check_names(clips: list[tuple[Path, Clip]], out: Path, overwrite: bool) -> 
 def show_clip(
     clip: Annotated[str, tyro.conf.Positional],
     args: Annotated[DataArgs, tyro.conf.OmitArgPrefixes],
-    png: Path | None = None,
+    out: Annotated[Path | None, tyro.conf.arg(aliases=("--png",))] = None,
     poses: int = 8,
 ) -> None:
     """Summarise one clip, with its error report, and write a PNG strip of its poses.
 
     Args:
         clip: Clip name (in --data), or a clip file (.npz).
-        png: Where to write the pose strip; default `<clip>.png` in the current directory.
+        out: Where to write the pose strip (PNG); default beside a clip file (`CLIP.png`), or
+            `<clip>.png` in the current directory for a clip named in --data.
         poses: Number of evenly spaced poses in the strip.
     """
     from comic.viz.strip import pose_strip
@@ -291,8 +292,9 @@ def show_clip(
     print(f"root      travels {float(((root[-1] - root[0])[:2] ** 2).sum() ** 0.5):.2f} m, "
           f"height {root[:, 2].min():.2f}..{root[:, 2].max():.2f} m")  # fmt: skip
     print(format_report("report", c.report))
-    path = pose_strip(c, body, png or Path(f"{c.name}.png"), num_poses=poses)
-    print(f"wrote {path}")
+    beside = Path(clip).with_suffix(".png") if str(clip).endswith(CLIP_SUFFIX) else None
+    path = pose_strip(c, body, out or beside or Path(f"{c.name}.png"), num_poses=poses)
+    print(f"wrote {path} (the pose strip)")
 
 
 def export_clips(
