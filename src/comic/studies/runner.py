@@ -156,31 +156,33 @@ def summary(study_dir: Path, runs: list[RunSpec]) -> dict[str, list[str]]:
 
 class Progress:
     """The study as a whole on stderr: runs finished, running and left, and the time left, from
-    the mean wall time of the runs finished here and the runs going at once."""
+    the mean wall time of the runs finished here and the runs going at once. A run retried after
+    a failure counts once."""
 
     def __init__(self, total: int, done: int, parallel: int) -> None:
         self.total, self.done, self.parallel = total, done, parallel
-        self.running, self.walls = 0, []  # type: ignore[var-annotated]
+        self.walls: list[float] = []
         self.starts: dict[str, float] = {}
+        """The runs going now, and when each started."""
 
     def line(self) -> str:
-        left = self.total - self.done - self.running
+        running = len(self.starts)
+        left = self.total - self.done - running
         eta = ""
         if self.walls:
             mean = sum(self.walls) / len(self.walls)
-            eta = f", about {mean * (left + self.running / 2) / self.parallel / 60:.0f} min left"
-        return f"study: {self.done}/{self.total} runs finished, {self.running} running, {left} left{eta}"
+            eta = f", about {mean * (left + running / 2) / self.parallel / 60:.0f} min left"
+        return f"study: {self.done}/{self.total} runs finished, {running} running, {left} left{eta}"
 
     def started(self, name: str) -> None:
-        self.starts[name] = time.time()
-        self.running += 1
+        self.starts.setdefault(name, time.time())
         print(self.line(), file=sys.stderr, flush=True)
 
     def ended(self, name: str, ok: bool) -> None:
-        self.running -= 1
+        start = self.starts.pop(name, time.time())
         if ok:
             self.done += 1
-            self.walls.append(time.time() - self.starts.pop(name, time.time()))
+            self.walls.append(time.time() - start)
         print(self.line(), file=sys.stderr, flush=True)
 
 
