@@ -368,8 +368,11 @@ def _start(
     if fresh and has_checkpoints(run_dir):  # another process started a run here meanwhile
         raise RunExistsError(f"--run-dir {run_dir}", "another process has started a run here")
     atomic_write(run_dir / "config.json", json.dumps(config_to_dict(config), indent=2).encode())
+    command = (
+        "comic transfer" if config.low_level_from and config.freeze_low_level else "comic train"
+    )
     print(
-        f"comic train: {config.network.architecture} low level, D={config.network.latent_size}, "
+        f"{command}: {config.network.architecture} low level, D={config.network.latent_size}, "
         f"beta={config.vmpo.beta}, parameters {param_counts(state.params)}"
         + ("" if config.train_low_level else f", low level frozen from {config.low_level_from}"),
         file=sys.stderr,
@@ -445,9 +448,11 @@ class _Loop:
         from tqdm import tqdm
 
         writer = SummaryWriter(str(self.run_dir / "tb"), purge_step=p.env_steps or None)
+        # the run stops at the first whole update at or past --steps: the bar's total is that
+        whole = -(-config.total_steps // config.steps_per_update) * config.steps_per_update
         bar = tqdm(
-            total=config.total_steps,
-            initial=min(p.env_steps, config.total_steps),
+            total=whole,
+            initial=min(p.env_steps, whole),
             unit="step",
             disable=not config.progress,
             dynamic_ncols=True,
