@@ -295,7 +295,9 @@ def _fit(
     for result in tuner.fit():
         if result.error is not None:
             lines = str(result.error).strip().splitlines()
-            errors[result.config["trial"]["name"]] = lines[-1] if lines else "failed"
+            said = lines[-1] if lines else "failed"
+            # Paths inside the study read relative to it: status.json is committed with reports.
+            errors[result.config["trial"]["name"]] = said.replace(f"{study_dir.resolve()}/", "")
     out = {}
     for r in todo:
         if finished(study_dir, r):
