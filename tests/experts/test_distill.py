@@ -193,3 +193,68 @@ def test_the_loss_is_the_chosen_fit_plus_beta_times_the_latent_kl(lib2020, loss)
     assert total == pytest.approx((nll if loss == "nll" else mse) + 0.5 * kl, rel=1e-5)
     moved = jax.tree_util.tree_map(lambda a, b: float(np.abs(np.asarray(a) - b).max()), new, params)
     assert max(jax.tree_util.tree_leaves(moved["low_level"])) > 0
+
+
+@pytest.fixture(scope="module")
+def beam_set(tmp_path_factory, request):
+    """An expert set of the two test clips planned by a small beam search, one rollout each."""
+    lib = request.getfixturevalue("lib2020")
+    root = tmp_path_factory.mktemp("beam")
+    lib.save(root / "clips")
+    config = cmd.PlanConfig(
+        data=str(root / "clips"),
+        out=str(root / "set"),
+        samples=4,
+        search=PlannerConfig(method="beam", beams=2, window=2, lookahead=2, elites=2),
+        rollouts=1,
+    )
+    cmd.plan(config)
+    return config.out
+
+
+def test_search_labels_are_the_searchs_actions_from_the_policys_own_states(lib2020):
+    """`--dagger-labels search`: each searched episode starts at a state the policy visited (every
+    third step of its rollout), lasts at most the steps asked for, and is labelled by the search's
+    clean actions: with no spread, the teacher's at each state of the episode."""
+    from comic.tasks.tracking import TrackingConfig, TrackingTask
+
+    config = TrackingConfig(num_envs=2, nthread=1, reference_action=True)
+    rows = TrackingTask(lib2020, config)
+    searcher = TrackingTask(lib2020, dataclasses.replace(config, num_envs=4))
+    zero = lambda obs, first: np.zeros((2, rows.action_size))  # noqa: E731
+    groups = ("proprio", "reference", "reference_action")
+    search = PlannerConfig(method="beam", beams=2, window=2, lookahead=2, sigma=0.0)
+    got = ds.replanned_states(rows, searcher, zero, 1, 12, search, 3, 4, 3, groups, 0.0,
+                              np.random.default_rng(0))  # fmt: skip
+    starts = np.flatnonzero(got.demos.first)
+    assert got.searches == len(starts) == 3 and got.held <= 3
+    assert np.all(np.diff([*starts, len(got.demos.label)]) <= 4)
+    teacher = np.clip(got.demos.obs["reference_action"], -1, 1)
+    np.testing.assert_allclose(got.demos.label, teacher, atol=1e-6)
+    visited = ds.policy_states(rows, zero, 1, np.zeros((12, rows.action_size)), groups, 0.0,
+                               np.random.default_rng(0))  # fmt: skip
+    every_third = visited.obs["proprio"][:12][::3]
+    for s in starts:
+        gaps = np.abs(every_third - got.demos.obs["proprio"][s]).max(axis=1)
+        assert gaps.min() < 1e-5, gaps
+
+
+def test_distill_with_search_labels_writes_its_rounds(beam_set, expert_set, tmp_path):
+    """A DAgger round by search writes its states like one by plan; a set planned by CEM and a clip
+    not in the set are refused before anything is written."""
+    from comic.errors import OptionError
+
+    run = tmp_path / "run"
+    config = _config(beam_set, run, steps=40, dagger_every_steps=20, dagger_labels="search",
+                     replan_steps=3, replan_most=2, dagger_envs=1)  # fmt: skip
+    ds.distill(config)
+    rounds = sorted((run / ds.DAGGER).glob("step_*.npz"))
+    assert [p.name for p in rounds] == ["step_000000000020.npz"]
+    _, arrays = cmd.read_labelled(rounds[0])
+    assert len(arrays["label"]) > 0 and arrays["first"][0] == 1
+    with pytest.raises(OptionError, match="beam"):
+        ds.distill(_config(expert_set, tmp_path / "cem", dagger_labels="search"))
+    with pytest.raises(OptionError, match="replan_clips"):
+        ds.distill(_config(beam_set, tmp_path / "bad", dagger_labels="search",
+                           replan_clips=("no_such_clip",)))  # fmt: skip
+    assert not (tmp_path / "cem").exists() and not (tmp_path / "bad").exists()

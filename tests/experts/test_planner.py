@@ -197,3 +197,46 @@ def test_noise_in_bursts_leaves_the_expert_alone_around_them(strict_task):
         gap = np.abs(ro.executed[row] - ro.label[row]).max(axis=-1)
         assert gap[alive & ~inside].max(initial=0.0) == 0.0
         assert gap[alive & inside].max() > 0.05
+
+
+def _teacher_from(task, clip, frame, steps):
+    """The snapshot after the teacher alone ran `frame` steps of `clip` from its first frame, and
+    the teacher's rewards over the next `steps` (row 0)."""
+    from comic.experts.planner import take_row
+
+    b = task.num_envs
+    task.reset(0)
+    task.reset_to(np.arange(b), np.full(b, clip), np.zeros(b, np.int64))
+    for _ in range(frame):
+        task.step(np.clip(task.obs["reference_action"], -1, 1))
+    snap = take_row(task.get_state(), 0, b)
+    rewards = [task.step(np.clip(task.obs["reference_action"], -1, 1)).reward[0]
+               for _ in range(steps)]  # fmt: skip
+    return snap, rewards
+
+
+def test_beam_search_from_a_snapshot_continues_from_that_state(lib2020):
+    """Under the stricter threshold the teacher loses the second test clip after 8 steps. From its
+    state one step in, the beam without spread is the teacher's own continuation, step for step,
+    and falls with it; with spread it holds all ten steps asked for, its offsets replaying its
+    rewards from the snapshot. A snapshot of another clip is refused."""
+    from comic.experts.planner import broadcast_row, plan_clip_beam
+
+    config = TrackingConfig(
+        num_envs=8, nthread=1, reference_action=True, termination_threshold=0.03
+    )
+    task = TrackingTask(lib2020, config)
+    snap, teacher = _teacher_from(task, 1, 1, 3)
+    still = PlannerConfig(method="beam", beams=2, window=2, lookahead=4, sigma=0.0)
+    short = plan_clip_beam(task, 1, still, start=snap, steps=3)
+    assert short.offsets.shape == (3, task.action_size) and short.tracked == 1.0
+    np.testing.assert_allclose(short.rewards, teacher, rtol=1e-6)
+    alone = plan_clip_beam(task, 1, still, start=snap, steps=10)
+    moving = plan_clip_beam(task, 1, dataclasses.replace(still, sigma=0.05), start=snap, steps=10)
+    assert alone.tracked < 1.0 == moving.tracked, (alone.tracked, moving.tracked)
+    task.set_state(broadcast_row(snap, 8))
+    replay = [task.step(np.clip(task.obs["reference_action"] + o, -1, 1)).reward[0]
+              for o in moving.offsets]  # fmt: skip
+    np.testing.assert_allclose(replay, moving.rewards, rtol=1e-6)
+    with pytest.raises(ValueError, match="not 0"):
+        plan_clip_beam(task, 0, still, start=snap, steps=5)

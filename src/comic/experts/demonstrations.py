@@ -4,7 +4,7 @@ policy visits relabelled by the expert there (DAgger), and random windows of the
 from __future__ import annotations
 
 from pathlib import Path
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
@@ -15,6 +15,9 @@ from comic.errors import UserError
 from comic.experts.commands import ROLLOUTS, read_rollouts
 from comic.tasks.tracking import TrackingTask
 from comic.tasks.types import BatchedTask
+
+if TYPE_CHECKING:
+    from comic.experts.planner import PlannerConfig
 
 
 class Demonstrations(NamedTuple):
@@ -121,6 +124,86 @@ def policy_states(
         np.concatenate([label[r, : per_row[r]] for r in rows]),
         np.concatenate([_episode_start(per_row[r]) for r in rows]),
     )
+
+
+class Replanned(NamedTuple):
+    """What one round of `replanned_states` did on one clip."""
+
+    demos: Demonstrations
+    searches: int
+    """Searches run (states of the policy planned from)."""
+    held: int
+    """Searches whose episode lasted all the steps asked for (or to the clip's end)."""
+
+
+def replanned_states(
+    rows: TrackingTask,
+    search_task: TrackingTask,
+    act: Policy,
+    clip: int,
+    steps: int,
+    search: PlannerConfig,
+    every: int,
+    ahead: int,
+    most: int,
+    groups: tuple[str, ...],
+    noise: float,
+    rng: np.random.Generator,
+) -> Replanned:
+    """DAgger's labels from the expert made closed-loop: policy `act` (plus N(0, noise^2)) runs
+    clip `clip` from its first frame in every environment of `rows` (built with the teacher) for
+    up to `steps` steps; from its states every `every` steps until it falls (at most `most` of
+    them, drawn at random), the search `search` plans `ahead` steps afresh in `search_task`
+    (`plan_clip_beam` from the snapshot), and each search's episode, replayed, gives its states
+    labelled by its clean actions. Where the plan's own labels (`policy_states`) are the plan's
+    offsets of that time, found for the expert's path, these are found for the policy's state."""
+    from comic.experts.planner import broadcast_row, expert_action, plan_clip_beam, take_row
+
+    n = rows.num_envs
+    seed = int(rng.integers(2**31))
+    rows.reset(seed)
+    rows.reset_to(np.arange(n), np.full(n, clip), np.zeros(n, np.int64))
+    snaps: list[dict] = []
+    running, first = np.ones(n, bool), np.ones(n, bool)
+    for t in range(steps):
+        if t % every == 0:
+            state = rows.get_state()
+            snaps += [take_row(state, int(r), n) for r in np.flatnonzero(running)]
+        flat = flatten_obs(rows.obs, rows.obs_shapes)
+        action = act(flat, first) + noise * rng.standard_normal((n, rows.action_size))
+        step = rows.step(np.clip(action, -1.0, 1.0))
+        first = np.zeros(n, bool)
+        running &= ~(np.asarray(step.terminated) | np.asarray(step.truncated))
+        if not running.any():
+            break
+    if len(snaps) > most:
+        snaps = [snaps[i] for i in np.sort(rng.choice(len(snaps), most, replace=False))]
+    parts, held = [], 0
+    for snap in snaps:
+        plan = plan_clip_beam(search_task, clip, search, seed, start=snap, steps=ahead)
+        if len(plan.offsets) == 0:
+            continue
+        held += plan.tracked >= 1.0
+        rows.set_state(broadcast_row(snap, n))
+        obs: dict[str, list[np.ndarray]] = {g: [] for g in groups}
+        labels = []
+        for offset in plan.offsets:
+            flat = flatten_obs(rows.obs, rows.obs_shapes)
+            for g in groups:
+                obs[g].append(flat[g][0].astype(np.float32))
+            label = expert_action(rows, np.broadcast_to(offset, (n, rows.action_size)))
+            labels.append(label[0].astype(np.float32))
+            step = rows.step(label)
+            if bool(step.terminated[0]) or bool(step.truncated[0]):
+                break
+        parts.append(Demonstrations({g: np.stack(v) for g, v in obs.items()}, np.stack(labels),
+                                    _episode_start(len(labels))))  # fmt: skip
+    if not parts:
+        empty = {g: np.zeros((0, *flatten_obs(rows.obs, rows.obs_shapes)[g].shape[1:]), np.float32)
+                 for g in groups}  # fmt: skip
+        parts = [Demonstrations(empty, np.zeros((0, rows.action_size), np.float32),
+                                np.zeros(0, np.float32))]  # fmt: skip
+    return Replanned(join(*parts), len(snaps), int(held))
 
 
 def expert_plans(directory: str, task: BatchedTask) -> dict[int, np.ndarray]:

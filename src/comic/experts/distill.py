@@ -69,8 +69,10 @@ from comic.experts.demonstrations import (
     join,
     policy_states,
     read_set,
+    replanned_states,
     sample_sequences,
 )
+from comic.experts.planner import PlannerConfig
 from comic.tasks import registry
 from comic.tasks.tracking import TrackingTask
 from comic.tasks.types import LOW, BatchedTask
@@ -128,6 +130,24 @@ class DistillConfig:
     the set's rollouts alone)."""
     dagger_envs: int = 8
     """Environments of each clip's DAgger rollouts."""
+    dagger_labels: Literal["plan", "search"] = "plan"
+    """Where DAgger's labels come from. 'plan': the expert at the policy's state, the teacher
+    there plus the plan's offset of that step (no search; the offsets were found for the expert's
+    own path). 'search': the set's search run again from the policy's states (every
+    `--replan-every` steps until it falls, `--replan-steps` ahead, at most `--replan-most` per
+    clip and round), each search's episode labelled by its clean actions: an expert that acts
+    from states its plan never reached, at the cost of a search per state."""
+    replan_clips: tuple[str, ...] = ()
+    """With --dagger-labels search: the clips labelled by search (the others by their plan);
+    empty: every planned clip."""
+    replan_every: int = 6
+    """With --dagger-labels search: steps of the policy's rollout between the states searched
+    from."""
+    replan_steps: int = 15
+    """With --dagger-labels search: steps each search plans ahead from the policy's state."""
+    replan_most: int = 16
+    """With --dagger-labels search: searches per clip and round at most (drawn at random among
+    the policy's states)."""
     dagger_noise: float = 0.1
     """Std of the noise added to the policy's actions in its DAgger rollouts."""
     seed: int = 0
@@ -138,6 +158,8 @@ class DistillConfig:
     def __post_init__(self) -> None:
         if self.loss not in ("nll", "mse"):
             raise OptionError("loss", self.loss, "must be 'nll' or 'mse'")
+        if self.dagger_labels not in ("plan", "search"):
+            raise OptionError("dagger_labels", self.dagger_labels, "must be 'plan' or 'search'")
         if self.dagger_every_steps < 0 or not self.dagger_noise >= 0:
             raise OptionError(
                 "dagger_every_steps/dagger_noise",
@@ -145,7 +167,7 @@ class DistillConfig:
                 "must be >= 0",
             )
         for name in ("steps", "batch_size", "sequence_length", "eval_envs", "log_every_steps",
-                     "dagger_envs"):  # fmt: skip
+                     "dagger_envs", "replan_every", "replan_steps", "replan_most"):  # fmt: skip
             if getattr(self, name) < 1:
                 raise OptionError(name, getattr(self, name), "must be >= 1")
         for name in ("beta", "eval_every_steps", "seed"):
@@ -319,6 +341,32 @@ class _Loop:
         self.dagger_at = 0
         """The gradient step of the last DAgger round."""
         self._dagger_task: TrackingTask | None = None
+        self._searcher: TrackingTask | None = None
+        manifest = read_manifest(config.experts)
+        # without its retries: a state the search cannot hold is not searched five times over
+        self._search = dataclasses.replace(PlannerConfig(**manifest["search"]), retries=0)
+        if config.dagger_labels == "search" and self._search.method != "beam":
+            raise OptionError("dagger_labels", "search", f"needs a set planned by the beam "
+                              f"search; {config.experts} was planned by {self._search.method}")  # fmt: skip
+        self._samples = int(manifest["samples"])
+        self._replanned = self._replanned_clips(task) if config.dagger_labels == "search" else set()
+
+    def _replanned_clips(self, task: BatchedTask) -> set[int]:
+        """Clip indices of --replan-clips (every planned clip where none is named)."""
+        assert isinstance(task, TrackingTask)
+        names = list(task.library.names)
+        unknown = [c for c in self.config.replan_clips if c not in names]
+        if unknown:
+            raise OptionError(
+                "replan_clips", unknown, f"are not clips of the set ({', '.join(names)})"
+            )
+        if not self.config.replan_clips:
+            return set(self.plans)
+        wanted = {names.index(c) for c in self.config.replan_clips}
+        unplanned = [names[c] for c in wanted - set(self.plans)]
+        if unplanned:
+            raise OptionError("replan_clips", unplanned, "have no plan in --experts")
+        return wanted
 
     def _dagger_round(self) -> None:
         """Add the states the policy visits now, labelled by the expert (`policy_states`), to the
@@ -335,10 +383,18 @@ class _Loop:
                           self.fns.act_mean_by_task[name])  # fmt: skip
         rng = np.random.default_rng([config.seed, self.step])
         groups = tuple(self.demos.obs)
-        new = join(*(
-            policy_states(rows, act, clip, offsets, groups, config.dagger_noise, rng)
-            for clip, offsets in self.plans.items()
-        ))  # fmt: skip
+        parts, searched = [], []
+        for clip, offsets in self.plans.items():
+            if clip in self._replanned:
+                got = replanned_states(rows, self._search_task(), act, clip, len(offsets),
+                                       self._search, config.replan_every, config.replan_steps,
+                                       config.replan_most, groups, config.dagger_noise, rng)  # fmt: skip
+                parts.append(got.demos)
+                searched.append(f"{rows.library.names[clip]} {got.held}/{got.searches}")
+            else:
+                parts.append(policy_states(rows, act, clip, offsets, groups,
+                                           config.dagger_noise, rng))  # fmt: skip
+        new = join(*parts)
         path = self.run_dir / DAGGER / f"step_{self.step:012d}.npz"
         path.parent.mkdir(parents=True, exist_ok=True)
         write_labelled(path, new.obs, label=new.label, first=new.first)
@@ -350,6 +406,18 @@ class _Loop:
             f"({len(new.label) / planned:.2f} of the planned steps), {len(self.demos.label)} in all",
             file=sys.stderr,
         )
+        if searched:
+            print(f"  searches that held {config.replan_steps} steps: {', '.join(searched)}",
+                  file=sys.stderr)  # fmt: skip
+
+    def _search_task(self) -> TrackingTask:
+        """The task the searches of `--dagger-labels search` run in: the set's samples."""
+        if self._searcher is None:
+            assert isinstance(self.task, TrackingTask)
+            options = dataclasses.replace(self.task.config, num_envs=self._samples, nthread=1,
+                                          reference_action=True)  # fmt: skip
+            self._searcher = TrackingTask(self.task.library, options)
+        return self._searcher
 
     def _reload_dagger(self) -> None:
         """The DAgger rounds written up to the restored step, added back in order."""

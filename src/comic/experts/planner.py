@@ -179,20 +179,28 @@ Progress = Callable[[int, int, int], None]
 """`progress(steps kept, steps of the clip, retries so far)`, called after each search."""
 
 
-def _start(task: TrackingTask, clip: int, seed: int) -> int:
-    """Every environment at the clip's first frame; the steps an episode of it can last."""
+def _start(task: TrackingTask, clip: int, seed: int, start: dict | None = None) -> int:
+    """Every environment at the clip's first frame, or in the one-row snapshot `start`
+    (`take_row`) of a state on the clip; the steps an episode from there can last."""
     if not task.config.reference_action:
         raise ValueError("the planner adds to the teacher: build the task with reference_action")
     b = task.num_envs
     task.reset(seed)
-    task.reset_to(np.arange(b), np.full(b, clip), np.zeros(b, np.int64))
-    return int(task.ref.num_frames[clip]) - task.max_ref_step - 1
+    frame = 0
+    if start is None:
+        task.reset_to(np.arange(b), np.full(b, clip), np.zeros(b, np.int64))
+    else:
+        if int(start["clip_index"][0]) != clip:
+            raise ValueError(f"the snapshot is of clip {int(start['clip_index'][0])}, not {clip}")
+        task.set_state(broadcast_row(start, b))
+        frame = int(start["time_step"][0])
+    return max(int(task.ref.num_frames[clip]) - task.max_ref_step - 1 - frame, 0)
 
 
 def _plan(offsets: list[np.ndarray] | np.ndarray, rewards: list[float] | np.ndarray, bound: int,
           nu: int, retries: int) -> Plan:  # fmt: skip
     return Plan(
-        tracked=len(offsets) / bound,
+        tracked=len(offsets) / max(bound, 1),
         reward_per_step=float(np.sum(rewards)) / max(len(offsets), 1),
         offsets=np.asarray(offsets).reshape(-1, nu),
         rewards=np.asarray(rewards, dtype=np.float64).reshape(-1),
@@ -257,6 +265,8 @@ def plan_clip_beam(
     config: PlannerConfig,
     seed: int = 0,
     progress: Progress | None = None,
+    start: dict | None = None,
+    steps: int | None = None,
 ) -> Plan:
     """A beam search from the clip's first frame, as SAMCON (Liu et al. 2010) tracks mocap: the
     `beams` kept states each branch into B / beams samples, each holding one random offset (std
@@ -264,17 +274,23 @@ def plan_clip_beam(
     scored by their reward since the first frame, less `error_weight` times their tracking error,
     plus the teacher's `lookahead` from there, and the best `beams` are kept. Where every branch
     falls, the search goes back `backtrack` steps (then twice as far, ...) and draws again, up to
-    `retries` times at one place; the episode is the longest found."""
+    `retries` times at one place; the episode is the longest found.
+
+    With `start` (a one-row snapshot, `take_row`, of a state on the clip: a policy's, say) it
+    searches from there instead, and with `steps` for at most that many steps; the lookahead
+    still sees as far as the clip goes on. That is the expert asked at a state its own plan never
+    reached (`comic distill --dagger-labels search`)."""
     b, nu = task.num_envs, task.action_size
-    bound = _start(task, clip, seed)
+    end = _start(task, clip, seed, start)
+    bound = end if steps is None else min(steps, end)
     rng = np.random.default_rng(seed)
     root = _Stage(take_rows(task.get_state(), np.zeros(1, np.intp), b), np.zeros(1),
                   np.zeros(1, np.intp), np.zeros((1, 0, nu)), np.zeros((1, 0)))  # fmt: skip
-    stages, steps = [root], 0
+    stages, done = [root], 0
     best: tuple[list[np.ndarray], list[float]] = ([], [])
     frontier, level, retries = 0, 0, 0
-    while steps < bound:
-        st, w = stages[-1], min(config.window, bound - steps)
+    while done < bound:
+        st, w = stages[-1], min(config.window, bound - done)
         k = len(st.score)
         parent = np.arange(b) % k
         task.set_state(take_rows(st.state, parent, k))
@@ -290,15 +306,15 @@ def plan_clip_beam(
         score = st.score[parent] + rewards.sum(axis=1)
         rank = score - config.error_weight * np.asarray(step.info["termination_error"])
         after = task.get_state()
-        if config.lookahead and alive.any() and steps + w < bound:
-            rank = rank + _lookahead(task, min(config.lookahead, bound - steps - w))
+        if config.lookahead and alive.any() and done + w < end:
+            rank = rank + _lookahead(task, min(config.lookahead, end - done - w))
         if alive.any():
             top = np.argsort(-np.where(alive, rank, -np.inf))[: min(config.beams, alive.sum())]
             stages.append(_Stage(take_rows(after, top, b), score[top], parent[top],
                                  offsets[top], rewards[top]))  # fmt: skip
-            steps += w
+            done += w
             if progress is not None:
-                progress(steps, bound, retries)
+                progress(done, bound, retries)
             continue
         # every branch fell in this window: the episode of the one that lived longest
         row = int(np.lexsort((score, lived))[-1])
@@ -314,7 +330,7 @@ def plan_clip_beam(
         retries += 1
         back = -(-level * config.backtrack // config.window)  # windows, rounded up
         del stages[max(1, len(stages) - back) :]
-        steps = sum(s.rewards.shape[1] for s in stages)
+        done = sum(s.rewards.shape[1] for s in stages)
     else:
         best = _trace(stages, int(np.argmax(stages[-1].score)))
     return _plan(*best, bound, nu, retries)
