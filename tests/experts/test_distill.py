@@ -233,6 +233,7 @@ def test_search_labels_are_the_searchs_actions_from_the_policys_own_states(lib20
     np.testing.assert_allclose(got.demos.label, teacher, atol=1e-6)
     visited = ds.policy_states(rows, zero, 1, np.zeros((12, rows.action_size)), groups, 0.0,
                                np.random.default_rng(0))  # fmt: skip
+    assert got.reached == len(visited.label)
     every_third = visited.obs["proprio"][:12][::3]
     for s in starts:
         gaps = np.abs(every_third - got.demos.obs["proprio"][s]).max(axis=1)

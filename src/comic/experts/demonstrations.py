@@ -134,6 +134,8 @@ class Replanned(NamedTuple):
     """Searches run (states of the policy planned from)."""
     held: int
     """Searches whose episode lasted all the steps asked for (or to the clip's end)."""
+    reached: int
+    """Steps the policy's rollouts lasted, summed over the environments."""
 
 
 def replanned_states(
@@ -165,7 +167,9 @@ def replanned_states(
     rows.reset_to(np.arange(n), np.full(n, clip), np.zeros(n, np.int64))
     snaps: list[dict] = []
     running, first = np.ones(n, bool), np.ones(n, bool)
+    reached = 0
     for t in range(steps):
+        reached += int(running.sum())
         if t % every == 0:
             state = rows.get_state()
             snaps += [take_row(state, int(r), n) for r in np.flatnonzero(running)]
@@ -203,7 +207,7 @@ def replanned_states(
                  for g in groups}  # fmt: skip
         parts = [Demonstrations(empty, np.zeros((0, rows.action_size), np.float32),
                                 np.zeros(0, np.float32))]  # fmt: skip
-    return Replanned(join(*parts), len(snaps), int(held))
+    return Replanned(join(*parts), len(snaps), int(held), reached)
 
 
 def expert_plans(directory: str, task: BatchedTask) -> dict[int, np.ndarray]:

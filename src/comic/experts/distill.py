@@ -383,17 +383,19 @@ class _Loop:
                           self.fns.act_mean_by_task[name])  # fmt: skip
         rng = np.random.default_rng([config.seed, self.step])
         groups = tuple(self.demos.obs)
-        parts, searched = [], []
+        parts, searched, reached = [], [], 0
         for clip, offsets in self.plans.items():
             if clip in self._replanned:
                 got = replanned_states(rows, self._search_task(), act, clip, len(offsets),
                                        self._search, config.replan_every, config.replan_steps,
                                        config.replan_most, groups, config.dagger_noise, rng)  # fmt: skip
                 parts.append(got.demos)
+                reached += got.reached
                 searched.append(f"{rows.library.names[clip]} {got.held}/{got.searches}")
             else:
                 parts.append(policy_states(rows, act, clip, offsets, groups,
                                            config.dagger_noise, rng))  # fmt: skip
+                reached += len(parts[-1].label)
         new = join(*parts)
         path = self.run_dir / DAGGER / f"step_{self.step:012d}.npz"
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -402,8 +404,9 @@ class _Loop:
         self.dagger_at = self.step
         planned = sum(len(o) for o in self.plans.values()) * config.dagger_envs
         print(
-            f"comic distill: DAgger at step {self.step}: {len(new.label)} states of the policy "
-            f"({len(new.label) / planned:.2f} of the planned steps), {len(self.demos.label)} in all",
+            f"comic distill: DAgger at step {self.step}: {len(new.label)} labelled states (the "
+            f"policy reached {reached / planned:.2f} of the planned steps), "
+            f"{len(self.demos.label)} in all",
             file=sys.stderr,
         )
         if searched:
