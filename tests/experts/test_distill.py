@@ -26,21 +26,21 @@ from comic.tasks import registry
 NETWORK = NetworkConfig(width=16, latent_size=4)
 
 
+def _plan_set(tmp_path_factory, lib, samples, search, rollouts):
+    """An expert set of `lib`'s clips planned by `search`; its directory."""
+    root = tmp_path_factory.mktemp("experts")
+    lib.save(root / "clips")
+    config = cmd.PlanConfig(data=str(root / "clips"), out=str(root / "set"), samples=samples,
+                            search=search, rollouts=rollouts)  # fmt: skip
+    cmd.plan(config)
+    return config.out
+
+
 @pytest.fixture(scope="module")
 def expert_set(tmp_path_factory, request):
     """An expert set of the two test clips: a one-sample search, three rollouts per clip."""
-    lib = request.getfixturevalue("lib2020")
-    root = tmp_path_factory.mktemp("experts")
-    lib.save(root / "clips")
-    config = cmd.PlanConfig(
-        data=str(root / "clips"),
-        out=str(root / "set"),
-        samples=3,
-        search=PlannerConfig(method="cem", horizon=2, commit=2, iterations=1, elites=2),
-        rollouts=3,
-    )
-    cmd.plan(config)
-    return config.out
+    search = PlannerConfig(method="cem", horizon=2, commit=2, iterations=1, elites=2)
+    return _plan_set(tmp_path_factory, request.getfixturevalue("lib2020"), 3, search, 3)
 
 
 def _config(expert_set, run_dir, **changes):
@@ -198,18 +198,8 @@ def test_the_loss_is_the_chosen_fit_plus_beta_times_the_latent_kl(lib2020, loss)
 @pytest.fixture(scope="module")
 def beam_set(tmp_path_factory, request):
     """An expert set of the two test clips planned by a small beam search, one rollout each."""
-    lib = request.getfixturevalue("lib2020")
-    root = tmp_path_factory.mktemp("beam")
-    lib.save(root / "clips")
-    config = cmd.PlanConfig(
-        data=str(root / "clips"),
-        out=str(root / "set"),
-        samples=4,
-        search=PlannerConfig(method="beam", beams=2, window=2, lookahead=2, elites=2),
-        rollouts=1,
-    )
-    cmd.plan(config)
-    return config.out
+    search = PlannerConfig(method="beam", beams=2, window=2, lookahead=2, elites=2)
+    return _plan_set(tmp_path_factory, request.getfixturevalue("lib2020"), 4, search, 1)
 
 
 def test_search_labels_are_the_searchs_actions_from_the_policys_own_states(lib2020):

@@ -3,6 +3,7 @@ policy visits relabelled by the expert there (DAgger), and random windows of the
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, NamedTuple
 
@@ -81,6 +82,27 @@ def join(*parts: Demonstrations) -> Demonstrations:
     )
 
 
+def _run_policy(
+    task: TrackingTask, act: Policy, clip: int, steps: int, noise: float, rng: np.random.Generator
+) -> Iterator[tuple[int, np.ndarray, dict[str, np.ndarray]]]:
+    """Policy `act` (plus N(0, noise^2)) on clip `clip` from its first frame in every environment
+    of `task`, for up to `steps` steps or until every environment's episode ended: before each
+    step t, (t, [n] the environments still running, the flattened observations)."""
+    n = task.num_envs
+    task.reset(int(rng.integers(2**31)))
+    task.reset_to(np.arange(n), np.full(n, clip), np.zeros(n, np.int64))
+    running, first = np.ones(n, bool), np.ones(n, bool)
+    for t in range(steps):
+        flat = flatten_obs(task.obs, task.obs_shapes)
+        yield t, running.copy(), flat
+        action = act(flat, first) + noise * rng.standard_normal((n, task.action_size))
+        step = task.step(np.clip(action, -1.0, 1.0))
+        first = np.zeros(n, bool)
+        running &= ~(np.asarray(step.terminated) | np.asarray(step.truncated))
+        if not running.any():
+            return
+
+
 def policy_states(
     task: TrackingTask,
     act: Policy,
@@ -97,23 +119,13 @@ def policy_states(
     from comic.experts.planner import expert_action
 
     n = task.num_envs
-    task.reset(int(rng.integers(2**31)))
-    task.reset_to(np.arange(n), np.full(n, clip), np.zeros(n, np.int64))
     obs: dict[str, list[np.ndarray]] = {g: [] for g in groups}
     labels, alive = [], []
-    running, first = np.ones(n, bool), np.ones(n, bool)
-    for t in range(len(offsets)):
-        flat = flatten_obs(task.obs, task.obs_shapes)
+    for t, running, flat in _run_policy(task, act, clip, len(offsets), noise, rng):
         for g in groups:
             obs[g].append(flat[g].astype(np.float32))
         labels.append(expert_action(task, np.broadcast_to(offsets[t], (n, offsets.shape[1]))))
-        alive.append(running.copy())
-        action = act(flat, first) + noise * rng.standard_normal((n, task.action_size))
-        step = task.step(np.clip(action, -1.0, 1.0))
-        first = np.zeros(n, bool)
-        running &= ~(np.asarray(step.terminated) | np.asarray(step.truncated))
-        if not running.any():
-            break
+        alive.append(running)
     keep = np.stack(alive, axis=1)  # [n, T]
     per_row = [int(k.sum()) for k in keep]
     rows = [r for r in range(n) if per_row[r]]
@@ -162,24 +174,14 @@ def replanned_states(
     from comic.experts.planner import broadcast_row, expert_action, plan_clip_beam, take_row
 
     n = rows.num_envs
-    seed = int(rng.integers(2**31))
-    rows.reset(seed)
-    rows.reset_to(np.arange(n), np.full(n, clip), np.zeros(n, np.int64))
     snaps: list[dict] = []
-    running, first = np.ones(n, bool), np.ones(n, bool)
     reached = 0
-    for t in range(steps):
+    for t, running, _ in _run_policy(rows, act, clip, steps, noise, rng):
         reached += int(running.sum())
         if t % every == 0:
             state = rows.get_state()
             snaps += [take_row(state, int(r), n) for r in np.flatnonzero(running)]
-        flat = flatten_obs(rows.obs, rows.obs_shapes)
-        action = act(flat, first) + noise * rng.standard_normal((n, rows.action_size))
-        step = rows.step(np.clip(action, -1.0, 1.0))
-        first = np.zeros(n, bool)
-        running &= ~(np.asarray(step.terminated) | np.asarray(step.truncated))
-        if not running.any():
-            break
+    seed = int(rng.integers(2**31))
     if len(snaps) > most:
         snaps = [snaps[i] for i in np.sort(rng.choice(len(snaps), most, replace=False))]
     parts, held = [], 0
