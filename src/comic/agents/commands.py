@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import sys
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -165,8 +164,9 @@ def eval_cli(
         (True) or at zero, as dm_control (False), whatever the run trained with (default: as it
         trained).
     """
+    # on stdout, where the figures follow: stderr stays one line where the run cannot be read
     print(f"evaluating the mean policy of {run}, on each of its tasks and their fixed "
-          "evaluations (a tracking run: every clip from its first frame)...", file=sys.stderr)  # fmt: skip
+          "evaluations (a tracking run: every clip from its first frame)...", flush=True)  # fmt: skip
     out = evaluate(
         run,
         checkpoint=checkpoint,
