@@ -15,7 +15,7 @@ from comic.agents import checkpoints as ckpt
 from comic.agents import commands, runs
 from comic.agents import evaluation as ev
 from comic.agents import train as tr
-from comic.agents.config import TrainConfig, config_from_dict, config_to_dict
+from comic.agents.config import CONFIG_VERSION, TrainConfig, config_from_dict, config_to_dict
 from comic.agents.networks import NetworkConfig, make_networks
 from comic.agents.spec import init_obs_stats, spec_from_task
 from comic.agents.vmpo import VMPOConfig
@@ -206,7 +206,8 @@ def test_config_json_round_trip_and_validation(tmp_path):
     # a config of this format missing a field names it and the version
     current = config_to_dict(cfg)
     del current["vmpo"]["beta"]
-    with pytest.raises(ValueError, match=r"format version 8\) lacks VMPOConfig fields \['beta'\]"):
+    match = rf"format version {CONFIG_VERSION}\) lacks VMPOConfig fields \['beta'\]"
+    with pytest.raises(ValueError, match=match):
         config_from_dict(current)
     # formats 2 (before start_priority), 3 (before the cluster options), 4 (before
     # hold_start_pose) and 5 (before the learner's guard): the fields added since take the
@@ -233,8 +234,9 @@ def test_config_json_round_trip_and_validation(tmp_path):
     v2 = {**v3, "version": 2}
     del v2["task"]["tracking"]["start_priority"]
     assert config_from_dict(v2) == unguarded
-    with pytest.raises(ValueError, match="format version 9"):
-        config_from_dict({**config_to_dict(cfg), "version": 9})
+    newer = CONFIG_VERSION + 1
+    with pytest.raises(ValueError, match=f"format version {newer}"):
+        config_from_dict({**config_to_dict(cfg), "version": newer})
     with pytest.raises(OptionError, match="num_envs"):
         _config(tmp_path, num_envs=0)
 
