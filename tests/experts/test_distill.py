@@ -249,3 +249,35 @@ def test_distill_with_search_labels_writes_its_rounds(beam_set, expert_set, tmp_
         ds.distill(_config(beam_set, tmp_path / "bad", dagger_labels="search",
                            replan_clips=("no_such_clip",)))  # fmt: skip
     assert not (tmp_path / "cem").exists() and not (tmp_path / "bad").exists()
+
+
+def test_sequences_start_by_clip_weight_and_rows_know_their_clip(expert_set, lib2020):
+    """Each labelled state of the set carries its clip (the rollouts' file), and with clip weights
+    [1, 9] nine in ten sequences start at states of the second clip; without, the draw is the
+    uniform one it always was."""
+    from comic.experts.demonstrations import read_set, sample_sequences
+    from comic.tasks.tracking import TrackingConfig, TrackingTask
+
+    task = TrackingTask(lib2020, TrackingConfig(num_envs=1, nthread=1))
+    spec = spec_from_task(task, "tracking")
+    demos = read_set(expert_set, spec, task.obs_shapes, lib2020.names)
+    for c, name in enumerate(lib2020.names):
+        ro = cmd.read_rollouts(f"{expert_set}/{cmd.ROLLOUTS}/{name}.npz")
+        assert (demos.clip == c).sum() == ro.alive.sum() > 0
+    obs, label, first = sample_sequences(demos, np.random.default_rng(3), 4000, 1,
+                                         np.array([1.0, 9.0]))  # fmt: skip
+    rows = {tuple(r) for r in demos.label[demos.clip == 1]}
+    share = np.mean([tuple(r) in rows for r in label[0]])
+    assert 0.87 < share < 0.93, share
+    plain = sample_sequences(demos, np.random.default_rng(3), 8, 2)[1]
+    start = np.random.default_rng(3).integers(0, len(demos.label) - 1, size=8)
+    np.testing.assert_array_equal(plain[0], demos.label[start])
+
+
+@pytest.mark.parametrize("weights", [("nope=2",), ("deepmimic_walk",), ("x=-1",)])
+def test_bad_clip_weights_are_refused(expert_set, tmp_path, weights):
+    from comic.errors import OptionError
+
+    with pytest.raises(OptionError, match="clip_weights"):
+        ds.distill(_config(expert_set, tmp_path / "run", clip_weights=weights))
+    assert not (tmp_path / "run").exists()

@@ -3,7 +3,7 @@ policy visits relabelled by the expert there (DAgger), and random windows of the
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, NamedTuple
 
@@ -30,20 +30,29 @@ class Demonstrations(NamedTuple):
     """[N, A] the expert's clean action."""
     first: np.ndarray
     """[N] float 0/1: the row starts an episode."""
+    clip: np.ndarray
+    """[N] int: the clip of the row (its index in the run's library; -1: not known, rows of a
+    DAgger round written before the clip was kept)."""
 
 
 def read_set(
-    directory: str | Path, spec: AgentSpec, shapes: dict[str, tuple[int, ...]]
+    directory: str | Path,
+    spec: AgentSpec,
+    shapes: dict[str, tuple[int, ...]],
+    names: Sequence[str],
 ) -> Demonstrations:
-    """The labelled states of every rollout of an expert set, checked against the task's groups."""
+    """The labelled states of every rollout of an expert set, checked against the task's groups;
+    `names`: the run's clips, in its library's order."""
     out = Path(directory)
     files = sorted((out / ROLLOUTS).glob("*.npz"))
     if not files:
         raise UserError(f"--experts {out}", "holds no rollouts (plan it with --rollouts 1 or more)")
     groups = policy_groups(spec)[spec.names[0]]
     obs: dict[str, list[np.ndarray]] = {g: [] for g in groups}
-    labels, firsts = [], []
+    labels, firsts, clips = [], [], []
     for path in files:
+        if path.stem not in names:
+            raise UserError(path, "is of a clip that the set's data does not hold")
         ro = read_rollouts(path)
         missing = [g for g in groups if g not in ro.obs]
         if missing:
@@ -61,10 +70,12 @@ def read_set(
                 obs[g].append(flat[g].astype(np.float32))
             labels.append(ro.label[r, :n].astype(np.float32))
             firsts.append(_episode_start(n))
+            clips.append(np.full(n, list(names).index(path.stem), np.int64))
     return Demonstrations(
         {g: np.concatenate(v) for g, v in obs.items()},
         np.concatenate(labels),
         np.concatenate(firsts),
+        np.concatenate(clips),
     )
 
 
@@ -79,6 +90,7 @@ def join(*parts: Demonstrations) -> Demonstrations:
         {g: np.concatenate([p.obs[g] for p in parts]) for g in parts[0].obs},
         np.concatenate([p.label for p in parts]),
         np.concatenate([p.first for p in parts]),
+        np.concatenate([p.clip for p in parts]),
     )
 
 
@@ -135,6 +147,7 @@ def policy_states(
         {g: np.concatenate([v[r, : per_row[r]] for r in rows]) for g, v in stacked.items()},
         np.concatenate([label[r, : per_row[r]] for r in rows]),
         np.concatenate([_episode_start(per_row[r]) for r in rows]),
+        np.full(sum(per_row), clip, np.int64),
     )
 
 
@@ -203,12 +216,13 @@ def replanned_states(
             if bool(step.terminated[0]) or bool(step.truncated[0]):
                 break
         parts.append(Demonstrations({g: np.stack(v) for g, v in obs.items()}, np.stack(labels),
-                                    _episode_start(len(labels))))  # fmt: skip
+                                    _episode_start(len(labels)),
+                                    np.full(len(labels), clip, np.int64)))  # fmt: skip
     if not parts:
         empty = {g: np.zeros((0, *flatten_obs(rows.obs, rows.obs_shapes)[g].shape[1:]), np.float32)
                  for g in groups}  # fmt: skip
         parts = [Demonstrations(empty, np.zeros((0, rows.action_size), np.float32),
-                                np.zeros(0, np.float32))]  # fmt: skip
+                                np.zeros(0, np.float32), np.zeros(0, np.int64))]  # fmt: skip
     return Replanned(join(*parts), len(snaps), int(held), reached)
 
 
@@ -221,13 +235,24 @@ def expert_plans(directory: str, task: BatchedTask) -> dict[int, np.ndarray]:
 
 
 def sample_sequences(
-    demos: Demonstrations, rng: np.random.Generator, batch: int, length: int
+    demos: Demonstrations,
+    rng: np.random.Generator,
+    batch: int,
+    length: int,
+    clip_weights: np.ndarray | None = None,
 ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
     """`batch` random windows of `length` consecutive rows, time first: (obs {g: [L, B, size]},
-    label [L, B, A], first [L, B]); each window starts a recurrent state afresh."""
+    label [L, B, A], first [L, B]); each window starts a recurrent state afresh. The windows start
+    at rows drawn uniformly, or with `clip_weights` [clips] in proportion to the weight of the
+    row's clip (a row of unknown clip weighs 1)."""
     n = len(demos.label)
     length = min(length, n)
-    idx = rng.integers(0, n - length + 1, size=batch)[None] + np.arange(length)[:, None]
+    if clip_weights is None:
+        start = rng.integers(0, n - length + 1, size=batch)
+    else:
+        w = np.append(clip_weights, 1.0)[demos.clip]
+        start = np.minimum(rng.choice(n, size=batch, p=w / w.sum()), n - length)
+    idx = start[None] + np.arange(length)[:, None]
     first = demos.first[idx].copy()
     first[0] = 1.0
     return {g: v[idx] for g, v in demos.obs.items()}, demos.label[idx], first

@@ -150,6 +150,9 @@ class DistillConfig:
     the policy's states)."""
     dagger_noise: float = 0.1
     """Std of the noise added to the policy's actions in its DAgger rollouts."""
+    clip_weights: tuple[str, ...] = ()
+    """NAME=W ...: the sequences start at states of clip NAME W times as often as at others'
+    (every clip 1 where not named): a larger share of the gradient steps for the long clips."""
     seed: int = 0
     """Seed of the parameters, the sequences drawn and z's noise."""
     progress: bool = True
@@ -158,6 +161,14 @@ class DistillConfig:
     def __post_init__(self) -> None:
         if self.loss not in ("nll", "mse"):
             raise OptionError("loss", self.loss, "must be 'nll' or 'mse'")
+        for item in self.clip_weights:
+            name, _, weight = item.partition("=")
+            try:
+                ok = bool(name) and float(weight) > 0
+            except ValueError:
+                ok = False
+            if not ok:
+                raise OptionError("clip_weights", item, "must be NAME=W with W > 0")
         if self.dagger_labels not in ("plan", "search"):
             raise OptionError("dagger_labels", self.dagger_labels, "must be 'plan' or 'search'")
         if self.dagger_every_steps < 0 or not self.dagger_noise >= 0:
@@ -295,7 +306,7 @@ def distill(config: OmitArgPrefixes[DistillConfig], resume: bool = False) -> dic
     assert isinstance(task, TrackingTask)
     spec = spec_from_task(task, entry.name)
     fns = agent_functions(config.network, spec, None)
-    demos = read_set(config.experts, spec, task.obs_shapes)
+    demos = read_set(config.experts, spec, task.obs_shapes, task.library.names)
     stats = jax.tree_util.tree_map(jnp.asarray, set_statistics(demos, spec))
     loop = _Loop(config, tconfig, fns, task, entry.evaluations(task), demos, stats)
     if resume:
@@ -350,6 +361,23 @@ class _Loop:
                               f"search; {config.experts} was planned by {self._search.method}")  # fmt: skip
         self._samples = int(manifest["samples"])
         self._replanned = self._replanned_clips(task) if config.dagger_labels == "search" else set()
+        self.clip_weights = self._weights(task)
+
+    def _weights(self, task: BatchedTask) -> np.ndarray | None:
+        """[clips] the weight of each clip of the run's library (--clip-weights), or None."""
+        if not self.config.clip_weights:
+            return None
+        assert isinstance(task, TrackingTask)
+        names = list(task.library.names)
+        weights = np.ones(len(names))
+        for item in self.config.clip_weights:
+            name, _, w = item.partition("=")
+            if name not in names:
+                raise OptionError(
+                    "clip_weights", name, f"is not a clip of the set ({', '.join(names)})"
+                )
+            weights[names.index(name)] = float(w)
+        return weights
 
     def _replanned_clips(self, task: BatchedTask) -> set[int]:
         """Clip indices of --replan-clips (every planned clip where none is named)."""
@@ -399,7 +427,7 @@ class _Loop:
         new = join(*parts)
         path = self.run_dir / DAGGER / f"step_{self.step:012d}.npz"
         path.parent.mkdir(parents=True, exist_ok=True)
-        write_labelled(path, new.obs, label=new.label, first=new.first)
+        write_labelled(path, new.obs, label=new.label, first=new.first, clip=new.clip)
         self.demos = join(self.demos, new)
         self.dagger_at = self.step
         planned = sum(len(o) for o in self.plans.values()) * config.dagger_envs
@@ -428,7 +456,10 @@ class _Loop:
             if int(path.stem.removeprefix("step_")) > self.step:
                 continue
             obs, arrays = read_labelled(path)
-            self.demos = join(self.demos, Demonstrations(obs, arrays["label"], arrays["first"]))
+            clip = arrays.get("clip", np.full(len(arrays["label"]), -1, np.int64))
+            self.demos = join(
+                self.demos, Demonstrations(obs, arrays["label"], arrays["first"], clip)
+            )
             self.dagger_at = int(path.stem.removeprefix("step_"))
 
     def _evaluate_figures_keys(self) -> list[str]:
@@ -546,7 +577,11 @@ class _Loop:
                     if every and self.step % every == 0 and 0 < self.step != self.dagger_at:
                         self._dagger_round()
                     obs, label, first = sample_sequences(
-                        self.demos, self.rng, config.batch_size, config.sequence_length
+                        self.demos,
+                        self.rng,
+                        config.batch_size,
+                        config.sequence_length,
+                        self.clip_weights,
                     )
                     self.key, k = jax.random.split(self.key)
                     self.params, self.opt_state, figures = self.update(
