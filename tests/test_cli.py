@@ -126,3 +126,22 @@ def test_every_command_prints_its_help(line, capsys):
     out, err = capsys.readouterr()
     assert e.value.code == 0, err
     assert "usage:" in out and "error:" not in out + err
+
+
+def test_known_dependency_warnings_stay_quiet_behind_dm_controls_filter():
+    """dm_control's composer puts an 'always' filter for DeprecationWarning in front of every other
+    one when imported; tensorflow_probability's deprecated-JAX-name warning still is not shown,
+    and other warnings still are."""
+    import warnings
+
+    from comic.cli import quiet_known_warnings
+
+    shown = []
+    with warnings.catch_warnings():
+        warnings.showwarning = lambda message, *rest, **kw: shown.append(str(message))
+        quiet_known_warnings()
+        warnings.simplefilter("always", DeprecationWarning)  # what dm_control's import does
+        tfp = "site-packages/tensorflow_probability/python/internal/backend/jax/ops.py"
+        warnings.warn_explicit("jax.core.x is deprecated.", DeprecationWarning, tfp, 684)
+        warnings.warn_explicit("ours is deprecated.", DeprecationWarning, "comic/x.py", 1)
+    assert shown == ["ours is deprecated."]
