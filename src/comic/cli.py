@@ -247,13 +247,12 @@ def main(argv: list[str] | None = None) -> None:
 def quiet_known_warnings() -> None:
     """Silence the warnings our dependencies print that say nothing to a user (they would break
     the progress bar's line): google.api_core's Python end-of-life notice and
-    tensorflow_probability's use of a deprecated JAX name. Filters alone do not hold the second:
+    tensorflow_probability's use of a deprecated JAX name. A filter cannot hold the second:
     importing dm_control's composer puts an 'always' filter for every DeprecationWarning in front
-    of them, so the warning is also dropped where it would be shown."""
+    of the others, so that warning is dropped where it would be shown."""
     import warnings
 
     warnings.filterwarnings("ignore", category=FutureWarning, module="google.api_core")
-    warnings.filterwarnings("ignore", category=DeprecationWarning, module="tensorflow_probability")
     show = warnings.showwarning
 
     def showwarning(message, category, filename, lineno, file=None, line=None):  # type: ignore[no-untyped-def]

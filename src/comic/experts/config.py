@@ -86,14 +86,7 @@ class DistillConfig:
     def __post_init__(self) -> None:
         if self.loss not in ("nll", "mse"):
             raise OptionError("loss", self.loss, "must be 'nll' or 'mse'")
-        for item in self.clip_weights:
-            name, _, weight = item.partition("=")
-            try:
-                ok = bool(name) and float(weight) > 0
-            except ValueError:
-                ok = False
-            if not ok:
-                raise OptionError("clip_weights", item, "must be NAME=W with W > 0")
+        clip_weights(self.clip_weights)
         if self.dagger_labels not in ("plan", "search"):
             raise OptionError("dagger_labels", self.dagger_labels, "must be 'plan' or 'search'")
         if self.dagger_every_steps < 0 or not self.dagger_noise >= 0:
@@ -112,3 +105,19 @@ class DistillConfig:
         for name in ("learning_rate", "max_grad_norm", "checkpoint_minutes"):
             if not getattr(self, name) > 0:
                 raise OptionError(name, getattr(self, name), "must be > 0")
+
+
+def clip_weights(items: tuple[str, ...]) -> dict[str, float]:
+    """--clip-weights NAME=W ... as {NAME: W}; an `OptionError` for an item that is not NAME=W
+    with W > 0."""
+    out = {}
+    for item in items:
+        name, _, weight = item.partition("=")
+        try:
+            ok = bool(name) and float(weight) > 0
+        except ValueError:
+            ok = False
+        if not ok:
+            raise OptionError("clip_weights", item, "must be NAME=W with W > 0")
+        out[name] = float(weight)
+    return out

@@ -21,6 +21,7 @@ import json
 import math
 import sys
 import time
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -62,7 +63,7 @@ from comic.agents.train import Interrupted, best_key, stop_on_signals
 from comic.agents.vmpo import TrainState, VMPOConfig
 from comic.errors import OptionError, RunError, RunExistsError, Stopped, UserError, runnable
 from comic.experts.commands import read_labelled, read_manifest, write_labelled
-from comic.experts.config import DistillConfig
+from comic.experts.config import DistillConfig, clip_weights
 from comic.experts.demonstrations import (
     Demonstrations,
     expert_plans,
@@ -75,7 +76,7 @@ from comic.experts.demonstrations import (
 from comic.experts.planner import PlannerConfig
 from comic.tasks import registry
 from comic.tasks.tracking import TrackingTask
-from comic.tasks.types import LOW, BatchedTask
+from comic.tasks.types import LOW
 
 DISTILL_KIND = "distill"
 """The 'kind' of a `comic distill` checkpoint: the policy, its statistics and the optimiser."""
@@ -205,7 +206,7 @@ def distill(config: OmitArgPrefixes[DistillConfig], resume: bool = False) -> dic
     fns = agent_functions(config.network, spec, None)
     demos = read_set(config.experts, spec, task.obs_shapes, task.library.names)
     stats = jax.tree_util.tree_map(jnp.asarray, set_statistics(demos, spec))
-    loop = _Loop(config, tconfig, fns, task, entry.evaluations(task), demos, stats)
+    loop = _Loop(config, tconfig, fns, task, entry.evaluations(task), demos, stats, manifest)
     if resume:
         loop.restore()
     try:
@@ -225,10 +226,11 @@ class _Loop:
         config: DistillConfig,
         tconfig: TrainConfig,
         fns: AgentFunctions,
-        task: BatchedTask,
+        task: TrackingTask,
         evaluations: list[registry.Evaluation],
         demos: Demonstrations,
         stats: ObsStats,
+        manifest: dict[str, Any],
     ):
         self.config, self.tconfig, self.fns = config, tconfig, fns
         self.task, self.evaluations, self.demos, self.stats = task, evaluations, demos, stats
@@ -250,59 +252,53 @@ class _Loop:
         """The gradient step of the last DAgger round."""
         self._dagger_task: TrackingTask | None = None
         self._searcher: TrackingTask | None = None
-        manifest = read_manifest(config.experts)
         # without its retries: a state the search cannot hold is not searched five times over
         self._search = dataclasses.replace(PlannerConfig(**manifest["search"]), retries=0)
         if config.dagger_labels == "search" and self._search.method != "beam":
             raise OptionError("dagger_labels", "search", f"needs a set planned by the beam "
                               f"search; {config.experts} was planned by {self._search.method}")  # fmt: skip
         self._samples = int(manifest["samples"])
-        self._replanned = self._replanned_clips(task) if config.dagger_labels == "search" else set()
-        self.clip_weights = self._weights(task)
+        self._replanned = self._replanned_clips() if config.dagger_labels == "search" else set()
+        self.clip_weights = self._weights()
 
-    def _weights(self, task: BatchedTask) -> np.ndarray | None:
+    def _clips(self, option: str, names: Iterable[str]) -> list[int]:
+        """The indices in the run's library of clips `names` (of option --OPTION)."""
+        library = list(self.task.library.names)
+        unknown = [c for c in names if c not in library]
+        if unknown:
+            raise OptionError(option, unknown, f"are not clips of the set ({', '.join(library)})")
+        return [library.index(c) for c in names]
+
+    def _weights(self) -> np.ndarray | None:
         """[clips] the weight of each clip of the run's library (--clip-weights), or None."""
-        if not self.config.clip_weights:
+        given = clip_weights(self.config.clip_weights)
+        if not given:
             return None
-        assert isinstance(task, TrackingTask)
-        names = list(task.library.names)
-        weights = np.ones(len(names))
-        for item in self.config.clip_weights:
-            name, _, w = item.partition("=")
-            if name not in names:
-                raise OptionError(
-                    "clip_weights", name, f"is not a clip of the set ({', '.join(names)})"
-                )
-            weights[names.index(name)] = float(w)
+        weights = np.ones(len(self.task.library.names))
+        weights[self._clips("clip_weights", given)] = list(given.values())
         return weights
 
-    def _replanned_clips(self, task: BatchedTask) -> set[int]:
+    def _replanned_clips(self) -> set[int]:
         """Clip indices of --replan-clips (every planned clip where none is named)."""
-        assert isinstance(task, TrackingTask)
-        names = list(task.library.names)
-        unknown = [c for c in self.config.replan_clips if c not in names]
-        if unknown:
-            raise OptionError(
-                "replan_clips", unknown, f"are not clips of the set ({', '.join(names)})"
-            )
+        wanted = set(self._clips("replan_clips", self.config.replan_clips))
         if not self.config.replan_clips:
             return set(self.plans)
-        wanted = {names.index(c) for c in self.config.replan_clips}
-        unplanned = [names[c] for c in wanted - set(self.plans)]
+        unplanned = [self.task.library.names[c] for c in wanted - set(self.plans)]
         if unplanned:
             raise OptionError("replan_clips", unplanned, "have no plan in --experts")
         return wanted
+
+    def _task_with_teacher(self, **changes: Any) -> TrackingTask:
+        """The evaluation task's options with the teacher ('reference_action') and `changes`."""
+        options = dataclasses.replace(self.task.config, reference_action=True, **changes)
+        return TrackingTask(self.task.library, options)
 
     def _dagger_round(self) -> None:
         """Add the states the policy visits now, labelled by the expert (`policy_states`), to the
         data, and write them to RUN/dagger/step_N.npz so that a resume adds them again."""
         config, name = self.config, self.tconfig.task_name
-        if self._dagger_task is None:  # the evaluation task's options, with the teacher
-            assert isinstance(self.task, TrackingTask)
-            options = dataclasses.replace(
-                self.task.config, num_envs=config.dagger_envs, reference_action=True
-            )
-            self._dagger_task = TrackingTask(self.task.library, options)
+        if self._dagger_task is None:
+            self._dagger_task = self._task_with_teacher(num_envs=config.dagger_envs)
         rows = self._dagger_task
         act = mean_policy(self.fns.networks, self.params, self.stats, rows.num_envs, 0,
                           self.fns.act_mean_by_task[name])  # fmt: skip
@@ -341,10 +337,7 @@ class _Loop:
     def _search_task(self) -> TrackingTask:
         """The task the searches of `--dagger-labels search` run in: the set's samples."""
         if self._searcher is None:
-            assert isinstance(self.task, TrackingTask)
-            options = dataclasses.replace(self.task.config, num_envs=self._samples, nthread=1,
-                                          reference_action=True)  # fmt: skip
-            self._searcher = TrackingTask(self.task.library, options)
+            self._searcher = self._task_with_teacher(num_envs=self._samples, nthread=1)
         return self._searcher
 
     def _reload_dagger(self) -> None:

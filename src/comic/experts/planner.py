@@ -185,11 +185,11 @@ def _start(task: TrackingTask, clip: int, seed: int, start: dict | None = None) 
     if not task.config.reference_action:
         raise ValueError("the planner adds to the teacher: build the task with reference_action")
     b = task.num_envs
-    task.reset(seed)
     frame = 0
     if start is None:
+        task.reset(seed)
         task.reset_to(np.arange(b), np.full(b, clip), np.zeros(b, np.int64))
-    else:
+    else:  # the snapshot holds all a reset would set
         if int(start["clip_index"][0]) != clip:
             raise ValueError(f"the snapshot is of clip {int(start['clip_index'][0])}, not {clip}")
         task.set_state(broadcast_row(start, b))
