@@ -254,3 +254,50 @@ def test_killed_learner_resumes_from_its_checkpoint(tmp_path):
     assert done.returncode == 0, done.stderr[-3000:]
     assert json.loads(done.stdout.strip().splitlines()[-1])["updates"] == 40
     assert [int(r["updates"]) for r in _rows(run)] == list(range(1, 41))
+
+
+def _ray_in_session(sid: int) -> list[int]:
+    """PIDs of the processes of session `sid` whose command line names ray."""
+    out = []
+    for d in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            with open(f"/proc/{d}/stat") as f:
+                session = int(f.read().rsplit(")", 1)[1].split()[3])
+            with open(f"/proc/{d}/cmdline", "rb") as f:
+                ray = b"ray" in f.read()
+        except (OSError, IndexError, ValueError):
+            continue
+        if session == sid and ray:
+            out.append(int(d))
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the reaper reads /proc")
+def test_ray_does_not_outlive_a_killed_learner(tmp_path):
+    """SIGKILL to the learner alone (as the out-of-memory killer sends it): the local Ray it
+    started (GCS, raylet, agents, actors) is gone within seconds, not the minute or two that
+    Ray's own polling for its driver takes."""
+    run = tmp_path / "run"
+    argv = ["train", "--task", "toy", "--ray", "local", "--actors", "2", "--steps", str(10**6),
+            "--num-envs", "8", "--width", "32", "--latent-size", "4", "--eval-envs", "2",
+            "--eval-every-steps", "0", "--run-dir", str(run), "--no-progress"]  # fmt: skip
+    code = "import sys; from comic.cli import main; main(sys.argv[1:])"
+    learner = subprocess.Popen([sys.executable, "-c", code, *argv], start_new_session=True)
+    try:
+        deadline = time.monotonic() + 300
+        while not (run / "metrics.csv").exists() or len(_ray_in_session(learner.pid)) < 4:
+            assert learner.poll() is None and time.monotonic() < deadline
+            time.sleep(0.5)
+        assert len(_ray_in_session(learner.pid)) >= 4  # GCS, raylet and two actors at least
+        learner.kill()
+        learner.wait()
+        deadline = time.monotonic() + 20
+        while _ray_in_session(learner.pid) and time.monotonic() < deadline:
+            time.sleep(0.5)
+        assert _ray_in_session(learner.pid) == []
+    finally:
+        if learner.poll() is None:
+            os.killpg(learner.pid, signal.SIGKILL)
+        for pid in _ray_in_session(learner.pid):
+            os.kill(pid, signal.SIGKILL)

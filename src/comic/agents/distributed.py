@@ -28,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import socket
+import subprocess
 import sys
 import time
 import warnings
@@ -70,6 +71,70 @@ def _ray() -> Any:
     return ray
 
 
+_REAPER = r"""
+import os, signal, sys, time
+if sys.stdin.buffer.read() == b"done":  # Ray was shut down by its driver
+    sys.exit(0)
+roots = [int(p) for p in sys.argv[1:]]
+def tree():  # the roots and their descendants now
+    kids = {}
+    for d in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            with open(f"/proc/{d}/stat") as f:
+                kids.setdefault(int(f.read().rsplit(")", 1)[1].split()[1]), []).append(int(d))
+        except (OSError, IndexError, ValueError):
+            continue
+    out, todo = [], list(roots)
+    while todo:
+        out.append(todo.pop())
+        todo += kids.get(out[-1], [])
+    return out
+def is_ray(p):
+    try:
+        with open(f"/proc/{p}/cmdline", "rb") as f:
+            return b"ray" in f.read()
+    except OSError:
+        return False
+victims = [p for p in tree() if is_ray(p)]  # before any dies and its children are reparented
+for sig in (signal.SIGTERM, signal.SIGKILL):
+    for p in victims:
+        if is_ray(p):
+            try:
+                os.kill(p, sig)
+            except OSError:
+                pass
+    time.sleep(1.0)
+"""
+"""The reaper of a local Ray (Linux): started after `ray.init`, it waits for its stdin to close.
+'done' first: the driver shut Ray down. Otherwise the driver died (a SIGKILL, the out-of-memory
+killer), and the reaper ends Ray's processes (SIGTERM, then SIGKILL), which would otherwise outlive
+their driver by a minute or two, polling for it."""
+_reaper: Any = None
+
+
+def _start_reaper(ray: Any) -> None:
+    global _reaper
+    node = getattr(getattr(ray, "_private", None), "worker", None)
+    node = getattr(node, "_global_node", None)
+    if not sys.platform.startswith("linux") or node is None:
+        return
+    pids = [str(info.process.pid) for infos in node.all_processes.values() for info in infos]
+    _reaper = subprocess.Popen([sys.executable, "-c", _REAPER, *pids], stdin=subprocess.PIPE,
+                               start_new_session=True)  # fmt: skip
+
+
+def disconnect_ray() -> None:
+    """Shut down Ray's connection (and a local Ray this process started, with its reaper)."""
+    global _reaper
+    _ray().shutdown()
+    if _reaper is not None:
+        try:
+            _reaper.communicate(b"done", timeout=10)
+        except (OSError, subprocess.TimeoutExpired):
+            _reaper.kill()
+        _reaper = None
+
+
 def connect(cluster: ClusterConfig) -> bool:
     """Join the cluster of `cluster.ray` (or start Ray on this machine for 'local', with CPUs for
     all its actors); True when this call started the connection (and `close` should end it). A
@@ -99,6 +164,7 @@ def connect_ray(address: str, num_cpus: int = 1) -> bool:
                 address="local", num_cpus=max(cpus, num_cpus), _node_ip_address="127.0.0.1",
                 **common,
             )  # fmt: skip
+        _start_reaper(ray)
         return True
     if address != "auto":
         host, _, port = address.removeprefix("ray://").rpartition(":")
@@ -293,5 +359,5 @@ class RayActors:
                 pass
         self.workers, self.queued = [], {}
         if self.owns:
-            self.ray.shutdown()
+            disconnect_ray()
             self.owns = False

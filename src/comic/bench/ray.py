@@ -164,12 +164,12 @@ def main(argv: list[str] | None = None) -> None:
     if min(args.actors) < 1 or args.repeats < 1 or args.updates < 5:
         p.error("--actors must be >= 1, --repeats >= 1, --updates >= 5")
     from comic.agents.config import ClusterConfig
-    from comic.agents.distributed import _ray, connect
+    from comic.agents.distributed import connect, disconnect_ray
 
     connect(ClusterConfig(ray="local", actors=max(args.actors)))  # one Ray instance for all runs
     if args.staleness:
         figures = staleness_cost(args.depths, args.seeds, args.toy_steps, args.tracking_updates)
-        _ray().shutdown()
+        disconnect_ray()
         print_figures(figures)
         return
     runs: dict[int, list[float]] = {k: [] for k in [0, *args.actors]}
@@ -178,7 +178,7 @@ def main(argv: list[str] | None = None) -> None:
             runs[k].append(throughput(args.updates, k))
             name = f"Ray, {k} actor(s)" if k else "one process"
             print(f"[{r + 1}/{args.repeats}] {name}: {runs[k][-1]:.0f} env steps/s", flush=True)
-    _ray().shutdown()
+    disconnect_ray()
     out: dict = {"one_process_steps_per_s": statistics.median(runs[0])}
     for k in args.actors:
         out[f"ray_{k}_steps_per_s"] = statistics.median(runs[k])

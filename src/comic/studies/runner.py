@@ -215,7 +215,7 @@ def run_grid(
     retries: int = 1,
 ) -> dict[str, list[str]]:
     """Run every unfinished run of the grid, round by round, on Ray Tune; returns `summary`."""
-    from comic.agents.distributed import connect_ray
+    from comic.agents.distributed import connect_ray, disconnect_ray
 
     study_dir = study_dir.resolve()
     # Ray would run the trials at niceness 15, below anything else on the machine
@@ -227,7 +227,6 @@ def run_grid(
     parallel = max(1, cpus // cpus_per_run)
     progress = Progress(len(runs), sum(finished(study_dir, r) for r in runs), parallel)
     started = connect_ray(ray_address or "local", cpus)
-    import ray
     from ray import tune
 
     try:
@@ -255,7 +254,7 @@ def run_grid(
                 )
     finally:
         if started:
-            ray.shutdown()
+            disconnect_ray()
     return summary(study_dir, runs)
 
 
