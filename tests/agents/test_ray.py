@@ -142,7 +142,8 @@ def ray_cluster():
     assert dist.connect(TWO_ACTORS)
     ray = dist._ray()
     yield ray
-    ray.shutdown()
+    dist.disconnect_ray()
+    assert dist._reaper is None  # told Ray ended: it exits without killing anything
 
 
 @pytest.fixture
