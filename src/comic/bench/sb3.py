@@ -199,15 +199,9 @@ def run_learning(args) -> None:
                 (run / "done.json").write_text(json.dumps({"command": cmd}) + "\n")
 
 
-def _curve(run: Path) -> list[tuple[float, float, float]]:
-    from comic.bench.transfer import _curve as transfer_curve
-
-    return transfer_curve(run)
-
-
 def run_curves(args) -> dict[str, float]:
     """The figures and the PNG of the variants' directories as they are."""
-    from comic.bench.transfer import _late_mean, _plot
+    from comic.bench.transfer import _curve, _late_mean, _plot
 
     curves = {v: _curve(Path(args.out) / f"{args.task}_{v}") for v in args.variants}
     reached = [c[-1][0] for c in curves.values() if c]
