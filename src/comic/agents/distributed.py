@@ -72,43 +72,62 @@ def _ray() -> Any:
 
 
 _REAPER = r"""
-import os, signal, sys, time
-if sys.stdin.buffer.read() == b"done":  # Ray was shut down by its driver
-    sys.exit(0)
+import os, select, signal, sys, time
 roots = [int(p) for p in sys.argv[1:]]
-def tree():  # the roots and their descendants now
-    kids = {}
-    for d in filter(str.isdigit, os.listdir("/proc")):
-        try:
-            with open(f"/proc/{d}/stat") as f:
-                kids.setdefault(int(f.read().rsplit(")", 1)[1].split()[1]), []).append(int(d))
-        except (OSError, IndexError, ValueError):
-            continue
-    out, todo = [], list(roots)
-    while todo:
-        out.append(todo.pop())
-        todo += kids.get(out[-1], [])
-    return out
+def stat(p):  # (parent, start time) of process p, None if gone
+    try:
+        with open(f"/proc/{p}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return int(fields[1]), int(fields[19])
+    except (OSError, IndexError, ValueError):
+        return None
 def is_ray(p):
     try:
         with open(f"/proc/{p}/cmdline", "rb") as f:
             return b"ray" in f.read()
     except OSError:
         return False
-victims = [p for p in tree() if is_ray(p)]  # before any dies and its children are reparented
+seen = {}  # pid -> start time of every ray process below the roots seen so far
+def look():
+    kids = {}
+    for d in filter(str.isdigit, os.listdir("/proc")):
+        s = stat(d)
+        if s:
+            kids.setdefault(s[0], []).append(int(d))
+    todo = list(roots)
+    while todo:
+        p = todo.pop()
+        s = stat(p)
+        if s and is_ray(p):
+            seen.setdefault(p, s[1])
+        todo += kids.get(p, [])
+message = b""
+while True:  # look every second while the driver lives: Ray's own children may die with it
+    look()
+    if select.select([sys.stdin], [], [], 1.0)[0]:
+        chunk = os.read(sys.stdin.fileno(), 64)
+        if not chunk:
+            break
+        message += chunk
+if message == b"done":  # Ray was shut down by its driver
+    sys.exit(0)
+look()
 for sig in (signal.SIGTERM, signal.SIGKILL):
-    for p in victims:
-        if is_ray(p):
+    for p, started in seen.items():
+        s = stat(p)
+        if s and s[1] == started:  # the same process, not a new one with its pid
             try:
                 os.kill(p, sig)
             except OSError:
                 pass
     time.sleep(1.0)
 """
-"""The reaper of a local Ray (Linux): started after `ray.init`, it waits for its stdin to close.
-'done' first: the driver shut Ray down. Otherwise the driver died (a SIGKILL, the out-of-memory
-killer), and the reaper ends Ray's processes (SIGTERM, then SIGKILL), which would otherwise outlive
-their driver by a minute or two, polling for it."""
+"""The reaper of a local Ray (Linux): started after `ray.init` with the PIDs of the processes Ray
+started, it notes every second the Ray processes below them (agents and workers included) until
+its stdin closes. 'done' first: the driver shut Ray down. Otherwise the driver died (a SIGKILL, the
+out-of-memory killer), and the reaper ends every Ray process it saw that still lives (SIGTERM, then
+SIGKILL; a PID is checked against its start time), which would otherwise outlive their driver by a
+minute or two, polling for it: the raylet dies with its driver, and its agents, reparented, wait."""
 _reaper: Any = None
 
 
