@@ -22,7 +22,7 @@ LAYERS = (
     ("comic.viz",),
     ("comic.experts", "comic.skills", "comic.data_commands"),
     ("comic.studies",),
-    ("comic.bench", "comic.cli"),
+    ("comic.bench", "comic.cli", "comic.entry"),
 )
 """Lowest first: a module may import from its own layer and those below it."""
 

@@ -170,6 +170,32 @@ def test_overwrite_replaces_only_exported_skills_and_keeps_them_on_failure(
     skills.export_skills(run, out, "again", overwrite=True)
     assert skills.info(out)["made_by"]["command"] == "again"
     assert [p.name for p in out.parent.iterdir() if p.name.startswith(".")] == []
+    # exported skills that hold something else (here the run itself, and a file of the user's)
+    # are not replaced: nothing of either is deleted
+    shutil.copytree(run, out / "run")
+    (out / "notes.txt").write_text("mine")
+    (out / "checkpoints" / "mine.txt").write_text("mine too")
+    held = sorted(str(p.relative_to(out)) for p in out.rglob("*"))
+    with pytest.raises(
+        RunError, match=r"holds checkpoints/mine.txt, notes.txt, run, which no export"
+    ):
+        skills.export_skills(out / "run", out, "x", overwrite=True)
+    assert sorted(str(p.relative_to(out)) for p in out.rglob("*")) == held
+
+
+def test_exported_skills_are_readable_as_the_umask_allows(exported, tmp_path):
+    """The export's directory is made by mkdtemp (mode 0700); the skills it becomes take the
+    umask's mode, as a directory made by mkdir would (the package's `pretrained` stays readable
+    to everyone)."""
+    import os
+
+    run, _ = exported
+    old = os.umask(0o022)
+    try:
+        skills.export_skills(run, tmp_path / "skills", "x")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "skills").stat().st_mode & 0o777 == 0o755
 
 
 def test_a_run_keeps_the_policy_of_its_best_evaluation(exported):

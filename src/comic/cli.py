@@ -230,9 +230,12 @@ def _command(name: str) -> object:
 
 def main(argv: list[str] | None = None) -> None:
     """`comic ARGV`: a user's mistake (`comic.errors.UserError`) prints one line and exits 1 or 2;
-    a run stopped on request (`comic.errors.Stopped`) says how to continue and exits 130."""
+    a run stopped on request (`comic.errors.Stopped`) says how to continue and exits 130, as does
+    a Ctrl-C anywhere else (`comic.interrupts`)."""
+    from comic import interrupts
     from comic.errors import Stopped, UserError, error_line
 
+    interrupts.install()
     quiet_known_warnings()
     try:
         _main(sys.argv[1:] if argv is None else argv)
@@ -242,6 +245,9 @@ def main(argv: list[str] | None = None) -> None:
     except Stopped as e:
         print(e, file=sys.stderr)
         sys.exit(e.status)
+    except KeyboardInterrupt:  # a command without a stop of its own: what it wrote stays whole
+        print("interrupted", file=sys.stderr)
+        sys.exit(Stopped.status)
 
 
 def quiet_known_warnings() -> None:

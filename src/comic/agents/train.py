@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
+from comic import interrupts
 from comic.agents.actor import (
     Actors,
     AgentFunctions,
@@ -215,6 +216,7 @@ def stop_on_signals() -> Iterator[threading.Event]:
     `SAME_REQUEST_S` of the first is the same request delivered twice (a wrapper such as `uv run`
     passing on a Ctrl-C, a kill sent to the wrapper and the process), not a second one."""
     stop = threading.Event()
+    interrupts.raise_if_requested()  # a Ctrl-C of the set-up that a callback swallowed
     if threading.current_thread() is not threading.main_thread():
         yield stop
         return

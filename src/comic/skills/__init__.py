@@ -133,6 +133,24 @@ def recover_export(out: Path) -> None:
             print(f"note: deleted {tmp}, left by an interrupted export", file=sys.stderr)
 
 
+def _not_exported(out: Path) -> list[str]:
+    """What directory `out` holds besides an export's own files (skills.json, config.json and
+    checkpoint files in checkpoints/), as paths relative to it."""
+    from comic.agents.checkpoints import SUFFIX
+
+    others = []
+    for path in sorted(out.rglob("*")):
+        rel = path.relative_to(out)
+        if rel.parts in ((INFO,), ("config.json",), ("checkpoints",)):
+            continue
+        if len(rel.parts) == 2 and rel.parts[0] == "checkpoints" and path.is_file():
+            if path.name.startswith("step_") and path.name.endswith(SUFFIX):
+                continue
+        if not any(str(rel).startswith(f"{o}/") for o in others):
+            others.append(str(rel))
+    return others
+
+
 def export_skills(
     run: str | Path,
     out: str | Path,
@@ -156,12 +174,20 @@ def export_skills(
         if not (out / INFO).is_file():
             # --overwrite replaces shipped skills, never a run or a directory that holds others
             raise RunError(out, f"has no {INFO}: --overwrite replaces only exported skills")
+        others = _not_exported(out)
+        if others:
+            raise RunError(out, f"holds {', '.join(others[:3])}{' ...' if len(others) > 3 else ''}, "
+                           "which no export writes: --overwrite replaces only exported skills "
+                           "(move them out, or export elsewhere)")  # fmt: skip
     # everything is written beside `out` first and moved into place at the end, so a stop or an
     # error leaves the old skills whole
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
         prefix, suffix = _writing(out, os.getpid()).split("*")
         new = Path(tempfile.mkdtemp(prefix=prefix, suffix=suffix, dir=out.parent))
+        umask = os.umask(0)
+        os.umask(umask)
+        new.chmod(0o777 & ~umask)  # mkdtemp's 0700 would make the skills private to their writer
     except OSError as e:
         raise UserError(f"--out {out}", f"cannot write there ({e.strerror or e})") from None
     old = _moved_aside(out)
