@@ -138,7 +138,7 @@ def _not_exported(out: Path) -> list[str]:
     checkpoint files in checkpoints/), as paths relative to it."""
     from comic.agents.checkpoints import SUFFIX
 
-    others = []
+    others: list[str] = []
     for path in sorted(out.rglob("*")):
         rel = path.relative_to(out)
         if rel.parts in ((INFO,), ("config.json",), ("checkpoints",)):
