@@ -262,3 +262,34 @@ def test_tiled_seams_are_blended(name):
     assert seam_ratio(blended) < 1.3
     assert seam_ratio(RT.tile(motion, 3, blend_seconds=1e-9)) > 1.5
     assert RT.loop_repeats(motion, 10.0) * (n - 1) * motion.dt >= 10.0
+
+
+class _Terminal:
+    """A stderr that says it is a terminal, holding what is written to it."""
+
+    def __init__(self):
+        self.text = ""
+
+    def isatty(self):
+        return True
+
+    def write(self, s):
+        self.text += s
+
+    def flush(self):
+        pass
+
+
+def test_a_long_retarget_shows_its_progress_on_a_terminal(body2020, monkeypatch):
+    """Each IK pass of a clip of PROGRESS_FRAMES frames or more draws a progress bar on stderr
+    when stderr is a terminal (here the bound is lowered to 10 frames); the clip is the
+    same as without it."""
+    walk = D.load_motion(D.motions_dir() / "humanoid3d_walk.txt")
+    quiet = RT.retarget(walk, body2020)
+    shown = _Terminal()
+    monkeypatch.setattr(IK, "PROGRESS_FRAMES", 10)
+    monkeypatch.setattr("sys.stderr", shown)
+    loud = RT.retarget(walk, body2020)
+    assert "IK pass 1 of 2" in shown.text and "IK pass 2 of 2" in shown.text
+    assert "frame" in shown.text
+    np.testing.assert_array_equal(loud.qpos, quiet.qpos)

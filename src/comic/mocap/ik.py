@@ -382,14 +382,20 @@ def initial_pose(rig: Rig, tgt: FrameTargets) -> np.ndarray:
     return q
 
 
+PROGRESS_FRAMES = 1000
+"""Frames from which `solve_frames` shows its progress (several seconds of work a pass)."""
+
+
 def solve_frames(
     rig: Rig,
     targets: list[FrameTargets],
     cfg: IKConfig,
     init: np.ndarray | None = None,
     planted: np.ndarray | None = None,
+    desc: str | None = None,
 ) -> np.ndarray:
-    """qpos [T, nq] of all frames.
+    """qpos [T, nq] of all frames (with `desc`, a progress bar of that name on a terminal's stderr
+    for clips of `PROGRESS_FRAMES` or more).
 
     Without `init` each frame is warm-started from the one before (the first from `initial_pose`);
     with `init` [T, nq] from that. With `planted` [T, 2] (`foot_planted` of the source), a foot
@@ -402,7 +408,12 @@ def solve_frames(
     q = solver.solve(q, targets[0], cfg.iterations if init is not None else cfg.first_iterations)
     out[0] = q = solver.restart_arms(q, targets[0], cfg.iterations)
     used = [targets[0]]
-    for t in range(1, len(targets)):
+    from tqdm import tqdm
+
+    shown = desc is not None and len(targets) >= PROGRESS_FRAMES
+    for t in tqdm(
+        range(1, len(targets)), desc, unit="frame", leave=False, disable=None if shown else True
+    ):
         tgt = targets[t]
         if init is not None:
             q = init[t].copy()

@@ -303,7 +303,7 @@ def retarget(
     # Pass 1 follows the scaled source. Scaling by leg length puts the body's lowest point at the
     # wrong height wherever something other than the legs carries it (lying, kneeling), so each
     # frame is then moved vertically to the source's clearance above the floor.
-    q1 = solve_frames(rig, frame_targets(src, scaled), cfg)
+    q1 = solve_frames(rig, frame_targets(src, scaled), cfg, desc=f"{motion.name}: IK pass 1 of 2")
     body_low, _ = lowest_heights(rig, q1)
     drop = body_low - leg_scale(src, rig) * support_clearance(src)
     q1[:, 2] -= drop
@@ -313,7 +313,9 @@ def retarget(
     clearance = np.minimum(scale * foot_clearance(src), CLEARANCE_MAX)
     targets = frame_targets(src, scaled, clearance)
     planted = foot_planted(src, scale)
-    q2 = solve_frames(rig, targets, cfg, init=q1, planted=planted)
+    q2 = solve_frames(
+        rig, targets, cfg, init=q1, planted=planted, desc=f"{motion.name}: IK pass 2 of 2"
+    )
     pressed = limit_pressure(rig, targets, q2, cfg)
     qpos = lift_out_of_floor(rig, q2)
     report = report_figures(rig, src, scaled, qpos, pressed)
