@@ -32,4 +32,3 @@ def raise_if_requested() -> None:
     """Raise the KeyboardInterrupt of a SIGINT that something swallowed."""
     if requested.is_set():
         raise KeyboardInterrupt
-
