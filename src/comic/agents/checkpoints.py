@@ -286,7 +286,9 @@ def read_checkpoint_file(path: str | Path) -> dict[str, Any]:
     try:
         tree = unplain(serialization.msgpack_restore(body))
     except Exception as e:  # whatever a crafted body makes the decoder raise (deep nesting...)
-        raise CheckpointError(path, f"corrupt ({type(e).__name__}: {str(e)[:200]})") from None
+        # the reason only: Python's advice after ';' (raise a limit) is not the user's to take
+        why = str(e).split(";")[0][:200]
+        raise CheckpointError(path, f"corrupt ({type(e).__name__}: {why})") from None
     if not isinstance(tree, dict) or not {"train_state", "env_steps"} <= set(tree):
         raise CheckpointError(path, "holds no learner state")
     try:

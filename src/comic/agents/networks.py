@@ -56,6 +56,8 @@ ValueHeads = Literal["per_term", "single"]
 ARCHITECTURES: tuple[str, ...] = ("mlp", "lstm", "mixture", "product")
 PRESET_WIDTH: dict[str, int] = {"paper": 1024, "cpu": 128}
 """Hidden width of every network for each size preset."""
+MAX_WIDTH = 8192
+"""The widest --width: eight times the paper's 1024 (a layer of it is 64M parameters, 256 MB)."""
 
 Params = Any
 
@@ -101,8 +103,8 @@ class NetworkConfig:
             raise OptionError("preset", self.preset, f"must be one of {tuple(PRESET_WIDTH)}")
         if self.latent_size < 1:
             raise OptionError("latent_size", self.latent_size, "must be >= 1")
-        if self.width is not None and self.width < 4:
-            raise OptionError("width", self.width, "must be >= 4")
+        if self.width is not None and not 4 <= self.width <= MAX_WIDTH:
+            raise OptionError("width", self.width, f"must be 4..{MAX_WIDTH}")
         if self.num_components < 1:
             raise OptionError("num_components", self.num_components, "must be >= 1")
         for name in ("init_action_std", "min_action_std", "init_latent_std", "min_latent_std"):

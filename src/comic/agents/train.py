@@ -262,7 +262,8 @@ def train(
         raise RunError(
             f"{'--resume' if resume else '--run-dir'} {config.run_dir}",
             "names the shipped skills, which are read-only: train into another directory (start "
-            "from them with --init-from pretrained; ./pretrained is a directory of that name)",
+            "from them with --init-from pretrained; to use a directory named pretrained, write "
+            "./pretrained)",
         )
     if run_dir.is_dir():  # a live run holds it (a fresh one is held once it starts)
         check_not_held(run_dir, "--resume" if resume else "--run-dir")

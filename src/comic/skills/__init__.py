@@ -164,6 +164,10 @@ def export_skills(
     out = Path(out)
     check_output_dir(out, "--out")  # a file, or a directory nothing can be written in
     recover_export(out)
+    if Path(run).is_dir():  # a live run's newest checkpoint is a moving target
+        from comic.agents.checkpoints import check_not_held
+
+        check_not_held(Path(run), "skills export")
     source = open_run(run)
     config, ck = source.config, source.checkpoint(checkpoint)
     if config.task_name != "tracking":
