@@ -245,6 +245,8 @@ BAD_INPUTS = [
     (["eval", "trunc"], "trunc/checkpoints/step_000000000128.msgpack: truncated or corrupt "
      "(100 bytes; checksum mismatch)", 1),
     (["eval", "run", "--num-envs", "0"], "--num-envs 0: must be >= 1", 2),
+    (["eval", "run", "--num-envs", "100000"], "--num-envs 100000: must be at most 4096", 2),
+    (["train", "--task", "toy", "--width", "100000"], "--width 100000: must be 4..8192", 2),
     (["eval", "wide"], "wide/checkpoints/step_000000000128.msgpack: ['high_level']['toy']"
      "['Dense_0']['kernel'] is (16, 8) float32, this run expects (32, 8) float32", 1),
     (["eval", "run", "--checkpoint", "run/nope.msgpack"],
@@ -539,3 +541,17 @@ def test_kill_9_during_a_resume_or_a_checkpoint_write_loses_nothing(runs, tmp_pa
     ckpt.release_run_dir(run)  # as at exit: a lock let go of names no holder
     assert (run / ckpt.LOCK).read_text() == ""
     _same_run(run, runs / "straight")
+
+
+def test_a_corrupt_checkpoint_gives_the_reason_without_pythons_advice(runs, tmp_path):
+    """A 5000-digit integer: the error says what is wrong, not Python's advice to raise its limit
+    (sys.set_int_max_str_digits), which is no help with a damaged file."""
+    run = tmp_path / "run"
+    shutil.copytree(runs / "run", run)
+    newest = run / "checkpoints" / CK128
+    tree = ckpt.read_checkpoint_file(newest)
+    MALFORMED["a 5000-digit integer"](tree)
+    ckpt.write_checkpoint_file(newest, tree)
+    with pytest.raises(ckpt.CheckpointError, match="corrupt .ValueError: Exceeds the limit") as e:
+        ckpt.load_checkpoint(newest)
+    assert "set_int_max_str_digits" not in str(e.value)

@@ -166,8 +166,8 @@ def eval_cli(
     """
     from comic.agents.config import MAX_ENVS
 
-    if num_envs is not None and not 1 <= num_envs <= MAX_ENVS:
-        raise OptionError("num_envs", num_envs, f"must be 1..{MAX_ENVS}")
+    if num_envs is not None and num_envs > MAX_ENVS:  # (< 1: the evaluation's own check)
+        raise OptionError("num_envs", num_envs, f"must be at most {MAX_ENVS}")
     # on stdout, where the figures follow: stderr stays one line where the run cannot be read
     print(f"evaluating the mean policy of {run}, on each of its tasks and their fixed "
           "evaluations (a tracking run: every clip from its first frame)...", flush=True)  # fmt: skip
