@@ -392,12 +392,11 @@ def test_kill_9_during_an_export_loses_no_skills(exported, tmp_path, capsys, mon
 def test_export_of_a_live_run_is_refused_naming_its_process(exported, tmp_path):
     """A run that another process holds (training, resuming) is not exported: one error naming
     that process, and nothing is written."""
+    import shutil
     import subprocess
     import sys
 
     from comic.errors import RunError
-
-    import shutil
 
     run = tmp_path / "run"  # a copy: this process holds the fixture's run, which it trained
     shutil.copytree(exported[0], run, ignore=shutil.ignore_patterns(".lock"))
