@@ -152,6 +152,12 @@ def test_a_low_level_of_other_network_options_is_refused(lib2020, stand_register
     with pytest.raises(ValueError, match=r"network options differ .*'latent_size': \(8, 4\)"):
         tr.train(config)
     assert not (tmp_path / "stand").exists()  # a run that failed to start leaves no directory
+    # options that set only fresh parameters' first values may differ: a new high level over
+    # the frozen low level may start with another std
+    from comic.agents.runs import source_checkpoint
+
+    wider = dataclasses.replace(config, network=dataclasses.replace(NETWORK, init_latent_std=2.0))
+    assert "train_state" in source_checkpoint(str(tracking), "--low-level-from", wider)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -204,11 +204,13 @@ def open_source(source: str | Path) -> tuple[Run, Path | None]:
 
 def source_checkpoint(source: str, where: str, config: TrainConfig) -> dict[str, Any]:
     """The checkpoint a run starts from (`open_source`): the newest of a run directory or the
-    given file; its run's network options must be `config`'s."""
+    given file; its run's network options must be `config`'s, but for those that only set fresh
+    parameters' first values (init_*: the parameters taken from the source are not fresh, and a
+    new high level may start with another std)."""
     run, file = open_source(source)
-    if run.config.network != config.network:
-        a, b = dataclasses.asdict(run.config.network), dataclasses.asdict(config.network)
-        diff = {k: (a[k], b[k]) for k in a if a[k] != b[k]}
+    a, b = dataclasses.asdict(run.config.network), dataclasses.asdict(config.network)
+    diff = {k: (a[k], b[k]) for k in a if a[k] != b[k] and not k.startswith("init_")}
+    if diff:
         raise RunError(where, f"its network options differ from this run's (theirs, ours): {diff}")
     return run.checkpoint(file)
 
