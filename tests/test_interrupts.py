@@ -32,6 +32,38 @@ def test_a_swallowed_ctrl_c_of_the_set_up_stops_the_run_at_its_loop(fresh):
         pytest.fail("the loop must not start")
 
 
+def test_a_ctrl_c_while_modules_are_imported_waits_for_them(fresh):
+    """Deferred (while compiled extensions initialise, where a KeyboardInterrupt can crash the
+    interpreter), a SIGINT is only noted; `arm` raises it once the command's modules are in."""
+    interrupts.install(defer=True)
+    signal.raise_signal(signal.SIGINT)  # no KeyboardInterrupt here
+    assert interrupts.requested.is_set()
+    with pytest.raises(KeyboardInterrupt):
+        interrupts.arm()
+    with pytest.raises(KeyboardInterrupt):  # armed: a SIGINT raises at once
+        signal.raise_signal(signal.SIGINT)
+
+
+def test_a_second_ctrl_c_while_deferred_stops_at_once(fresh):
+    interrupts.install(defer=True)
+    signal.raise_signal(signal.SIGINT)
+    with pytest.raises(KeyboardInterrupt):
+        signal.raise_signal(signal.SIGINT)
+
+
+def test_a_deferred_ctrl_c_of_a_runs_set_up_stops_it_where_its_loop_starts(fresh):
+    """comic train arms no earlier than its loop: a Ctrl-C of its set-up (compiling) raises
+    there, and after the loop a Ctrl-C raises at once again."""
+    interrupts.install(defer=True)
+    with stop_on_signals():
+        pass
+    assert not interrupts.deferred()  # after the loop: armed
+    interrupts.install(defer=True)
+    signal.raise_signal(signal.SIGINT)
+    with pytest.raises(KeyboardInterrupt), stop_on_signals():
+        pytest.fail("the loop must not start")
+
+
 def test_a_run_with_no_ctrl_c_enters_its_loop(fresh):
     interrupts.install()
     with stop_on_signals() as stop:

@@ -235,7 +235,9 @@ def main(argv: list[str] | None = None) -> None:
     from comic import interrupts
     from comic.errors import Stopped, UserError, error_line
 
-    interrupts.install()
+    if argv is not None:  # called from Python (not the entry point): a fresh command
+        interrupts.requested.clear()
+    interrupts.install(defer=True)
     quiet_known_warnings()
     try:
         _main(sys.argv[1:] if argv is None else argv)
@@ -246,6 +248,13 @@ def main(argv: list[str] | None = None) -> None:
         print(e, file=sys.stderr)
         sys.exit(e.status)
     except KeyboardInterrupt:  # a command without a stop of its own: what it wrote stays whole
+        print("interrupted", file=sys.stderr)
+        sys.exit(Stopped.status)
+    except Exception:
+        if not interrupts.requested.is_set():
+            raise
+        # what a library made of the KeyboardInterrupt (numpy's "initialization failed" while it
+        # was imported, ctypes' ArgumentError): the Ctrl-C is the cause
         print("interrupted", file=sys.stderr)
         sys.exit(Stopped.status)
 
@@ -270,7 +279,10 @@ def quiet_known_warnings() -> None:
 
 
 def _main(argv: list[str]) -> None:
+    """Dispatch ARGV; a Ctrl-C is deferred until the command's modules are imported."""
     import tyro
+
+    from comic import interrupts
 
     if not argv or argv[0] not in COMMANDS:
         print("usage: comic {" + ",".join(COMMANDS) + "} ...\n")
@@ -281,15 +293,18 @@ def _main(argv: list[str]) -> None:
         if len(argv) < 2 or argv[1] in ("-h", "--help"):
             print(f"usage: comic bench {{{','.join(BENCHMARKS)}}} [ARGS]")
             sys.exit(0 if len(argv) > 1 else 2)
+        interrupts.arm()
         run_benchmark(argv[1], argv[2:])
         return
     if argv[0] in ("train", "transfer"):
         from comic.agents.commands import train_cli
         from comic.agents.transfer import transfer_cli
 
+        # armed where the loop starts (`stop_on_signals`), after the set-up's compilation
         (train_cli if argv[0] == "train" else transfer_cli)(argv[1:])
         return
     command = _command(argv[0])
+    interrupts.arm()
     prog = f"comic {argv[0]}"
     if isinstance(command, dict):
         tyro.extras.subcommand_cli_from_dict(command, args=argv[1:], prog=prog)

@@ -9,10 +9,15 @@ from comic import interrupts
 
 
 def main() -> None:
-    interrupts.install()
+    interrupts.install(defer=True)  # the heavy imports' time: comic.cli arms it
     try:
         from comic.cli import main as cli
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
+        sys.exit(130)
+    except Exception:
+        if not interrupts.requested.is_set():
+            raise
+        print("interrupted", file=sys.stderr)  # what an extension's import made of the Ctrl-C
         sys.exit(130)
     cli()

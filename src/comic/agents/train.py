@@ -216,7 +216,8 @@ def stop_on_signals() -> Iterator[threading.Event]:
     `SAME_REQUEST_S` of the first is the same request delivered twice (a wrapper such as `uv run`
     passing on a Ctrl-C, a kill sent to the wrapper and the process), not a second one."""
     stop = threading.Event()
-    interrupts.raise_if_requested()  # a Ctrl-C of the set-up that a callback swallowed
+    deferred = interrupts.deferred()
+    interrupts.raise_if_requested()  # a Ctrl-C of the set-up: deferred, or swallowed by a callback
     if threading.current_thread() is not threading.main_thread():
         yield stop
         return
@@ -241,6 +242,8 @@ def stop_on_signals() -> Iterator[threading.Event]:
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+        if deferred:  # after the loop (the final evaluation), a Ctrl-C raises at once
+            interrupts.install()
 
 
 def train(
