@@ -232,11 +232,15 @@ def main(argv: list[str] | None = None) -> None:
     """`comic ARGV`: a user's mistake (`comic.errors.UserError`) prints one line and exits 1 or 2;
     a run stopped on request (`comic.errors.Stopped`) says how to continue and exits 130, as does
     a Ctrl-C anywhere else (`comic.interrupts`)."""
+    import signal
+    import threading
+
     from comic import interrupts
     from comic.errors import Stopped, UserError, error_line
 
     if argv is not None:  # called from Python (not the entry point): a fresh command
         interrupts.requested.clear()
+    handler = signal.getsignal(signal.SIGINT)
     interrupts.install(defer=True)
     quiet_known_warnings()
     try:
@@ -257,6 +261,9 @@ def main(argv: list[str] | None = None) -> None:
         # was imported, ctypes' ArgumentError): the Ctrl-C is the cause
         print("interrupted", file=sys.stderr)
         sys.exit(Stopped.status)
+    finally:  # a caller in Python (tests, a notebook) gets its own handler back
+        if handler is not None and threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGINT, handler)
 
 
 def quiet_known_warnings() -> None:

@@ -55,6 +55,7 @@ from comic.agents.checkpoints import (
     json_safe,
     load_newest,
     policy_of,
+    release_run_dir,
     restore_tree,
     save_best,
     save_checkpoint,
@@ -320,6 +321,7 @@ def train(
         **{f"eval/{k}": v for k, v in final.items()},
     }
     atomic_write(run_dir / "final_eval.json", json.dumps(json_safe(summary), indent=2).encode())
+    release_run_dir(run_dir)  # finished: no longer a live run (export, resume may take it)
     return summary
 
 

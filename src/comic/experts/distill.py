@@ -42,6 +42,7 @@ from comic.agents.checkpoints import (
     hold_run_dir,
     json_safe,
     load_checkpoint,
+    release_run_dir,
     restore_tree,
     save_best,
     write_checkpoint_file,
@@ -516,4 +517,5 @@ class _Loop:
         atomic_write(
             self.run_dir / "final_eval.json", json.dumps(json_safe(summary), indent=2).encode()
         )
+        release_run_dir(self.run_dir)  # finished: no longer a live run
         return summary
