@@ -537,9 +537,8 @@ def test_kill_9_during_a_resume_or_a_checkpoint_write_loses_nothing(runs, tmp_pa
     ), err
     wrote = f"note: removed what an interrupted write left in {run}: checkpoints/{tmp.name}"
     assert (wrote in err) == (when == "write"), err
-    assert not tmp.exists() and (run / ckpt.LOCK).read_text() == f"{os.getpid()}\n"
-    ckpt.release_run_dir(run)  # as at exit: a lock let go of names no holder
-    assert (run / ckpt.LOCK).read_text() == ""
+    assert not tmp.exists()
+    assert (run / ckpt.LOCK).read_text() == ""  # finished: it let go, and names no holder
     _same_run(run, runs / "straight")
 
 
