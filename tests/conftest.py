@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -87,3 +90,26 @@ def lib2020(lib2019, body2020):
         for c in lib2019.clips
     ]
     return ClipLibrary(tuple(clips))
+
+
+@contextlib.contextmanager
+def _held_elsewhere(run_dir):
+    """Another process holding run directory `run_dir`'s lock (`hold_run_dir`) while inside;
+    yields that process (its `pid` is what the refusals name)."""
+    hold = "import sys, time; from pathlib import Path; from comic.agents.checkpoints import "
+    hold += "hold_run_dir; hold_run_dir(Path(sys.argv[1]), 'x'); print('held', flush=True); time.sleep(600)"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", hold, str(run_dir)], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert proc.stdout is not None and proc.stdout.readline() == "held\n"
+        yield proc
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+@pytest.fixture
+def held_elsewhere():
+    """`with held_elsewhere(run_dir) as proc`: another process holds the run directory."""
+    return _held_elsewhere

@@ -389,27 +389,16 @@ def test_kill_9_during_an_export_loses_no_skills(exported, tmp_path, capsys, mon
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
 
 
-def test_export_of_a_live_run_is_refused_naming_its_process(exported, tmp_path):
+def test_export_of_a_live_run_is_refused_naming_its_process(exported, tmp_path, held_elsewhere):
     """A run that another process holds (training, resuming) is not exported: one error naming
     that process, and nothing is written."""
     import shutil
-    import subprocess
-    import sys
 
     from comic.errors import RunError
 
     run = tmp_path / "run"  # a copy: this process holds the fixture's run, which it trained
     shutil.copytree(exported[0], run, ignore=shutil.ignore_patterns(".lock"))
-    hold = "import sys, time; from pathlib import Path; from comic.agents.checkpoints import "
-    hold += "hold_run_dir; hold_run_dir(Path(sys.argv[1]), 'x'); print('held', flush=True); time.sleep(600)"
-    proc = subprocess.Popen(
-        [sys.executable, "-c", hold, str(run)], stdout=subprocess.PIPE, text=True
-    )
-    try:
-        assert proc.stdout is not None and proc.stdout.readline() == "held\n"
+    with held_elsewhere(run) as proc:
         with pytest.raises(RunError, match=f"in use by another comic process \\(PID {proc.pid}\\)"):
             skills.export_skills(run, tmp_path / "skills", "x")
         assert not (tmp_path / "skills").exists()
-    finally:
-        proc.kill()
-        proc.wait()

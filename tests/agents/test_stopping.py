@@ -91,28 +91,21 @@ def test_one_request_delivered_twice_is_one_stop():
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
-def test_a_held_run_directory_refuses_a_start_and_a_resume_naming_the_holder(tmp_path):
+def test_a_held_run_directory_refuses_a_start_and_a_resume_naming_the_holder(
+    tmp_path, held_elsewhere
+):
     """The lock alone, held by another process: a fresh start and a resume are refused with its
     PID, and nothing is written; once the holder has ended, the directory is free."""
     from comic.errors import RunError
 
     run = tmp_path / "run"
-    hold = "import sys, time; from pathlib import Path; from comic.agents.checkpoints import "
-    hold += "hold_run_dir; hold_run_dir(Path(sys.argv[1]), 'x'); print('held', flush=True); time.sleep(600)"
-    proc = subprocess.Popen(
-        [sys.executable, "-c", hold, str(run)], stdout=subprocess.PIPE, text=True
-    )
-    try:
-        assert proc.stdout is not None and proc.stdout.readline() == "held\n"
+    with held_elsewhere(run) as proc:
         for extra in (["--resume"], []):
             with pytest.raises(
                 RunError, match=f"in use by another comic process \\(PID {proc.pid}\\)"
             ):
                 commands.train_cli([*_args(run, 64), *extra])
         assert sorted(p.name for p in run.iterdir()) == [ckpt.LOCK]
-    finally:
-        proc.kill()
-        proc.wait()
     ckpt.check_not_held(run, "--run-dir")  # the kernel let go of the lock with the process
 
 
