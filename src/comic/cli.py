@@ -13,7 +13,7 @@ from comic.mocap.data import DEFAULT_DATA
 
 BENCHMARKS = (
     "data", "env", "train", "learning", "teacher", "planner", "joint", "transfer", "skills",
-    "warp", "ray", "routes", "gym", "sb3",
+    "warp", "ray", "routes", "gym", "sb3", "takeover",
 )  # fmt: skip
 """Modules `comic.bench.<name>` (src/comic/bench/<name>.py), each with a `main()` whose last line is
 JSON."""

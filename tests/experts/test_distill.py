@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -155,6 +156,35 @@ def test_init_from_starts_from_exactly_the_distilled_policy(expert_set, tmp_path
     # comic train does not resume a distillation: it says how to start from one
     with pytest.raises(RunError, match="--init-from"):
         train(saved, resume=True)
+
+
+def test_takeover_drives_the_expert_from_the_states_the_policy_reached(expert_set, tmp_path):
+    """`comic bench takeover`: without noise the expert alone replays its plan to its end; from
+    the policy's states at step k, the expert's steps are counted from k, as the policy's are."""
+    from comic.bench.takeover import measure, takeover
+    from comic.tasks.expert_plans import PLANS, read_plan
+    from comic.tasks.tracking import TrackingTask
+
+    run = tmp_path / "run"
+    ds.distill(_config(expert_set, run, steps=20))
+    opened = open_run(run)
+    base = opened.tracking_task(2)
+    task = TrackingTask(base.library, dataclasses.replace(base.config, reference_action=True))
+    act = opened.policy(task).act(2)
+    name = task.library.names[1]
+    offsets = read_plan(Path(expert_set) / PLANS / f"{name}.npz")[0]
+    k = len(offsets) // 2
+    alone = takeover(task, act, 1, offsets, k, "expert alone", 0.0, 0)
+    np.testing.assert_array_equal(alone, len(offsets) - k)
+    for who in ("policy", "expert"):
+        got = takeover(task, act, 1, offsets, k, who, 0.05, 0)
+        assert ((got == -1) | ((1 <= got) & (got <= len(offsets) - k))).all(), (who, got)
+    figures = measure(str(run), expert_set, name, [k], 2, 0.0, 0)
+    assert figures[f"at_{k}/expert_alone_steps"] == len(offsets) - k
+    with pytest.raises(UserError, match="--at"):
+        measure(str(run), expert_set, name, [len(offsets)], 2, 0.0, 0)
+    with pytest.raises(UserError, match="no plan"):
+        measure(str(run), str(tmp_path), name, [k], 2, 0.0, 0)
 
 
 def test_distill_names_what_is_not_an_expert_set(tmp_path):

@@ -150,6 +150,20 @@ def test_beam_search_tracks_further_than_the_teacher_and_replays_exactly(lib2020
     np.testing.assert_allclose(_replay(strict_task, clip, again.offsets), again.rewards, rtol=1e-6)
 
 
+def test_a_noisy_lookahead_ranks_otherwise_and_its_plan_replays_exactly(lib2020):
+    """Noise on the lookahead's actions only scores the branches: the plan it finds (other
+    offsets than the clean lookahead's) still replays its rewards from the first frame."""
+    config = TrackingConfig(
+        num_envs=8, nthread=1, reference_action=True, termination_threshold=0.03
+    )
+    strict_task, clip = TrackingTask(lib2020, config), 1
+    search = PlannerConfig(method="beam", beams=2, window=2, lookahead=4, sigma=0.05)
+    clean = plan_clip(strict_task, clip, search)
+    noisy = plan_clip(strict_task, clip, dataclasses.replace(search, lookahead_noise=0.3))
+    assert not np.array_equal(clean.offsets, noisy.offsets)
+    np.testing.assert_allclose(_replay(strict_task, clip, noisy.offsets), noisy.rewards, rtol=1e-6)
+
+
 def test_planner_config_is_checked():
     with pytest.raises(OptionError, match="method"):
         PlannerConfig(method="mppi")  # type: ignore[arg-type]
@@ -157,6 +171,8 @@ def test_planner_config_is_checked():
         PlannerConfig(horizon=2, commit=3)
     with pytest.raises(OptionError, match="retries"):
         PlannerConfig(retries=-1)
+    with pytest.raises(OptionError, match="lookahead_noise"):
+        PlannerConfig(lookahead_noise=-0.1)
 
 
 def test_rollouts_label_the_clean_expert_action_at_each_rows_own_state(strict_task):

@@ -45,6 +45,10 @@ class PlannerConfig:
     lookahead: int = 30
     """Beam: steps of the teacher alone after each window that score how well a branch goes on
     (reward plus one per step survived); 0: none."""
+    lookahead_noise: float = 0.0
+    """Beam: std of Gaussian noise on the lookahead's actions, one draw per window shared by every
+    branch (common random numbers), so that branches whose futures fall under small errors rank
+    lower: a plan through states the teacher holds under noise (0: the teacher alone)."""
     error_weight: float = 10.0
     """Beam: weight of the tracking error (the task's termination error) at the end of a window
     in the score, against the reward summed since the clip's first frame."""
@@ -71,9 +75,11 @@ class PlannerConfig:
     def __post_init__(self) -> None:
         if self.method not in ("beam", "cem"):
             raise OptionError("method", self.method, "must be 'beam' or 'cem'")
-        if self.lookahead < 0 or not self.error_weight >= 0:
+        if self.lookahead < 0 or not self.error_weight >= 0 or not self.lookahead_noise >= 0:
             raise OptionError(
-                "lookahead/error_weight", (self.lookahead, self.error_weight), "must be >= 0"
+                "lookahead/error_weight/lookahead_noise",
+                (self.lookahead, self.error_weight, self.lookahead_noise),
+                "must be >= 0",
             )
         for name in ("horizon", "commit", "iterations", "elites", "beams", "window"):
             if getattr(self, name) < 1:
@@ -248,12 +254,14 @@ def _trace(stages: list[_Stage], beam: int) -> tuple[list[np.ndarray], list[floa
     return offsets, rewards
 
 
-def _lookahead(task: TrackingTask, steps: int) -> np.ndarray:
-    """[B] reward plus one per step survived of the teacher alone over the next `steps` steps."""
+def _lookahead(task: TrackingTask, steps: int, noise: np.ndarray | None = None) -> np.ndarray:
+    """[B] reward plus one per step survived of the teacher alone over the next `steps` steps,
+    plus `noise` [steps, nu] on every branch's actions where given."""
     alive = np.ones(task.num_envs, bool)
     score = np.zeros(task.num_envs)
-    for _ in range(steps):
-        step = task.step(expert_action(task, np.zeros((task.num_envs, task.action_size))))
+    for t in range(steps):
+        extra = np.zeros(task.action_size) if noise is None else noise[t]
+        step = task.step(expert_action(task, np.broadcast_to(extra, (task.num_envs, len(extra)))))
         score += np.where(alive, step.reward + 1.0, 0.0)
         alive &= ~np.asarray(step.terminated)
     return score
@@ -272,7 +280,8 @@ def plan_clip_beam(
     `beams` kept states each branch into B / beams samples, each holding one random offset (std
     `sigma`; one per beam is the teacher alone) for `window` steps; the branches still alive are
     scored by their reward since the first frame, less `error_weight` times their tracking error,
-    plus the teacher's `lookahead` from there, and the best `beams` are kept. Where every branch
+    plus the teacher's `lookahead` from there (with `lookahead_noise` on its actions), and the
+    best `beams` are kept. Where every branch
     falls, the search goes back `backtrack` steps (then twice as far, ...) and draws again, up to
     `retries` times at one place; the episode is the longest found.
 
@@ -307,7 +316,11 @@ def plan_clip_beam(
         rank = score - config.error_weight * np.asarray(step.info["termination_error"])
         after = task.get_state()
         if config.lookahead and alive.any() and done + w < end:
-            rank = rank + _lookahead(task, min(config.lookahead, end - done - w))
+            ahead = min(config.lookahead, end - done - w)
+            noise = None  # (no draw at 0: the plans of before stay as they were)
+            if config.lookahead_noise:
+                noise = config.lookahead_noise * rng.standard_normal((ahead, nu))
+            rank = rank + _lookahead(task, ahead, noise)
         if alive.any():
             top = np.argsort(-np.where(alive, rank, -np.inf))[: min(config.beams, alive.sum())]
             stages.append(_Stage(take_rows(after, top, b), score[top], parent[top],
