@@ -10,11 +10,28 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from comic.errors import UserError
+
+
+class ExpertPath(NamedTuple):
+    """The states of the experts' own episodes, one row per step, each planned clip's from its
+    first frame (where the replayed plan ends or falls, its rows end)."""
+
+    clip: np.ndarray
+    """[n] the clip of each row."""
+    frame: np.ndarray
+    """[n] its frame."""
+    qpos: np.ndarray
+    """[n, nq] the body's state before that frame's step: positions, ..."""
+    qvel: np.ndarray
+    """[n, nv] ... velocities ..."""
+    act: np.ndarray
+    """[n, na] ... and actuator activations."""
+
 
 PLANS = "plans"
 """The folder of an expert set that holds one plan file per planned clip."""
@@ -50,7 +67,7 @@ def frame_offsets(
     planned = planned_offsets(directory, names)
     if not planned:
         raise UserError(f"--experts {directory}", "plans none of the run's clips")
-    out = np.zeros((int(np.sum(num_frames)), nu), np.float32)
+    out = np.zeros((int(np.sum(num_frames)), nu))  # float64, as planned: the expert exactly
     for c, offsets in planned.items():
         if offsets.ndim != 2 or offsets.shape[1] != nu:
             path = Path(directory) / PLANS / f"{names[c]}.npz"

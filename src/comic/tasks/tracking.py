@@ -29,6 +29,7 @@ from comic.errors import ClipError, OptionError
 from comic.mocap.data import DEFAULT_DATA
 from comic.mocap.library import ClipLibrary
 from comic.tasks import rewards
+from comic.tasks.expert_plans import ExpertPath
 from comic.tasks.reference import (
     Reference,
     reference_observables,
@@ -36,7 +37,7 @@ from comic.tasks.reference import (
     tracking_terms,
 )
 from comic.tasks.starts import FailureStarts
-from comic.tasks.types import HIGH, LEARNER, LOW, VALUE, ObsGroup
+from comic.tasks.types import HIGH, LEARNER, LOW, VALUE, ObsGroup, TimeStep
 from comic.tasks.walker import (
     Transition,
     WalkerConfig,
@@ -190,6 +191,11 @@ class TrackingTask(WalkerTask):
         self.expert_offsets: np.ndarray | None = None
         """[frames of all clips, nu] the expert's offsets added to the teacher frame by frame
         (`comic.tasks.expert_plans.frame_offsets`), or None: the teacher alone."""
+        self.residual = 0.0
+        """> 0: `step` applies clip(expert + residual * action) (`TrackingTaskConfig.residual`)."""
+        self.expert_path: ExpertPath | None = None
+        """States of the expert's own episodes that `expert_starts` of the starts are drawn from."""
+        self.expert_starts = 0.0
         self.obs_layout = self._layout()
         """Group → ((observable, slice into the group's last axis), ...)."""
         self.obs_spec = {
@@ -216,13 +222,31 @@ class TrackingTask(WalkerTask):
         if self.config.start_at_clip_start:
             usable = self.usable_clips
             clip, frame = usable[np.arange(B) % usable.size], np.zeros(B, np.int64)
+        elif self.expert_path is not None and self.expert_starts:
+            self._start(np.arange(B))
+            return
         else:
             clip, frame = sample_starts(self._rng, self._start_counts, B)
         self.reset_to(np.arange(B), clip, frame)
 
     def _start(self, envs: np.ndarray) -> None:
         clip, frame = self._sample_starts(envs.size)
-        self.reset_to(envs, clip, frame)
+        if self.expert_path is None or not self.expert_starts:
+            self.reset_to(envs, clip, frame)
+            return
+        on = self._rng.random(envs.size) < self.expert_starts
+        self.reset_to(envs[~on], clip[~on], frame[~on])
+        p = self.expert_path
+        rows = self._rng.integers(len(p.frame), size=int(on.sum()))
+        self.reset_to(envs[on], p.clip[rows], p.frame[rows], p.qpos[rows], p.qvel[rows],
+                      p.act[rows])  # fmt: skip
+
+    def step(self, action: np.ndarray) -> TimeStep:
+        """One control step (`WalkerTask.step`); with `residual`, `action` corrects the expert's."""
+        if self.residual:
+            expert = self._teacher(None, exact=True)
+            action = np.clip(expert + self.residual * np.asarray(action, np.float64), -1.0, 1.0)
+        return super().step(action)
 
     def _reset_info(self) -> dict[str, np.ndarray]:
         zeros = np.zeros(self.num_envs)
@@ -263,11 +287,13 @@ class TrackingTask(WalkerTask):
         frame: np.ndarray,
         qpos: np.ndarray | None = None,
         qvel: np.ndarray | None = None,
+        act: np.ndarray | None = None,
     ) -> None:
         """Start environments `envs` [n] at frame `frame` [n] of clip `clip` [n].
 
         The body takes the reference pose and velocity of that frame, or `qpos` [n, nq] / `qvel`
-        [n, nv] when given (e.g. perturbed copies). The current observation rows are updated.
+        [n, nv] when given (e.g. perturbed copies), and `act` [n, na] as its activations when
+        given. The current observation rows are updated.
         """
         envs = np.asarray(envs, dtype=np.intp)
         if envs.size == 0:
@@ -283,7 +309,7 @@ class TrackingTask(WalkerTask):
         self.clip_index[envs] = clip
         self.time_step[envs] = frame
         self.start_step[envs] = frame
-        self._place(envs, qpos, qvel)
+        self._place(envs, qpos, qvel, None if act is None else np.asarray(act)[order])
 
     def _transition(self, f: WalkerFeatures, faults: np.ndarray) -> Transition:
         self.time_step += 1
@@ -352,9 +378,11 @@ class TrackingTask(WalkerTask):
             out["reference_action"] = self._teacher(rows)
         return out
 
-    def _teacher(self, rows: np.ndarray | None) -> np.ndarray:
+    def _teacher(self, rows: np.ndarray | None, exact: bool = False) -> np.ndarray:
         """'reference_action' for `rows` (None: all): `teacher_actions` toward the reference
-        frame `teacher_lookahead` ahead (at most the clip's last), from the current state."""
+        frame `teacher_lookahead` ahead (at most the clip's last), from the current state.
+        `exact`: the expert's action as its plan executed it (float64: `planner.expert_action`
+        on the observed teacher), not the observation's float32."""
         c = self.config
         sel = slice(None) if rows is None else rows
         clip = self.clip_index[sel]
@@ -364,11 +392,11 @@ class TrackingTask(WalkerTask):
         action = teacher_actions(
             self.tm.model, self.ref.qpos[g], self.ref.qvel[g], sim.qpos[sel, :nq],
             sim.qvel[sel, :nv], c.teacher_kp, c.teacher_kd, self.control_timestep,
-        )  # fmt: skip
+        ).astype(self.obs_dtype)  # fmt: skip
         if self.expert_offsets is not None:  # the expert's action: as `planner.expert_action`
             now = self.ref.offset[clip] + self.time_step[sel]
             action = np.clip(action + self.expert_offsets[now], -1.0, 1.0)
-        return action.astype(self.obs_dtype)
+        return action if exact else action.astype(self.obs_dtype)
 
     def reference_observations(
         self, f: WalkerFeatures, rows: np.ndarray | None
@@ -412,6 +440,16 @@ class TrackingTaskConfig:
     """An expert set of `comic plan` whose experts are the imitation teacher: on a planned clip the
     'reference_action' is the teacher plus the plan's offset at that frame (the expert's action
     there), elsewhere the teacher alone. For fine-tuning a distilled policy toward its experts."""
+    residual: float = 0.0
+    """> 0: the policy's action is a correction to the expert's (`experts`): every environment of
+    the run applies clip(expert + residual * action, -1, 1), the expert being the teacher alone
+    on clips the set did not plan. RL of a closed-loop correction to an open-loop plan, so that
+    the expert holds its path under noise (train it with --imitation-weight 0: the imitation
+    target is the expert itself). 0: the policy acts alone."""
+    expert_starts: float = 0.0
+    """Fraction of the training episodes that start at a state of the expert's own path (`experts`:
+    its episode from each planned clip's first frame, replayed, at a frame drawn uniformly), the
+    body's activations included; the rest as `tracking` says."""
 
     def __post_init__(self) -> None:
         if not self.data:
@@ -420,6 +458,14 @@ class TrackingTaskConfig:
             raise OptionError("backend", self.backend, f"must be one of {', '.join(BACKENDS)}")
         if self.experts is not None and self.backend != "cpu":
             raise OptionError("experts", self.experts, "the expert teacher runs on the cpu backend")
+        if not self.residual >= 0:
+            raise OptionError("residual", self.residual, "must be >= 0")
+        if not 0 <= self.expert_starts <= 1:
+            raise OptionError("expert_starts", self.expert_starts, "must be in [0, 1]")
+        if (self.residual or self.expert_starts) and self.experts is None:
+            raise OptionError(
+                "residual/expert_starts", (self.residual, self.expert_starts), "need --experts"
+            )
 
 
 @dataclass(frozen=True)

@@ -10,12 +10,14 @@ from __future__ import annotations
 
 import dataclasses
 
-from comic.errors import ClipError
+import numpy as np
+
+from comic.errors import ClipError, UserError
 from comic.mocap.data import open_library
 from comic.mocap.library import ClipLibrary
 from comic.sim import mjwarp
 from comic.tasks import registry
-from comic.tasks.expert_plans import frame_offsets
+from comic.tasks.expert_plans import ExpertPath, frame_offsets, planned_offsets
 from comic.tasks.tracking import TrackingConfig, TrackingTask, TrackingTaskConfig
 
 
@@ -31,12 +33,43 @@ def build(options: TrackingTaskConfig, num_envs: int, learner_groups: bool = Fal
         task = _task(library, config, options.backend)
     except ClipError as e:  # say which option gave the clips
         raise ClipError(f"--data {options.data}", e.problem) from None
-    if options.experts is not None and learner_groups:
+    if options.experts is not None and (
+        learner_groups or options.residual or options.expert_starts
+    ):
         ref = task.ref
         task.expert_offsets = frame_offsets(
             options.experts, tuple(library.names), ref.offset, ref.num_frames, task.action_size
         )
+    task.residual = options.residual
+    if options.expert_starts:
+        planned = planned_offsets(options.experts or "", tuple(library.names))
+        steps = {clip: len(offsets) for clip, offsets in planned.items()}
+        task.expert_path, task.expert_starts = expert_path(task, steps), options.expert_starts
     return task
+
+
+def expert_path(task: TrackingTask, planned: dict[int, int]) -> ExpertPath:
+    """The states of the experts' own episodes (`task.expert_offsets` on the teacher) on the
+    `planned` clips (clip -> its plan's steps): each replayed from the clip's first frame in a
+    one-environment copy of `task` for its plan's steps or until it ends (a fall)."""
+    if task.expert_offsets is None:
+        raise ValueError("the task has no experts")
+    one = TrackingTask(task.library, dataclasses.replace(task.config, num_envs=1, nthread=1))
+    one.expert_offsets = task.expert_offsets
+    rows: list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]] = []
+    for clip in sorted(set(planned) & set(task.usable_clips)):
+        one.reset(0)
+        one.reset_to(np.zeros(1, np.intp), np.full(1, clip), np.zeros(1, np.int64))
+        for t in range(min(planned[clip], int(one._last_step[clip]))):
+            rows.append((int(clip), t, one.sim.qpos[0].copy(), one.sim.qvel[0].copy(),
+                         one.sim.act[0].copy()))  # fmt: skip
+            step = one.step(one._teacher(None, exact=True))
+            if bool(step.terminated[0]) or bool(step.truncated[0]):
+                break
+    if not rows:
+        raise UserError("--expert-starts", "the expert set plans none of the run's clips")
+    clip, frame, qpos, qvel, act = (np.array(x) for x in zip(*rows, strict=True))
+    return ExpertPath(clip, frame, qpos, qvel, act)
 
 
 def _task(library: ClipLibrary, config: TrackingConfig, backend: str) -> TrackingTask:
@@ -49,10 +82,14 @@ def _task(library: ClipLibrary, config: TrackingConfig, backend: str) -> Trackin
 
 def whole_clip_task(task: TrackingTask) -> TrackingTask:
     """A copy of a tracking task whose episodes start at each clip's first frame, one environment
-    per clip (`TrackingConfig.start_at_clip_start`), on the same backend."""
+    per clip (`TrackingConfig.start_at_clip_start`), on the same backend; a residual policy's
+    expert with it."""
     n = task.usable_clips.size
     config = dataclasses.replace(task.config, num_envs=n, start_at_clip_start=True)
-    return _task(task.library, config, getattr(task, "backend", "cpu"))
+    copy = _task(task.library, config, getattr(task, "backend", "cpu"))
+    if task.residual:
+        copy.expert_offsets, copy.residual = task.expert_offsets, task.residual
+    return copy
 
 
 def whole_clip_evaluation(task: TrackingTask) -> list[registry.Evaluation]:

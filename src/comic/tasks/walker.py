@@ -373,10 +373,15 @@ class WalkerTask:
         )
         return proprioception(x, self.config.proprio, self.obs_dtype)
 
-    def _place(self, envs: np.ndarray, qpos: np.ndarray, qvel: np.ndarray) -> None:
-        """Set environments `envs` [n] (sorted) to qpos [n, nq] and qvel [n, nv] and observe them."""
+    def _place(
+        self, envs: np.ndarray, qpos: np.ndarray, qvel: np.ndarray, act: np.ndarray | None = None
+    ) -> None:
+        """Set environments `envs` [n] (sorted) to qpos [n, nq] and qvel [n, nv] (and activations
+        `act` [n, na] where given) and observe them."""
         self.sim.reset_to(envs, qpos, qvel)
-        if self.config.hold_start_pose:
+        if act is not None:
+            self.sim.act[envs] = act
+        elif self.config.hold_start_pose:
             self.sim.act[envs] = holding_actions(self.tm.model, qpos)
         f = WalkerFeatures(self.sim, self.tm, envs)
         self.prev.set(f, envs)
