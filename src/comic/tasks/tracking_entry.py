@@ -68,8 +68,7 @@ def expert_path(task: TrackingTask, planned: dict[int, int]) -> ExpertPath:
                 break
     if not rows:
         raise UserError("--expert-starts", "the expert set plans none of the run's clips")
-    clip, frame, qpos, qvel, act = (np.array(x) for x in zip(*rows, strict=True))
-    return ExpertPath(clip, frame, qpos, qvel, act)
+    return ExpertPath(*(np.array(column) for column in zip(*rows, strict=True)))
 
 
 def _task(library: ClipLibrary, config: TrackingConfig, backend: str) -> TrackingTask:
