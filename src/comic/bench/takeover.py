@@ -87,10 +87,11 @@ def measure(
     options = dataclasses.replace(base.config, reference_action=True, num_envs=envs)
     task = TrackingTask(base.library, options)
     act = run.policy(task).act(envs, seed)
-    clip, out = names.index(clip_name), {}
-    for k in at:
+    for k in at:  # all checked before any is measured
         if not 0 < k < len(offsets):
             raise UserError(f"--at {k}", f"must be within 1..{len(offsets) - 1} (the plan's steps)")
+    clip, out = names.index(clip_name), {}
+    for k in at:
         lasted = {}
         for who in WHO:
             got = takeover(task, act, clip, offsets, k, who, noise, seed)

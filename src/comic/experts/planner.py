@@ -257,11 +257,12 @@ def _trace(stages: list[_Stage], beam: int) -> tuple[list[np.ndarray], list[floa
 def _lookahead(task: TrackingTask, steps: int, noise: np.ndarray | None = None) -> np.ndarray:
     """[B] reward plus one per step survived of the teacher alone over the next `steps` steps,
     plus `noise` [steps, nu] on every branch's actions where given."""
+    shape = (task.num_envs, task.action_size)
+    offsets = np.zeros((steps, task.action_size)) if noise is None else noise
     alive = np.ones(task.num_envs, bool)
     score = np.zeros(task.num_envs)
     for t in range(steps):
-        extra = np.zeros(task.action_size) if noise is None else noise[t]
-        step = task.step(expert_action(task, np.broadcast_to(extra, (task.num_envs, len(extra)))))
+        step = task.step(expert_action(task, np.broadcast_to(offsets[t], shape)))
         score += np.where(alive, step.reward + 1.0, 0.0)
         alive &= ~np.asarray(step.terminated)
     return score
