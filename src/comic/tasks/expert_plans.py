@@ -54,19 +54,25 @@ def planned_offsets(directory: str | Path, names: tuple[str, ...]) -> dict[int, 
     }
 
 
-def frame_offsets(
-    directory: str | Path, names: tuple[str, ...], starts: np.ndarray, num_frames: np.ndarray,
-    nu: int,
-) -> np.ndarray:  # fmt: skip
-    """The expert's offsets frame by frame over clips `names`, clip c's frames being rows
-    `starts[c]` to `starts[c] + num_frames[c]` (a `Reference`'s rows) [sum(num_frames), nu]:
-    each planned clip's plan from its first frame, zeros past a plan's end and on clips the set
-    did not plan (the teacher alone)."""
+def expert_set(directory: str | Path, names: tuple[str, ...]) -> dict[int, np.ndarray]:
+    """`planned_offsets` of the expert set a run names (`--experts`), with a clear error where
+    `directory` is no set or plans none of `names`."""
     if not (Path(directory) / PLANS).is_dir():
         raise UserError(f"--experts {directory}", "is not an expert set of comic plan (no plans/)")
     planned = planned_offsets(directory, names)
     if not planned:
         raise UserError(f"--experts {directory}", "plans none of the run's clips")
+    return planned
+
+
+def frame_offsets(
+    directory: str | Path, names: tuple[str, ...], planned: dict[int, np.ndarray],
+    starts: np.ndarray, num_frames: np.ndarray, nu: int,
+) -> np.ndarray:  # fmt: skip
+    """The expert's offsets frame by frame over clips `names`, clip c's frames being rows
+    `starts[c]` to `starts[c] + num_frames[c]` (a `Reference`'s rows) [sum(num_frames), nu]:
+    each `planned` clip's plan (`expert_set` of `directory`) from its first frame, zeros past a
+    plan's end and on clips the set did not plan (the teacher alone)."""
     out = np.zeros((int(np.sum(num_frames)), nu))  # float64, as planned: the expert exactly
     for c, offsets in planned.items():
         if offsets.ndim != 2 or offsets.shape[1] != nu:

@@ -17,7 +17,7 @@ from comic.mocap.data import open_library
 from comic.mocap.library import ClipLibrary
 from comic.sim import mjwarp
 from comic.tasks import registry
-from comic.tasks.expert_plans import ExpertPath, frame_offsets, planned_offsets
+from comic.tasks.expert_plans import ExpertPath, expert_set, frame_offsets
 from comic.tasks.tracking import TrackingConfig, TrackingTask, TrackingTaskConfig
 
 
@@ -36,15 +36,14 @@ def build(options: TrackingTaskConfig, num_envs: int, learner_groups: bool = Fal
     if options.experts is not None and (
         learner_groups or options.residual or options.expert_starts
     ):
-        ref = task.ref
+        ref, names = task.ref, tuple(library.names)
+        planned = expert_set(options.experts, names)
         task.expert_offsets = frame_offsets(
-            options.experts, tuple(library.names), ref.offset, ref.num_frames, task.action_size
+            options.experts, names, planned, ref.offset, ref.num_frames, task.action_size
         )
-    task.residual = options.residual
-    if options.expert_starts:
-        planned = planned_offsets(options.experts or "", tuple(library.names))
-        steps = {clip: len(offsets) for clip, offsets in planned.items()}
-        task.expert_path, task.expert_starts = expert_path(task, steps), options.expert_starts
+        if options.expert_starts:
+            task.expert_path = expert_path(task, {c: len(o) for c, o in planned.items()})
+    task.residual, task.expert_starts = options.residual, options.expert_starts
     return task
 
 
