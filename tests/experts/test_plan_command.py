@@ -48,6 +48,14 @@ def test_plan_writes_and_resumes_an_expert_set(tmp_path, lib2020, monkeypatch, c
     cmd.plan(config)
     assert planned == [lib2020.index(second)]
     assert json.loads((tmp_path / "set" / cmd.MANIFEST).read_text())["planned"] == 2
+    # a set planned before a search option existed resumes: the option's default is its value
+    path = tmp_path / "set" / cmd.MANIFEST
+    older = json.loads(path.read_text())
+    del older["search"]["lookahead_draws"]
+    path.write_text(json.dumps(older))
+    (tmp_path / "set" / cmd.PLANS / f"{second}.npz").unlink()
+    cmd.plan(config)
+    assert planned == [lib2020.index(second)] * 2
     # comic data experts SET shows each clip's figures
     capsys.readouterr()
     cmd.show_set(config.out)

@@ -164,6 +164,25 @@ def test_a_noisy_lookahead_ranks_otherwise_and_its_plan_replays_exactly(lib2020)
     np.testing.assert_allclose(_replay(strict_task, clip, noisy.offsets), noisy.rewards, rtol=1e-6)
 
 
+def test_lookahead_draws_average_from_the_branches_own_states(lib2020):
+    """Without noise every draw of the lookahead is the same future, so two draws rank the
+    branches as one does (each draw starts again from the branches' states: the same plan);
+    with noise the average of two draws ranks otherwise than one draw."""
+    config = TrackingConfig(
+        num_envs=8, nthread=1, reference_action=True, termination_threshold=0.03
+    )
+    strict_task, clip = TrackingTask(lib2020, config), 1
+    search = PlannerConfig(method="beam", beams=2, window=2, lookahead=4, sigma=0.05)
+    one = plan_clip(strict_task, clip, search)
+    two = plan_clip(strict_task, clip, dataclasses.replace(search, lookahead_draws=2))
+    np.testing.assert_array_equal(one.offsets, two.offsets)
+    noisy = dataclasses.replace(search, lookahead_noise=0.3)
+    once = plan_clip(strict_task, clip, noisy)
+    twice = plan_clip(strict_task, clip, dataclasses.replace(noisy, lookahead_draws=2))
+    assert not np.array_equal(once.offsets, twice.offsets)
+    np.testing.assert_allclose(_replay(strict_task, clip, twice.offsets), twice.rewards, rtol=1e-6)
+
+
 def test_planner_config_is_checked():
     with pytest.raises(OptionError, match="method"):
         PlannerConfig(method="mppi")  # type: ignore[arg-type]
@@ -173,6 +192,8 @@ def test_planner_config_is_checked():
         PlannerConfig(retries=-1)
     with pytest.raises(OptionError, match="lookahead_noise"):
         PlannerConfig(lookahead_noise=-0.1)
+    with pytest.raises(OptionError, match="lookahead_draws"):
+        PlannerConfig(lookahead_draws=0)
 
 
 def test_rollouts_label_the_clean_expert_action_at_each_rows_own_state(strict_task):

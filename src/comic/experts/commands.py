@@ -239,6 +239,8 @@ def plan(config: OmitArgPrefixes[PlanConfig]) -> None:  # type: ignore[valid-typ
     done: dict[str, Any] = {}
     if (out / MANIFEST).is_file():
         old = json.loads((out / MANIFEST).read_text())
+        if isinstance(old.get("search"), dict):  # search options added since: their defaults
+            old["search"] = {**dataclasses.asdict(PlannerConfig()), **old["search"]}
         same = _identity(config, rollouts=not config.remake_rollouts)
         if {k: old.get(k) for k in same} != same:
             raise UserError(

@@ -49,6 +49,11 @@ class PlannerConfig:
     """Beam: std of Gaussian noise on the lookahead's actions, one draw per window shared by every
     branch (common random numbers), so that branches whose futures fall under small errors rank
     lower: a plan through states the teacher holds under noise (0: the teacher alone)."""
+    lookahead_draws: int = 1
+    """Beam: lookaheads per window, each from the branches' states with its own noise draw
+    (shared by every branch), their scores averaged: with `lookahead_noise`, a branch ranks by
+    how its future holds under several errors rather than under one (costs that many times the
+    lookahead's steps)."""
     error_weight: float = 10.0
     """Beam: weight of the tracking error (the task's termination error) at the end of a window
     in the score, against the reward summed since the clip's first frame."""
@@ -81,7 +86,8 @@ class PlannerConfig:
                 (self.lookahead, self.error_weight, self.lookahead_noise),
                 "must be >= 0",
             )
-        for name in ("horizon", "commit", "iterations", "elites", "beams", "window"):
+        for name in ("horizon", "commit", "iterations", "elites", "beams", "window",
+                     "lookahead_draws"):  # fmt: skip
             if getattr(self, name) < 1:
                 raise OptionError(name, getattr(self, name), "must be >= 1")
         if self.commit > self.horizon:
@@ -268,6 +274,21 @@ def _lookahead(task: TrackingTask, steps: int, noise: np.ndarray | None = None) 
     return score
 
 
+def _lookaheads(task: TrackingTask, after: dict, steps: int, config: PlannerConfig, rng
+                ) -> np.ndarray:  # fmt: skip
+    """[B] `_lookahead` from the snapshot `after` (the task stands in it), averaged over
+    `config.lookahead_draws` draws of `config.lookahead_noise`."""
+    total = np.zeros(task.num_envs)
+    for k in range(config.lookahead_draws):
+        if k:
+            task.set_state(after)
+        noise = None  # (no draw at 0: the plans of before stay as they were)
+        if config.lookahead_noise:
+            noise = config.lookahead_noise * rng.standard_normal((steps, task.action_size))
+        total += _lookahead(task, steps, noise)
+    return total / config.lookahead_draws
+
+
 def plan_clip_beam(
     task: TrackingTask,
     clip: int,
@@ -281,7 +302,8 @@ def plan_clip_beam(
     `beams` kept states each branch into B / beams samples, each holding one random offset (std
     `sigma`; one per beam is the teacher alone) for `window` steps; the branches still alive are
     scored by their reward since the first frame, less `error_weight` times their tracking error,
-    plus the teacher's `lookahead` from there (with `lookahead_noise` on its actions), and the
+    plus the teacher's `lookahead` from there (with `lookahead_noise` on its actions, averaged
+    over `lookahead_draws`), and the
     best `beams` are kept. Where every branch
     falls, the search goes back `backtrack` steps (then twice as far, ...) and draws again, up to
     `retries` times at one place; the episode is the longest found.
@@ -317,11 +339,8 @@ def plan_clip_beam(
         rank = score - config.error_weight * np.asarray(step.info["termination_error"])
         after = task.get_state()
         if config.lookahead and alive.any() and done + w < end:
-            ahead = min(config.lookahead, end - done - w)
-            noise = None  # (no draw at 0: the plans of before stay as they were)
-            if config.lookahead_noise:
-                noise = config.lookahead_noise * rng.standard_normal((ahead, nu))
-            rank = rank + _lookahead(task, ahead, noise)
+            rank = rank + _lookaheads(task, after, min(config.lookahead, end - done - w),
+                                      config, rng)  # fmt: skip
         if alive.any():
             top = np.argsort(-np.where(alive, rank, -np.inf))[: min(config.beams, alive.sum())]
             stages.append(_Stage(take_rows(after, top, b), score[top], parent[top],
