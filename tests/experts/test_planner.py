@@ -24,6 +24,20 @@ def strict_task(lib2020):
     return TrackingTask(lib2020, config)
 
 
+@pytest.fixture(scope="module")
+def stricter_task(lib2020):
+    """The test clips under a stricter threshold (0.03): the teacher loses the second one after
+    8 of its 31 steps."""
+    config = TrackingConfig(
+        num_envs=8, nthread=1, reference_action=True, termination_threshold=0.03
+    )
+    return TrackingTask(lib2020, config)
+
+
+SMALL_BEAM = PlannerConfig(method="beam", beams=2, window=2, lookahead=4, sigma=0.05)
+"""A beam of 8 samples, 2 beams and small offsets: enough to track the second test clip whole."""
+
+
 def test_planner_without_search_is_the_teacher_alone(strict_task):
     """With no spread (sigma 0) every sample is the teacher: the tracked fractions are the teacher's
     whole-clip evaluation, clip for clip."""
@@ -131,56 +145,44 @@ def test_beam_search_without_spread_is_the_teacher_alone(strict_task):
         np.testing.assert_array_equal(plan.offsets, 0.0)
 
 
-def test_beam_search_tracks_further_than_the_teacher_and_replays_exactly(lib2020):
+def test_beam_search_tracks_further_than_the_teacher_and_replays_exactly(stricter_task):
     """Under a stricter threshold (0.03) the teacher loses the second test clip after 8 of its 31
     steps; the beam (8 samples, 2 beams, small offsets) tracks it whole, its offsets on the
     teacher replay its rewards from the first frame, and with backtracking it is never shorter."""
-    config = TrackingConfig(
-        num_envs=8, nthread=1, reference_action=True, termination_threshold=0.03
-    )
-    strict_task, clip = TrackingTask(lib2020, config), 1
-    teacher = plan_clip(strict_task, clip, PlannerConfig(method="cem", sigma=0.0, iterations=1))
-    config = PlannerConfig(method="beam", beams=2, window=2, lookahead=4, sigma=0.05)
-    plan = plan_clip(strict_task, clip, config)
+    task, clip = stricter_task, 1
+    teacher = plan_clip(task, clip, PlannerConfig(method="cem", sigma=0.0, iterations=1))
+    plan = plan_clip(task, clip, SMALL_BEAM)
     assert teacher.tracked < 0.5 < plan.tracked, (teacher.tracked, plan.tracked)
     assert np.abs(plan.offsets).max() > 0
-    np.testing.assert_allclose(_replay(strict_task, clip, plan.offsets), plan.rewards, rtol=1e-6)
-    again = plan_clip(strict_task, clip, dataclasses.replace(config, backtrack=2, retries=2))
+    np.testing.assert_allclose(_replay(task, clip, plan.offsets), plan.rewards, rtol=1e-6)
+    again = plan_clip(task, clip, dataclasses.replace(SMALL_BEAM, backtrack=2, retries=2))
     assert again.tracked >= plan.tracked
-    np.testing.assert_allclose(_replay(strict_task, clip, again.offsets), again.rewards, rtol=1e-6)
+    np.testing.assert_allclose(_replay(task, clip, again.offsets), again.rewards, rtol=1e-6)
 
 
-def test_a_noisy_lookahead_ranks_otherwise_and_its_plan_replays_exactly(lib2020):
+def test_a_noisy_lookahead_ranks_otherwise_and_its_plan_replays_exactly(stricter_task):
     """Noise on the lookahead's actions only scores the branches: the plan it finds (other
     offsets than the clean lookahead's) still replays its rewards from the first frame."""
-    config = TrackingConfig(
-        num_envs=8, nthread=1, reference_action=True, termination_threshold=0.03
-    )
-    strict_task, clip = TrackingTask(lib2020, config), 1
-    search = PlannerConfig(method="beam", beams=2, window=2, lookahead=4, sigma=0.05)
-    clean = plan_clip(strict_task, clip, search)
-    noisy = plan_clip(strict_task, clip, dataclasses.replace(search, lookahead_noise=0.3))
+    task, clip = stricter_task, 1
+    clean = plan_clip(task, clip, SMALL_BEAM)
+    noisy = plan_clip(task, clip, dataclasses.replace(SMALL_BEAM, lookahead_noise=0.3))
     assert not np.array_equal(clean.offsets, noisy.offsets)
-    np.testing.assert_allclose(_replay(strict_task, clip, noisy.offsets), noisy.rewards, rtol=1e-6)
+    np.testing.assert_allclose(_replay(task, clip, noisy.offsets), noisy.rewards, rtol=1e-6)
 
 
-def test_lookahead_draws_average_from_the_branches_own_states(lib2020):
+def test_lookahead_draws_average_from_the_branches_own_states(stricter_task):
     """Without noise every draw of the lookahead is the same future, so two draws rank the
     branches as one does (each draw starts again from the branches' states: the same plan);
     with noise the average of two draws ranks otherwise than one draw."""
-    config = TrackingConfig(
-        num_envs=8, nthread=1, reference_action=True, termination_threshold=0.03
-    )
-    strict_task, clip = TrackingTask(lib2020, config), 1
-    search = PlannerConfig(method="beam", beams=2, window=2, lookahead=4, sigma=0.05)
-    one = plan_clip(strict_task, clip, search)
-    two = plan_clip(strict_task, clip, dataclasses.replace(search, lookahead_draws=2))
+    task, clip = stricter_task, 1
+    one = plan_clip(task, clip, SMALL_BEAM)
+    two = plan_clip(task, clip, dataclasses.replace(SMALL_BEAM, lookahead_draws=2))
     np.testing.assert_array_equal(one.offsets, two.offsets)
-    noisy = dataclasses.replace(search, lookahead_noise=0.3)
-    once = plan_clip(strict_task, clip, noisy)
-    twice = plan_clip(strict_task, clip, dataclasses.replace(noisy, lookahead_draws=2))
+    noisy = dataclasses.replace(SMALL_BEAM, lookahead_noise=0.3)
+    once = plan_clip(task, clip, noisy)
+    twice = plan_clip(task, clip, dataclasses.replace(noisy, lookahead_draws=2))
     assert not np.array_equal(once.offsets, twice.offsets)
-    np.testing.assert_allclose(_replay(strict_task, clip, twice.offsets), twice.rewards, rtol=1e-6)
+    np.testing.assert_allclose(_replay(task, clip, twice.offsets), twice.rewards, rtol=1e-6)
 
 
 def test_planner_config_is_checked():
