@@ -332,7 +332,9 @@ def _quick_write(new, config, ck, run, command):
     return record
 
 
-@pytest.mark.parametrize("mode", ["writing", "before", "after"])
+@pytest.mark.parametrize(
+    "mode", ["writing", *(pytest.param(m, marks=pytest.mark.slow) for m in ("before", "after"))]
+)
 def test_kill_9_during_an_export_loses_no_skills(exported, tmp_path, capsys, monkeypatch, mode):
     """`kill -9` of `comic skills export --overwrite` while it writes the new skills, just before
     they move in (the old ones moved aside) and just after: `comic skills show` then finds the

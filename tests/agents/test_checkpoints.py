@@ -503,7 +503,7 @@ main(["train", "--run-dir", sys.argv[2], "--resume", "--steps", "192"])
 """
 
 
-@pytest.mark.parametrize("when", ["update", "write"])
+@pytest.mark.parametrize("when", [pytest.param("update", marks=pytest.mark.slow), "write"])
 def test_kill_9_during_a_resume_or_a_checkpoint_write_loses_nothing(runs, tmp_path, capsys, when):
     """`kill -9` of a `comic train --resume` mid-run (after an update, before its checkpoint) and
     in the middle of writing a checkpoint (half of it in the temporary file): the checkpoints

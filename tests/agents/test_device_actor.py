@@ -49,6 +49,7 @@ def policy(warp_task):
     return nets, nets.init(jax.random.key(0)), init_obs_stats(nets.spec)
 
 
+@pytest.mark.slow  # the default run covers the device task: its snapshot and unroll tests
 def test_device_actor_records_the_host_actors_trajectories(warp_task, policy):
     """Same seed, same parameters: the same policy step on the same observations draws the same
     actions, so the two actors' trajectories and episode figures agree (float32)."""

@@ -113,6 +113,7 @@ def test_resume_on_humanoid_is_exact(tracking_tasks, tmp_path):
     jax.tree_util.tree_map(np.testing.assert_array_equal, full, resumed)
 
 
+@pytest.mark.slow  # the default run covers imitation: tests/agents/test_vmpo_losses.py's hand-worked loss
 def test_imitation_pulls_the_policy_to_the_reference_pose_teacher(tracking_tasks, tmp_path):
     """Same seed, same first batch: with the imitation loss the policy's mode nears the teacher's
     action; without it (weight 0) the loss is still logged and stays put. The learner is the one
@@ -156,6 +157,7 @@ def test_actor_keeps_the_teacher_out_of_next_obs(tracking_tasks):
     assert set(next_obs) == set(obs) - {"reference_action"}
 
 
+@pytest.mark.slow  # the default run covers evaluation: test_whole_clip_task_has_one_env_per_clip_from_frame_zero
 def test_rollout_clips_are_the_whole_clip_evaluation_clip_by_clip(
     tracking_tasks, lib2020, tmp_path
 ):

@@ -50,6 +50,7 @@ def test_guard_scales_a_step_that_would_pass_it(batch):
     assert 1.0 < held < 8.0, held
 
 
+@pytest.mark.slow  # the default run covers the guard: test_guard_scales_a_step_that_would_pass_it
 def test_guard_leaves_a_small_step_alone(batch):
     nets, params, traj = batch
     small = VMPOConfig(learning_rate=1e-5, target_period=100, kl_guard=0.0)

@@ -136,6 +136,7 @@ def test_a_new_task_learns_a_high_level_over_a_frozen_tracking_low_level(
     assert saved == config and not saved.train_low_level
 
 
+@pytest.mark.slow  # the default run covers low levels: test_a_new_task_learns_a_high_level_over_a_frozen_tracking_low_level
 def test_a_low_level_of_other_network_options_is_refused(lib2020, stand_registered, tmp_path):
     tracking = tmp_path / "tracking"
     task = TrackingTask(lib2020, TrackingConfig(num_envs=4, nthread=1))
@@ -174,6 +175,7 @@ def _two_tasks():
     }
 
 
+@pytest.mark.slow  # the default run covers mixed batches: test_mixed_batch_trains_through_the_loop
 def test_mixed_batch_each_high_level_learns_from_its_rows_the_low_level_from_all():
     tasks = _two_tasks()
     spec = spec_from_tasks(tasks)
@@ -240,6 +242,7 @@ def test_mixed_batch_trains_through_the_loop(tmp_path):
     assert set(state.params["high_level"]) == set(state.duals) == {"a", "b"}
 
 
+@pytest.mark.slow  # about 40 s: a joint run's eval of every task (--runslow)
 def test_eval_of_a_joint_run_reports_every_task(lib2020, tmp_path, capsys):
     """`comic eval` of a joint run gives each of its tasks' figures under '<task>/', as the run's
     own evaluations do, not the tracking task's alone."""

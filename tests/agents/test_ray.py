@@ -167,6 +167,7 @@ def each_batch(monkeypatch):
     return hooks, seen
 
 
+@pytest.mark.slow  # the default run covers Ray actors learning: test_stopped_learner_resumes_with_new_actors
 def test_two_ray_actors_learn_the_toy_task_through_a_killed_actor(
     tmp_path, ray_cluster, each_batch
 ):

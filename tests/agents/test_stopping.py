@@ -79,6 +79,7 @@ def test_one_request_delivered_twice_is_one_stop():
     passing it on) asks for the checkpointed stop; a second request later stops at once."""
     from comic.agents.train import SAME_REQUEST_S, stop_on_signals
 
+    before = signal.getsignal(signal.SIGINT)  # SIG_IGN in a job started with '&'
     with stop_on_signals() as stop:
         os.kill(os.getpid(), signal.SIGINT)
         os.kill(os.getpid(), signal.SIGINT)
@@ -88,7 +89,7 @@ def test_one_request_delivered_twice_is_one_stop():
         with pytest.raises(KeyboardInterrupt):
             os.kill(os.getpid(), signal.SIGTERM)
             time.sleep(0.5)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is before
 
 
 def test_a_held_run_directory_refuses_a_start_and_a_resume_naming_the_holder(

@@ -285,6 +285,7 @@ def test_resume_with_a_task_that_cannot_be_saved_warns(tmp_path):
     assert out["updates"] == 2
 
 
+@pytest.mark.slow  # the default run covers determinism: the resume tests
 def test_minibatch_epochs_are_deterministic_and_take_more_steps(tmp_path):
     """epochs x minibatches gradient steps per batch: reproducible by seed, and not the one-step
     update (the parameters move differently)."""
@@ -350,6 +351,7 @@ def test_take_envs_slices_unrolls_and_carry():
     np.testing.assert_array_equal(mb.carry[0], [[2, 3], [6, 7]])
 
 
+@pytest.mark.slow  # the default run covers the train CLI: its other tests
 def test_train_cli_saves_the_teacher_options(tmp_path, capsys):
     """The options come from the dataclasses (prefixes left out); the tracking task's teacher
     options land in its TrackingConfig, and a task without a teacher saves no imitation weight."""

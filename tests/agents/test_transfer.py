@@ -71,6 +71,7 @@ def test_transfer_over_skills_freezes_them_and_resumes(skills, tmp_path, capsys)
     assert (run / "videos" / "go_to_target.mp4").stat().st_size > 0
 
 
+@pytest.mark.slow  # the default run covers baselines: test_scratch_baseline_trains_the_whole_policy_of_the_skills_size
 def test_untrained_baseline_freezes_a_random_low_level(skills, tmp_path):
     run = tmp_path / "untrained"
     main(["transfer", "--task", "go_to_target", "--skills", str(skills), "--baseline",

@@ -83,6 +83,7 @@ def test_distillation_lowers_the_action_error_and_writes_a_run_eval_reads(expert
         ds.distill(_config(expert_set, run))
 
 
+@pytest.mark.slow  # the default run covers distillation's checkpoints: the tiny distillation test
 def test_a_resumed_distillation_is_the_uninterrupted_one(expert_set, tmp_path):
     """With DAgger rounds at steps 10, 20 and 30: a run stopped at 20 and resumed to 40 ends
     with the parameters of the run that went to 40 at once (the rounds are its files)."""
@@ -158,6 +159,7 @@ def test_init_from_starts_from_exactly_the_distilled_policy(expert_set, tmp_path
         train(saved, resume=True)
 
 
+@pytest.mark.slow  # the default run covers a benchmark's helper
 def test_takeover_drives_the_expert_from_the_states_the_policy_reached(expert_set, tmp_path):
     """`comic bench takeover`: without noise the expert alone replays its plan to its end; from
     the policy's states at step k, the expert's steps are counted from k, as the policy's are."""
@@ -260,6 +262,7 @@ def test_search_labels_are_the_searchs_actions_from_the_policys_own_states(lib20
         assert gaps.min() < 1e-5, gaps
 
 
+@pytest.mark.slow  # the default run covers DAgger rounds: the tiny distillation test
 def test_distill_with_search_labels_writes_its_rounds(beam_set, expert_set, tmp_path):
     """A DAgger round by search writes its states like one by plan; a set planned by CEM and a clip
     not in the set are refused before anything is written."""

@@ -47,6 +47,7 @@ def test_built_once_then_read_from_cache(two_files, tmp_path, body2020, monkeypa
         assert np.array_equal(a.qpos, b.qpos) and a.report == b.report
 
 
+@pytest.mark.slow  # the default run covers the cache: test_built_once_then_read_from_cache
 def test_bad_cache_entry_is_rebuilt(two_files, tmp_path, body2020):
     DS.load_dataset("deepmimic", body2020, shipped=False, cache_dir=tmp_path, workers=1)
     (entry,) = [p for p in tmp_path.iterdir() if not p.name.startswith(".")]

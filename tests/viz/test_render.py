@@ -127,6 +127,7 @@ def test_comic_render_run_of_a_joint_run_shows_each_task(lib2020, tmp_path, caps
     assert "get_up: 300 steps (ran its time)" in printed
 
 
+@pytest.mark.slow  # the default run covers videos: test_comic_render_run_writes_one_video_per_clip
 def test_a_corridor_video_shows_its_course_and_the_camera_view(tmp_path):
     """`comic render --run` of a walls run: the episode's course is in the model rendered (the
     boxes where the task put environment 0's), and the egocentric camera's 64 x 64 view, scaled to
