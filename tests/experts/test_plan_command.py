@@ -81,3 +81,45 @@ def test_plan_refuses_an_unknown_clip_before_writing(tmp_path, lib2020):
 def test_show_set_names_what_is_not_a_set(tmp_path):
     with pytest.raises(UserError, match="not an expert set"):
         cmd.show_set(str(tmp_path))
+
+
+def test_a_plan_stopped_within_a_clip_goes_on_from_where_it_was(tmp_path, lib2020, monkeypatch,
+                                                                capsys):  # fmt: skip
+    """A Ctrl-C while a clip is searched leaves its search in SET/plans/CLIP.partial; the next
+    `comic plan` goes on from that step, and the set's plans are those of a run never stopped."""
+    lib2020.save(tmp_path / "clips")
+    beam = PlannerConfig(method="beam", beams=2, window=2, lookahead=4, sigma=0.05)
+    config = cmd.PlanConfig(
+        data=str(tmp_path / "clips"), out=str(tmp_path / "set"), samples=8, search=beam,
+        rollouts=0,
+    )  # fmt: skip
+    cmd.plan(dataclasses.replace(config, out=str(tmp_path / "straight")))
+    real = cmd.plan_clip
+
+    def stopped_at_the_fifth_window(task, c, search, seed, progress, saved, save):
+        windows = []
+
+        def save_then_stop(snapshot):
+            save(snapshot)
+            windows.append(snapshot["done"])
+            if len(windows) == 5:
+                raise KeyboardInterrupt
+
+        return real(task, c, search, seed, progress, saved, save_then_stop)
+
+    monkeypatch.setattr(cmd, "plan_clip", stopped_at_the_fifth_window)
+    with pytest.raises(KeyboardInterrupt):
+        cmd.plan(config)
+    first = lib2020.names[0]
+    partial = tmp_path / "set" / cmd.PLANS / f"{first}{cmd.PARTIAL}"
+    assert partial.is_file() and not (tmp_path / "set" / cmd.PLANS / f"{first}.npz").exists()
+    monkeypatch.setattr(cmd, "plan_clip", real)
+    capsys.readouterr()
+    cmd.plan(config)
+    assert f"{first:28s} goes on from step 8" in capsys.readouterr().out
+    assert not partial.exists()
+    for name in lib2020.names:
+        got, want = (cmd.read_plan(tmp_path / d / cmd.PLANS / f"{name}.npz")
+                     for d in ("set", "straight"))  # fmt: skip
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[1], want[1])

@@ -279,3 +279,26 @@ def test_beam_search_from_a_snapshot_continues_from_that_state(lib2020):
     np.testing.assert_allclose(replay, moving.rewards, rtol=1e-6)
     with pytest.raises(ValueError, match="not 0"):
         plan_clip_beam(task, 0, still, start=snap, steps=5)
+
+
+def test_a_beam_search_goes_on_exactly_from_its_saved_state(stricter_task):
+    """The search's snapshot, written as a file holds it (msgpack of plain data) and read back,
+    goes on to the plan the search makes without a stop: from the middle, and from a snapshot
+    taken after a fall sent it back (its retry counts and longest episode kept)."""
+    from flax import serialization
+
+    from comic.agents.checkpoints import plain, unplain
+
+    task, clip = stricter_task, 1
+    search = dataclasses.replace(SMALL_BEAM, sigma=0.06, backtrack=2, retries=3)
+    snapshots: list[dict] = []
+    whole = plan_clip(task, clip, search, seed=2, save=snapshots.append)
+    assert whole.retries == 1 and whole.tracked == 1.0  # it fell once, went back, and passed
+    after_a_fall = next(i for i, s in enumerate(snapshots) if s["frontier_level_retries"][2] > 0)
+    for i in (len(snapshots) // 2, after_a_fall):
+        saved = unplain(serialization.msgpack_restore(serialization.msgpack_serialize(
+            plain(snapshots[i]))))  # fmt: skip
+        again = plan_clip(task, clip, search, seed=2, saved=saved)
+        np.testing.assert_array_equal(again.offsets, whole.offsets)
+        np.testing.assert_array_equal(again.rewards, whole.rewards)
+        assert again.retries == whole.retries

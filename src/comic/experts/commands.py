@@ -6,7 +6,8 @@ rewards, step by step from the clip's first frame; `comic.experts.planner.Plan`)
 `rollouts/CLIP.npz` (the expert's episodes, noisy but one, with the observations the policy sees
 and the expert's clean action as the label; `comic.experts.planner.Rollouts`). Clips are
 independent, so they are planned in `--workers` processes, and a stopped set resumes: a clip
-whose plan is written is not planned again.
+whose plan is written is not planned again, and a clip whose beam search was stopped goes on from
+its `plans/CLIP.partial` (`PARTIAL`).
 """
 
 from __future__ import annotations
@@ -81,7 +82,7 @@ class PlanConfig:
                 (self.rollouts, self.noise, self.noise_steps),
                 "must be >= 0",
             )
-        if self.samples <= self.search.elites:
+        if self.search.method == "cem" and self.samples <= self.search.elites:
             raise OptionError(
                 "samples", self.samples, f"must exceed --elites ({self.search.elites})"
             )
@@ -111,6 +112,9 @@ def _plan_one(config: PlanConfig, name: str) -> dict[str, Any]:
     task = TrackingTask(
         lib, TrackingConfig(num_envs=config.samples, nthread=1, reference_action=True)
     )
+    partial = _Partial(Path(config.out) / PLANS / f"{name}{PARTIAL}")
+    if partial.was is not None:
+        print(f"  {name:28s} goes on from step {partial.was['search']['done']}", flush=True)
     t0, c0 = time.perf_counter(), time.process_time()
     shown = [t0]
 
@@ -122,8 +126,19 @@ def _plan_one(config: PlanConfig, name: str) -> dict[str, Any]:
                 flush=True,
             )
 
-    plan = plan_clip(task, lib.index(name), config.search, config.seed, progress)
-    core_s = time.process_time() - c0
+    def spent() -> dict[str, float]:  # this clip's seconds, those before a stop included
+        was = partial.was["spent"] if partial.was else {"core": 0.0, "wall": 0.0}
+        return {"core": was["core"] + time.process_time() - c0,
+                "wall": was["wall"] + time.perf_counter() - t0}  # fmt: skip
+
+    saved = partial.was["search"] if partial.was else None
+    try:
+        plan = plan_clip(task, lib.index(name), config.search, config.seed, progress, saved,
+                         lambda snapshot: partial.save(snapshot, spent))  # fmt: skip
+    except KeyboardInterrupt:
+        partial.save(None, spent, now=True)
+        raise
+    core_s = spent()["core"]
     clip_s = len(plan.rewards) * float(lib.dt)
     entry = {
         "tracked": plan.tracked,
@@ -131,12 +146,53 @@ def _plan_one(config: PlanConfig, name: str) -> dict[str, Any]:
         "steps": len(plan.rewards),
         "retries": plan.retries,
         "core_seconds": core_s,
-        "wall_seconds": time.perf_counter() - t0,
+        "wall_seconds": spent()["wall"],
         "core_seconds_per_clip_second": core_s / clip_s if clip_s else float("nan"),
     }
     entry |= _write_rollouts_of(config, lib, name, plan.offsets)
     write_plan(Path(config.out) / PLANS / f"{name}.npz", plan, entry)
+    partial.path.unlink(missing_ok=True)
     return entry
+
+
+PARTIAL = ".partial"
+"""SET/plans/CLIP.partial: the beam search of a clip not yet planned, as it stood when last saved
+(every `PARTIAL_SECONDS`, and at a Ctrl-C): a stopped set goes on within the clip, exactly as if
+it had not stopped. Removed once the clip's plan is written."""
+PARTIAL_SECONDS = 60.0
+
+
+class _Partial:
+    """A clip's SET/plans/CLIP.partial: `was` what it held (None: none, or unreadable), `save`
+    writes the search's latest snapshot."""
+
+    def __init__(self, path: Path) -> None:
+        self.path, self.written = path, time.perf_counter()
+        self.latest: dict | None = None
+        self.was: dict[str, Any] | None = None
+        if path.is_file():
+            from flax import serialization
+
+            from comic.agents.checkpoints import unplain
+
+            try:
+                self.was = unplain(serialization.msgpack_restore(path.read_bytes()))
+            except Exception as e:  # a file cut short by a crash: the clip starts again
+                print(f"  {path}: unreadable ({type(e).__name__}), planned from the start")
+
+    def save(self, snapshot: dict | None, spent: Any, now: bool = False) -> None:
+        """Keep `snapshot` (None: the last one kept), written if `now` or if the last write was
+        `PARTIAL_SECONDS` ago; `spent()` the clip's core and wall seconds so far."""
+        self.latest = snapshot if snapshot is not None else self.latest
+        if self.latest is None or not (now or time.perf_counter() - self.written > PARTIAL_SECONDS):
+            return
+        from flax import serialization
+
+        from comic.agents.checkpoints import plain
+
+        body = serialization.msgpack_serialize(plain({"search": self.latest, "spent": spent()}))
+        atomic_write(self.path, lambda f: f.write(body))
+        self.written = time.perf_counter()
 
 
 def _write_rollouts_of(
@@ -225,7 +281,7 @@ def plan(config: OmitArgPrefixes[PlanConfig]) -> None:  # type: ignore[valid-typ
     with the simulator in hand, from each clip's first frame, adding offsets to the feedback
     teacher's actions, backtracking where the body falls; then the expert's rollouts, noisy but
     one, labelled with its clean actions. Writes an expert set (OUT/manifest.json,
-    OUT/plans/CLIP.npz, OUT/rollouts/CLIP.npz); a stopped set resumes clip by clip.
+    OUT/plans/CLIP.npz, OUT/rollouts/CLIP.npz); a stopped set resumes, within a clip too.
     """
     from comic.mocap.data import open_library
 

@@ -226,11 +226,16 @@ def plan_clip(
     config: PlannerConfig,
     seed: int = 0,
     progress: Progress | None = None,
+    saved: dict | None = None,
+    save: Callable[[dict], None] | None = None,
 ) -> Plan:
     """The expert's episode on clip `clip` from its first frame, by the search `config.method`
-    names: the longest one it found (the more rewarded of equally long ones)."""
+    names: the longest one it found (the more rewarded of equally long ones). The beam search
+    hands its state to `save` as it goes and goes on from a `saved` one (`plan_clip_beam`)."""
     if config.method == "beam":
-        return plan_clip_beam(task, clip, config, seed, progress)
+        return plan_clip_beam(task, clip, config, seed, progress, saved=saved, save=save)
+    if saved is not None:
+        raise ValueError("only the beam search goes on from a saved state")
     return plan_clip_cem(task, clip, config, seed, progress)
 
 
@@ -289,6 +294,37 @@ def _lookaheads(task: TrackingTask, after: dict, steps: int, config: PlannerConf
     return total / config.lookahead_draws
 
 
+_Best = tuple[list[np.ndarray], list[float]]
+"""The longest episode found so far: its offsets and rewards, step by step."""
+
+
+def _snapshot(stages: list[_Stage], done: int, best: _Best,
+              counts: tuple[int, int, int], rng: np.random.Generator) -> dict:  # fmt: skip
+    """The beam search's state between two windows, as plain data (`_resumed` reads it)."""
+    nu = stages[0].offsets.shape[-1]
+    return {
+        "stages": [st._asdict() for st in stages],
+        "done": done,
+        "best_offsets": np.asarray(best[0], np.float64).reshape(-1, nu),
+        "best_rewards": np.asarray(best[1], np.float64),
+        "frontier_level_retries": list(counts),
+        "rng": rng.bit_generator.state,
+    }
+
+
+def _resumed(saved: dict | None, rng: np.random.Generator, root: _Stage
+             ) -> tuple[list[_Stage], int, _Best, int, int, int]:  # fmt: skip
+    """(stages, done, best, frontier, level, retries) of a `_snapshot`, `rng` set to its state;
+    without one, those of a search at its `root`."""
+    if saved is None:
+        return [root], 0, ([], []), 0, 0, 0
+    rng.bit_generator.state = saved["rng"]
+    stages = [_Stage(**st) for st in saved["stages"]]
+    best = (list(saved["best_offsets"]), [float(r) for r in saved["best_rewards"]])
+    frontier, level, retries = (int(c) for c in saved["frontier_level_retries"])
+    return stages, int(saved["done"]), best, frontier, level, retries
+
+
 def plan_clip_beam(
     task: TrackingTask,
     clip: int,
@@ -297,16 +333,18 @@ def plan_clip_beam(
     progress: Progress | None = None,
     start: dict | None = None,
     steps: int | None = None,
+    saved: dict | None = None,
+    save: Callable[[dict], None] | None = None,
 ) -> Plan:
     """A beam search from the clip's first frame, as SAMCON (Liu et al. 2010) tracks mocap: the
     `beams` kept states each branch into B / beams samples, each holding one random offset (std
     `sigma`; one per beam is the teacher alone) for `window` steps; the branches still alive are
     scored by their reward since the first frame, less `error_weight` times their tracking error,
     plus the teacher's `lookahead` from there (with `lookahead_noise` on its actions, averaged
-    over `lookahead_draws`), and the
-    best `beams` are kept. Where every branch
-    falls, the search goes back `backtrack` steps (then twice as far, ...) and draws again, up to
-    `retries` times at one place; the episode is the longest found.
+    over `lookahead_draws`), and the best `beams` are kept. Where every branch falls, the search
+    goes back `backtrack` steps (then twice as far, ...) and draws again, up to `retries` times
+    at one place; the episode is the longest found. `save`, where given, gets the search's state
+    (plain data) before each window; from such a state, `saved`, it goes on exactly.
 
     With `start` (a one-row snapshot, `take_row`, of a state on the clip: a policy's, say) it
     searches from there instead, and with `steps` for at most that many steps; the lookahead
@@ -318,10 +356,10 @@ def plan_clip_beam(
     rng = np.random.default_rng(seed)
     root = _Stage(take_rows(task.get_state(), np.zeros(1, np.intp), b), np.zeros(1),
                   np.zeros(1, np.intp), np.zeros((1, 0, nu)), np.zeros((1, 0)))  # fmt: skip
-    stages, done = [root], 0
-    best: tuple[list[np.ndarray], list[float]] = ([], [])
-    frontier, level, retries = 0, 0, 0
+    stages, done, best, frontier, level, retries = _resumed(saved, rng, root)
     while done < bound:
+        if save is not None:
+            save(_snapshot(stages, done, best, (frontier, level, retries), rng))
         st, w = stages[-1], min(config.window, bound - done)
         k = len(st.score)
         parent = np.arange(b) % k
