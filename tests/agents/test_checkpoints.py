@@ -242,6 +242,8 @@ BAD_INPUTS = [
     (["eval", "empty"], "run directory empty: holds no config.json (not a comic run directory)", 1),
     (["eval", "afile"], "run directory afile: is a file", 1),
     (["eval", "nockpt"], "run directory nockpt: holds no checkpoint (the run saved none)", 1),
+    (["eval", "bestonly"], "run directory bestonly: holds no checkpoint (the run saved none); its "
+     "best policy is bestonly/checkpoints/best.msgpack, which a run may start from", 1),
     (["eval", "trunc"], "trunc/checkpoints/step_000000000128.msgpack: truncated or corrupt "
      "(100 bytes; checksum mismatch)", 1),
     (["eval", "run", "--num-envs", "0"], "--num-envs 0: must be >= 1", 2),
@@ -272,7 +274,7 @@ BAD_INPUTS = [
 @pytest.fixture(scope="module")
 def workspace(runs, tmp_path_factory) -> Path:
     """A directory of good and bad inputs: run/ (a toy run), empty/, afile, nockpt/ (a config,
-    no checkpoint), trunc/ (its one checkpoint truncated), wide/ (a config of wider networks than
+    no checkpoint), bestonly/ (its best policy alone), trunc/ (its one checkpoint truncated), wide/ (a config of wider networks than
     its checkpoints'), pickled/ (an old pickle checkpoint
     with a side effect), short/ (clips too short to track)."""
     ws = tmp_path_factory.mktemp("ws")
@@ -282,6 +284,9 @@ def workspace(runs, tmp_path_factory) -> Path:
     (ws / "afile").write_text("not a run\n")
     (ws / "nockpt").mkdir()
     shutil.copy(ws / "run" / "config.json", ws / "nockpt")
+    shutil.copytree(ws / "run", ws / "bestonly")  # the best policy kept, as training/ keeps it
+    for path in ckpt.checkpoint_files(ws / "bestonly"):
+        path.unlink()
     shutil.copytree(ws / "run", ws / "trunc")
     (ws / "trunc" / "checkpoints" / CK64).unlink()
     trunc = ws / "trunc" / "checkpoints" / CK128

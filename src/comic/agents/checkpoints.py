@@ -498,8 +498,10 @@ def load_newest(
     if not found:
         if checkpoint_files(run_dir, OLD_SUFFIX):
             read_checkpoint_file(checkpoint_files(run_dir, OLD_SUFFIX)[-1])  # raises, with the hint
+        best = run_dir / "checkpoints" / f"{BEST}{SUFFIX}"
+        hint = f"; its best policy is {best}, which a run may start from" if best.is_file() else ""
         raise CheckpointError(
-            f"run directory {run_dir}", "holds no checkpoint (the run saved none)"
+            f"run directory {run_dir}", f"holds no checkpoint (the run saved none){hint}"
         )
     for i, path in enumerate(reversed(found)):
         try:

@@ -26,12 +26,12 @@ from comic.tasks import registry
 
 T = TypeVar("T")
 
-CONFIG_VERSION = 10
+CONFIG_VERSION = 11
 """The format of config.json: 1 (no 'version' key) before tasks had a registry, 2 since, 3 since
 tracking's `start_priority`, 4 since the cluster options (`--ray`), 5 since the walker's
 `hold_start_pose`, 6 since the learner's `value_learning_rate`, `kl_guard` and `min_alpha`, 7
 since `init_from`, 8 since tracking's `experts`, 9 since the network's `value_heads` and tracking's `value_clip_id`, 10 since tracking's
-`residual` and `expert_starts`. A config of an earlier version gives each field added since the value that
+`residual` and `expert_starts`, 11 since the learner's `value_warmup` and `reset_action_std`. A config of an earlier version gives each field added since the value that
 reproduces the behaviour of the comic that wrote it: its default, except `kl_guard`, 0 (no guard)
 there."""
 
@@ -142,6 +142,10 @@ class TrainConfig(Generic[T]):
     """A run directory (its newest checkpoint) or a checkpoint file, e.g. of `comic distill`, whose
     whole policy (encoder, low level, the value heads where they fit) and observation statistics
     this run starts from, to fine-tune it; its network options must be this run's."""
+    reset_action_std: float | None = None
+    """With `init_from`: the loaded low level's action std set to this in every state (the std
+    half of its output layer made constant), so that V-MPO explores around a distilled mean
+    whose std `comic distill`'s NLL made small; None keeps the loaded std."""
     joint: tuple[str, ...] = ()
     """Joint training (section 3): complementary tasks as NAME=FRACTION (e.g. get_up=0.1
     catch=0.2), each taking that fraction of the environments, with its own high level and value
@@ -182,6 +186,23 @@ class TrainConfig(Generic[T]):
             raise OptionError(
                 "init_from", self.init_from, "starts the whole policy: drop --low-level-from"
             )
+        if self.reset_action_std is not None:
+            if self.init_from is None:
+                raise OptionError(
+                    "reset_action_std",
+                    self.reset_action_std,
+                    "resets a loaded policy: give --init-from",
+                )
+            if self.network.architecture == "product":
+                raise OptionError(
+                    "reset_action_std", self.reset_action_std,
+                    "the product low level's mean weighs its factors by their stds: it would change",
+                )  # fmt: skip
+            if not self.network.min_action_std < self.reset_action_std:
+                raise OptionError(
+                    "reset_action_std", self.reset_action_std,
+                    f"must be above the network's min_action_std {self.network.min_action_std}",
+                )  # fmt: skip
         registry.entry_of(self.task)  # an options type of a registered task
         self.joint_fractions()  # validates the entries
 

@@ -149,7 +149,8 @@ def make_update(networks: Networks, config: VMPOConfig, train_low_level: bool = 
     """The jitted learner step `update(state, traj) -> (state, Diagnostics)`: merge the batch into
     the observation statistics, normalise, `epochs * minibatches` gradient steps on the networks
     and the duals (minibatches of whole unrolls, reshuffled each epoch), then the target copy every
-    `target_period` batches. Diagnostics are averaged over the gradient steps. With
+    `target_period` batches. Diagnostics are averaged over the gradient steps. For the first
+    `value_warmup` batches only the value heads move (the policy's and the duals' steps are zero). With
     `train_low_level=False` the low level and the statistics of its inputs stay as they are."""
     opt, dual_opt = make_optimizers(config, train_low_level)
     grad_fn = jax.grad(agent_loss, argnums=(0, 1), has_aux=True)
@@ -159,7 +160,7 @@ def make_update(networks: Networks, config: VMPOConfig, train_low_level: bool = 
         if LOW in gs.roles and not train_low_level
     )  # fmt: skip
 
-    def sgd_step(carry, minibatch: Trajectory, target_params: Params, imitation_weight):
+    def sgd_step(carry, minibatch: Trajectory, target_params: Params, imitation_weight, live):
         params, duals, opt_state, dual_opt_state = carry
         (g_params, g_duals), diag = grad_fn(
             params, duals, target_params, minibatch, networks, config, imitation_weight,
@@ -173,10 +174,10 @@ def make_update(networks: Networks, config: VMPOConfig, train_low_level: bool = 
                 train_low_level,
             )  # fmt: skip
             scale = jnp.where(ratio > config.kl_guard, jnp.sqrt(config.kl_guard / ratio), 1.0)
-            updates = {k: v if k == "value" else _scaled(v, scale) for k, v in updates.items()}
+        updates = {k: v if k == "value" else _scaled(v, scale * live) for k, v in updates.items()}
         params = optax.apply_updates(params, updates)
         dual_updates, dual_opt_state = dual_opt.update(g_duals, dual_opt_state, duals)
-        duals = optax.apply_updates(duals, dual_updates)
+        duals = optax.apply_updates(duals, _scaled(dual_updates, live))
         diag = diag._replace(grad_norm=optax.tree.norm(g_params), step_scale=scale)
         return (params, duals, opt_state, dual_opt_state), diag
 
@@ -190,8 +191,9 @@ def make_update(networks: Networks, config: VMPOConfig, train_low_level: bool = 
         )
         carry = (state.params, state.duals, state.opt_state, state.dual_opt_state)
         w = config.imitation_weight_at(state.step)
+        live = jnp.where(state.step < config.value_warmup, 0.0, 1.0)  # 0: the value warms up
         if config.epochs * config.minibatches == 1:
-            carry, diag = sgd_step(carry, traj, state.target_params, w)
+            carry, diag = sgd_step(carry, traj, state.target_params, w, live)
         else:
             # The shuffle is a function of the step count: same seed, same run.
             key = jax.random.fold_in(jax.random.key(0), state.step)
@@ -199,7 +201,7 @@ def make_update(networks: Networks, config: VMPOConfig, train_low_level: bool = 
             idx = _minibatch_indices(key, rows, config.epochs, config.minibatches)
 
             def body(c, i):
-                return sgd_step(c, take_envs(traj, i, spec.names), state.target_params, w)
+                return sgd_step(c, take_envs(traj, i, spec.names), state.target_params, w, live)
 
             carry, diags = jax.lax.scan(body, carry, idx)
             diag = jax.tree_util.tree_map(lambda x: jnp.mean(x, axis=0), diags)

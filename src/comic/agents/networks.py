@@ -45,6 +45,7 @@ from comic.agents.modules import (
     LowLevelMLP,
     LowLevelProduct,
     ValueNet,
+    _softplus_inverse,
 )
 from comic.agents.spec import AgentSpec, Obs
 from comic.errors import OptionError, require_finite
@@ -299,6 +300,28 @@ def make_networks(config: NetworkConfig, spec: AgentSpec) -> Networks:
         else:
             low = LowLevelProduct(torso, head, ww, c, a, std, min_std, config.min_product_weight)
     return Networks(config, spec, high, low, values, lstm_size, widths)
+
+
+def with_action_std(params: Params, config: NetworkConfig, std: float) -> Params:
+    """`params` with the low level's action std `std` in every state and component: the std half
+    of each action head's output layer (`GaussianHead`, the last axis [mean | std]) given zero
+    weights and the bias that softplus(bias + offset) + min_action_std = std; the mean untouched
+    (except a product's, which weighs its factors by their stds)."""
+    offset = _softplus_inverse(config.init_action_std - config.min_action_std)
+    bias = _softplus_inverse(std - config.min_action_std) - offset
+
+    def reset(tree: Any, in_head: bool = False) -> Any:
+        if not isinstance(tree, dict):
+            return tree
+        if in_head and set(tree) == {"kernel", "bias"}:
+            a = tree["bias"].shape[-1] // 2
+            return {
+                "kernel": jnp.asarray(tree["kernel"]).at[..., a:].set(0.0),
+                "bias": jnp.asarray(tree["bias"]).at[..., a:].set(bias),
+            }
+        return {k: reset(v, in_head or k.startswith("GaussianHead")) for k, v in tree.items()}
+
+    return {**params, "low_level": reset(params["low_level"])}
 
 
 def param_counts(params: Params) -> dict[str, int]:

@@ -71,7 +71,7 @@ from comic.agents.metrics import (
     window_from,
     window_row,
 )
-from comic.agents.networks import Networks, Params, param_counts
+from comic.agents.networks import Networks, Params, param_counts, with_action_std
 from comic.agents.runs import (
     PRETRAINED,
     SHIPPED_DIR,
@@ -162,6 +162,8 @@ def _fresh_state(config: TrainConfig, fns: AgentFunctions) -> TrainState:
     networks = fns.networks
     if config.init_from is not None:
         params, stats = load_policy(config, networks)
+        if config.reset_action_std is not None:
+            params = with_action_std(params, networks.config, config.reset_action_std)
         return init_train_state(
             networks, config.vmpo, key, config.train_low_level, params=params, obs_stats=stats
         )

@@ -124,6 +124,10 @@ class VMPOConfig:
     """Learner steps over which the imitation weight decays linearly to 0, leaving the reward to
     improve on the teacher (0: it never decays; a decay over 10,000 steps lost ground as the
     policy left the teacher). 10,000 steps of [8, 64] batches are 5.1M environment steps."""
+    value_warmup: int = 0
+    """Learner steps at the start that train the value heads alone, the policy and the duals
+    held: for a run started from a distilled policy (`--init-from`), whose value has never been
+    trained, so that its first policy steps do not follow the advantages of a random value."""
 
     def __post_init__(self) -> None:
         require_finite(self)
@@ -160,8 +164,9 @@ class VMPOConfig:
                 raise OptionError(name, getattr(self, name), "must be >= 1")
         if self.value_learning_rate is not None and not self.value_learning_rate > 0:
             raise OptionError("value_learning_rate", self.value_learning_rate, "must be > 0")
-        if self.imitation_updates < 0:
-            raise OptionError("imitation_updates", self.imitation_updates, "must be >= 0")
+        for name in ("imitation_updates", "value_warmup"):
+            if getattr(self, name) < 0:
+                raise OptionError(name, getattr(self, name), "must be >= 0")
 
     def imitation_weight_at(self, step: chex.Array) -> chex.Array:
         """The imitation weight after `step` learner steps (linear decay, see `imitation_updates`)."""

@@ -1,0 +1,87 @@
+"""How a fine-tuning run starts from a distilled policy: `--value-warmup N` trains the value
+heads alone for N learner steps (the policy and the duals bit-identical meanwhile), and
+`--reset-action-std S` gives the loaded low level the action std S everywhere, its mean kept."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from comic.agents import actor as ac
+from comic.agents import networks as nw
+from comic.agents.distributions import Mixture
+from comic.agents.learner import init_train_state, make_update
+from comic.agents.spec import init_obs_stats, spec_from_task
+from comic.agents.vmpo import VMPOConfig
+from comic.errors import OptionError
+from comic.tasks.toy import ToyTrackingTask
+from tests.agents.test_networks import TINY
+
+
+def _same(a, b) -> bool:
+    leaves = zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True)
+    return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in leaves)
+
+
+def test_the_value_warms_up_alone_then_the_policy_moves():
+    task = ToyTrackingTask(16)
+    nets = nw.make_networks(nw.NetworkConfig(width=32, latent_size=4), spec_from_task(task))
+    actor = ac.Actor(nets, task)
+    params = nets.init(jax.random.key(0))
+    traj, _, _ = actor.unroll(params, init_obs_stats(nets.spec), actor.initial_state(0), 16)
+    config = VMPOConfig(value_warmup=2, target_period=100)
+    state = init_train_state(nets, config, jax.random.key(0), params=params)
+    update = make_update(nets, config)
+    start = state
+    for _ in range(2):
+        state, diag = update(state, traj)
+    policy = lambda p: {k: v for k, v in p.items() if k != "value"}  # noqa: E731
+    assert _same(policy(state.params), policy(start.params))
+    assert _same(state.duals, start.duals)
+    assert not _same(state.params["value"], start.params["value"])
+    assert float(diag.step_scale) > 0  # the guard saw a zero policy step: nothing to scale
+    state, _ = update(state, traj)  # the third step: the policy learns as without a warm-up
+    assert not _same(policy(state.params), policy(start.params))
+    assert not _same(state.duals, start.duals)
+    with pytest.raises(OptionError, match="value_warmup"):
+        VMPOConfig(value_warmup=-1)
+
+
+@pytest.mark.parametrize("arch", ["mlp", "lstm", "mixture"])
+def test_a_reset_action_std_keeps_the_mean(arch):
+    config = nw.NetworkConfig(architecture=arch, width=16, latent_size=4)
+    nets = nw.make_networks(config, TINY)
+    params = nets.init(jax.random.PRNGKey(0))
+    x = jax.random.normal(jax.random.PRNGKey(1), (5, 3))
+    z = jax.random.normal(jax.random.PRNGKey(2), (5, 4))
+    before, _ = nets.low_level_step(params, x, z, nets.initial_carry(5))
+    reset = nw.with_action_std(params, config, 0.07)
+    after, _ = nets.low_level_step(reset, x, z, nets.initial_carry(5))
+    if isinstance(after, Mixture):
+        np.testing.assert_allclose(after.stds, 0.07, rtol=1e-5)
+        np.testing.assert_array_equal(after.means, before.means)
+        np.testing.assert_array_equal(after.logits, before.logits)
+    else:
+        np.testing.assert_array_equal(after.mean, before.mean)
+        np.testing.assert_allclose(after.std, 0.07, rtol=1e-5)
+        assert not np.allclose(after.std, before.std, rtol=0.05)
+    assert _same(reset["high_level"], params["high_level"])
+    assert jnp.all(jnp.isfinite(jnp.asarray(jax.tree_util.tree_leaves(reset["low_level"])[0])))
+
+
+@pytest.mark.parametrize(
+    ("arch", "init_from", "std", "says"),
+    [
+        ("mlp", None, 0.1, "resets a loaded policy: give --init-from"),
+        ("product", "run", 0.1, "the product low level's mean weighs its factors"),
+        ("mlp", "run", 0.001, "must be above the network's min_action_std"),
+    ],
+)
+def test_a_reset_action_std_is_refused_where_it_cannot_hold(tmp_path, arch, init_from, std, says):
+    from tests.agents.test_train import _config
+
+    with pytest.raises(OptionError, match=says):
+        _config(tmp_path, arch=arch, init_from=init_from, reset_action_std=std)
+    assert _config(tmp_path, init_from="run", reset_action_std=0.1).reset_action_std == 0.1
