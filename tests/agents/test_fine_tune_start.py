@@ -1,6 +1,7 @@
 """How a fine-tuning run starts from a distilled policy: `--value-warmup N` trains the value
-heads alone for N learner steps (the policy and the duals bit-identical meanwhile), and
-`--reset-action-std S` gives the loaded low level the action std S everywhere, its mean kept."""
+heads alone for N learner steps (the policy and the duals bit-identical meanwhile),
+`--hold-obs-stats` keeps the observation statistics it starts with, and `--reset-action-std S`
+gives the loaded low level the action std S everywhere, its mean kept."""
 
 from __future__ import annotations
 
@@ -45,6 +46,12 @@ def test_the_value_warms_up_alone_then_the_policy_moves():
     state, _ = update(state, traj)  # the third step: the policy learns as without a warm-up
     assert not _same(policy(state.params), policy(start.params))
     assert not _same(state.duals, start.duals)
+    assert not _same(state.obs_stats, start.obs_stats)  # updated from every batch by default
+    held = VMPOConfig(hold_obs_stats=True, target_period=100)
+    state = init_train_state(nets, held, jax.random.key(0), params=params)
+    state, _ = make_update(nets, held)(state, traj)
+    assert _same(state.obs_stats, start.obs_stats)
+    assert not _same(policy(state.params), policy(start.params))
     with pytest.raises(OptionError, match="value_warmup"):
         VMPOConfig(value_warmup=-1)
 

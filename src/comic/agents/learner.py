@@ -150,7 +150,8 @@ def make_update(networks: Networks, config: VMPOConfig, train_low_level: bool = 
     the observation statistics, normalise, `epochs * minibatches` gradient steps on the networks
     and the duals (minibatches of whole unrolls, reshuffled each epoch), then the target copy every
     `target_period` batches. Diagnostics are averaged over the gradient steps. For the first
-    `value_warmup` batches only the value heads move (the policy's and the duals' steps are zero). With
+    `value_warmup` batches only the value heads move (the policy's and the duals' steps are zero);
+    with `hold_obs_stats` the observation statistics stay as they are. With
     `train_low_level=False` the low level and the statistics of its inputs stay as they are."""
     opt, dual_opt = make_optimizers(config, train_low_level)
     grad_fn = jax.grad(agent_loss, argnums=(0, 1), has_aux=True)
@@ -183,7 +184,7 @@ def make_update(networks: Networks, config: VMPOConfig, train_low_level: bool = 
 
     def update(state: TrainState, traj: Trajectory) -> tuple[TrainState, Diagnostics]:
         obs_stats = state.obs_stats
-        if networks.config.normalize_observations:
+        if networks.config.normalize_observations and not config.hold_obs_stats:
             obs_stats = update_obs_stats(obs_stats, traj.obs, spec, frozen_stats)
         traj = traj._replace(
             obs=normalize_obs(traj.obs, obs_stats, spec),

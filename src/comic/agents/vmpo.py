@@ -124,6 +124,12 @@ class VMPOConfig:
     """Learner steps over which the imitation weight decays linearly to 0, leaving the reward to
     improve on the teacher (0: it never decays; a decay over 10,000 steps lost ground as the
     policy left the teacher). 10,000 steps of [8, 64] batches are 5.1M environment steps."""
+    hold_obs_stats: bool = False
+    """Keep the observation statistics as the run starts with them: for a run started from a
+    distilled policy (`--init-from`), which is then the same function of the raw observations
+    throughout; updated, the RL's states outweigh the distillation's within a few hundred
+    thousand env steps, and that alone took the distilled skills from 0.765 to 0.710 of the 17
+    clips (BENCHMARKS.md, "Fine-tuning by RL")."""
     value_warmup: int = 0
     """Learner steps at the start that train the value heads alone, the policy and the duals
     held: for a run started from a distilled policy (`--init-from`), whose value has never been
