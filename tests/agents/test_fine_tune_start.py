@@ -75,7 +75,9 @@ def test_a_reset_action_std_keeps_the_mean(arch):
         np.testing.assert_allclose(after.std, 0.07, rtol=1e-5)
         assert not np.allclose(after.std, before.std, rtol=0.05)
     assert _same(reset["high_level"], params["high_level"])
-    assert jnp.all(jnp.isfinite(jnp.asarray(jax.tree_util.tree_leaves(reset["low_level"])[0])))
+    assert all(
+        bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(reset["low_level"])
+    )
 
 
 @pytest.mark.parametrize(
