@@ -1,7 +1,8 @@
-"""How a fine-tuning run starts from a distilled policy: `--value-warmup N` trains the value
-heads alone for N learner steps (the policy and the duals bit-identical meanwhile),
-`--hold-obs-stats` keeps the observation statistics it starts with, and `--reset-action-std S`
-gives the loaded low level the action std S everywhere, its mean kept."""
+"""How a fine-tuning run starts from a distilled policy and stays near it: `--value-warmup N`
+trains the value heads alone for N learner steps (the policy and the duals bit-identical
+meanwhile), `--hold-obs-stats` keeps the observation statistics it starts with,
+`--reset-action-std S` gives the loaded low level the action std S everywhere, its mean kept, and
+`--anchor-weight W` pulls the policy's mode toward the loaded policy's."""
 
 from __future__ import annotations
 
@@ -26,12 +27,17 @@ def _same(a, b) -> bool:
     return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in leaves)
 
 
-def test_the_value_warms_up_alone_then_the_policy_moves():
+def _toy_batch():
     task = ToyTrackingTask(16)
     nets = nw.make_networks(nw.NetworkConfig(width=32, latent_size=4), spec_from_task(task))
     actor = ac.Actor(nets, task)
     params = nets.init(jax.random.key(0))
     traj, _, _ = actor.unroll(params, init_obs_stats(nets.spec), actor.initial_state(0), 16)
+    return nets, params, traj, task.action_size
+
+
+def test_the_value_warms_up_alone_then_the_policy_moves():
+    nets, params, traj, _ = _toy_batch()
     config = VMPOConfig(value_warmup=2, target_period=100)
     state = init_train_state(nets, config, jax.random.key(0), params=params)
     update = make_update(nets, config)
@@ -94,3 +100,85 @@ def test_a_reset_action_std_is_refused_where_it_cannot_hold(tmp_path, arch, init
     with pytest.raises(OptionError, match=says):
         _config(tmp_path, arch=arch, init_from=init_from, reset_action_std=std)
     assert _config(tmp_path, init_from="run", reset_action_std=0.1).reset_action_std == 0.1
+
+
+def _constant_mode(params, value: float):
+    """`params` whose low level's mode is `value` for every action in every state: the mean half
+    of the action head's layer zero weights and bias atanh(value) (the mean is tanh of it)."""
+
+    def reset(tree, in_head=False):
+        if not isinstance(tree, dict):
+            return tree
+        if in_head and set(tree) == {"kernel", "bias"}:
+            a = tree["bias"].shape[-1] // 2
+            return {
+                "kernel": jnp.asarray(tree["kernel"]).at[..., :a].set(0.0),
+                "bias": jnp.asarray(tree["bias"]).at[..., :a].set(np.arctanh(value)),
+            }
+        return {k: reset(v, in_head or k.startswith("GaussianHead")) for k, v in tree.items()}
+
+    return {**params, "low_level": reset(params["low_level"])}
+
+
+def test_the_anchor_loss_is_the_squared_distance_of_the_modes():
+    nets, params, traj, actions = _toy_batch()
+    config = VMPOConfig(anchor_weight=1.0, target_period=100)
+    online, anchor = _constant_mode(params, 0.3), _constant_mode(params, -0.2)
+    state = init_train_state(nets, config, jax.random.key(0), params=online)
+    update = make_update(nets, config)
+    _, diag = update(state, traj, anchor)  # diagnostics of the parameters before the step
+    np.testing.assert_allclose(float(diag.anchor_loss), actions * 0.5**2, rtol=1e-5)
+    _, diag = update(state, traj, online)
+    assert float(diag.anchor_loss) == 0.0
+    _, diag = update(state, traj)
+    assert np.isnan(float(diag.anchor_loss))  # no anchor, no figure
+
+
+def test_the_anchor_holds_the_policy_near_where_it_started():
+    nets, params, traj, _ = _toy_batch()
+    distances = {}
+    for weight in (0.0, 100.0):
+        config = VMPOConfig(anchor_weight=weight, target_period=5, learning_rate=3e-3)
+        state = init_train_state(nets, config, jax.random.key(0), params=params)
+        update = make_update(nets, config)
+        for _ in range(20):
+            state, diag = update(state, traj, params)
+        distances[weight] = float(update(state, traj, params)[1].anchor_loss)
+    assert distances[0.0] > 0
+    assert distances[100.0] < 0.5 * distances[0.0]
+
+
+def test_an_anchor_needs_a_policy_to_start_from(tmp_path):
+    from tests.agents.test_train import _config
+
+    with pytest.raises(OptionError, match="anchor_weight.*give --init-from"):
+        _config(tmp_path, vmpo=VMPOConfig(anchor_weight=1.0))
+    with pytest.raises(OptionError, match="anchor_weight"):
+        VMPOConfig(anchor_weight=-1.0)
+    assert (
+        _config(tmp_path, init_from="run", vmpo=VMPOConfig(anchor_weight=1.0)).vmpo.anchor_weight
+        == 1.0
+    )
+
+
+def test_an_anchored_run_logs_its_pull_and_resumes_exactly(tmp_path):
+    import csv
+
+    from comic.agents import checkpoints as ckpt
+    from comic.agents import train as tr
+    from tests.agents.test_train import _config
+
+    tr.train(_config(tmp_path, "base", total_steps=2 * 64))
+    anchored = lambda name, steps: _config(  # noqa: E731
+        tmp_path, name, total_steps=steps, init_from=str(tmp_path / "base"),
+        vmpo=VMPOConfig(anchor_weight=10.0, target_period=5),
+    )  # fmt: skip
+    tr.train(anchored("full", 6 * 64))
+    tr.train(anchored("part", 2 * 64))
+    tr.train(anchored("part", 6 * 64), resume=True)
+    rows = list(csv.DictReader(open(tmp_path / "full" / "metrics.csv")))
+    pulls = [float(r["learner/anchor_loss"]) for r in rows]
+    assert len(pulls) >= 2 and all(np.isfinite(pulls)) and max(pulls) > 0
+    params = [ckpt.load_checkpoint(ckpt.latest_checkpoint(tmp_path / d))["train_state"].params
+              for d in ("full", "part")]  # fmt: skip
+    jax.tree_util.tree_map(np.testing.assert_array_equal, *params)

@@ -151,7 +151,8 @@ def make_update(networks: Networks, config: VMPOConfig, train_low_level: bool = 
     and the duals (minibatches of whole unrolls, reshuffled each epoch), then the target copy every
     `target_period` batches. Diagnostics are averaged over the gradient steps. For the first
     `value_warmup` batches only the value heads move (the policy's and the duals' steps are zero);
-    with `hold_obs_stats` the observation statistics stay as they are. With
+    with `hold_obs_stats` the observation statistics stay as they are. `anchor` (the parameters
+    of the policy the run started from) adds `anchor_weight` * the anchor loss. With
     `train_low_level=False` the low level and the statistics of its inputs stay as they are."""
     opt, dual_opt = make_optimizers(config, train_low_level)
     grad_fn = jax.grad(agent_loss, argnums=(0, 1), has_aux=True)
@@ -161,11 +162,12 @@ def make_update(networks: Networks, config: VMPOConfig, train_low_level: bool = 
         if LOW in gs.roles and not train_low_level
     )  # fmt: skip
 
-    def sgd_step(carry, minibatch: Trajectory, target_params: Params, imitation_weight, live):
+    def sgd_step(carry, minibatch: Trajectory, target_params: Params, pulls, live):
         params, duals, opt_state, dual_opt_state = carry
+        imitation_weight, anchor = pulls
         (g_params, g_duals), diag = grad_fn(
             params, duals, target_params, minibatch, networks, config, imitation_weight,
-            train_low_level,
+            train_low_level, anchor,
         )  # fmt: skip
         updates, opt_state = opt.update(g_params, opt_state, params)
         scale = jnp.ones(())
@@ -182,7 +184,9 @@ def make_update(networks: Networks, config: VMPOConfig, train_low_level: bool = 
         diag = diag._replace(grad_norm=optax.tree.norm(g_params), step_scale=scale)
         return (params, duals, opt_state, dual_opt_state), diag
 
-    def update(state: TrainState, traj: Trajectory) -> tuple[TrainState, Diagnostics]:
+    def update(
+        state: TrainState, traj: Trajectory, anchor: Params | None = None
+    ) -> tuple[TrainState, Diagnostics]:
         obs_stats = state.obs_stats
         if networks.config.normalize_observations and not config.hold_obs_stats:
             obs_stats = update_obs_stats(obs_stats, traj.obs, spec, frozen_stats)
@@ -191,10 +195,10 @@ def make_update(networks: Networks, config: VMPOConfig, train_low_level: bool = 
             next_obs=normalize_obs(traj.next_obs, obs_stats, spec),
         )
         carry = (state.params, state.duals, state.opt_state, state.dual_opt_state)
-        w = config.imitation_weight_at(state.step)
+        pulls = (config.imitation_weight_at(state.step), anchor)
         live = jnp.where(state.step < config.value_warmup, 0.0, 1.0)  # 0: the value warms up
         if config.epochs * config.minibatches == 1:
-            carry, diag = sgd_step(carry, traj, state.target_params, w, live)
+            carry, diag = sgd_step(carry, traj, state.target_params, pulls, live)
         else:
             # The shuffle is a function of the step count: same seed, same run.
             key = jax.random.fold_in(jax.random.key(0), state.step)
@@ -202,7 +206,7 @@ def make_update(networks: Networks, config: VMPOConfig, train_low_level: bool = 
             idx = _minibatch_indices(key, rows, config.epochs, config.minibatches)
 
             def body(c, i):
-                return sgd_step(c, take_envs(traj, i, spec.names), state.target_params, w, live)
+                return sgd_step(c, take_envs(traj, i, spec.names), state.target_params, pulls, live)
 
             carry, diags = jax.lax.scan(body, carry, idx)
             diag = jax.tree_util.tree_map(lambda x: jnp.mean(x, axis=0), diags)

@@ -414,6 +414,9 @@ class _Loop:
         self.best = best_so_far(self.run_dir)
         self.elapsed0 = progress.wall_s
         self.start = time.perf_counter()
+        # the policy the anchor loss pulls toward, read again from --init-from on --resume
+        anchor = config.vmpo.anchor_weight > 0
+        self.anchor = load_policy(config, fns.networks)[0] if anchor else None
 
     def eval_keys(self) -> list[str]:
         """The evaluation figures logged (under 'eval/'): headline, per reward term, and the
@@ -507,7 +510,7 @@ class _Loop:
         traj, stats, figures = self.actors.next(self.state, p.updates)
         t0 = time.perf_counter()
         assert self.fns.update is not None
-        self.state, diag = self.fns.update(self.state, traj)
+        self.state, diag = self.fns.update(self.state, traj, self.anchor)
         diag = jax.device_get(diag)
         t_learn = time.perf_counter() - t0
         p.env_steps += config.steps_per_update

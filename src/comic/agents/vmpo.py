@@ -134,6 +134,13 @@ class VMPOConfig:
     """Learner steps at the start that train the value heads alone, the policy and the duals
     held: for a run started from a distilled policy (`--init-from`), whose value has never been
     trained, so that its first policy steps do not follow the advantages of a random value."""
+    anchor_weight: float = 0.0
+    """Weight of the anchor loss (with `--init-from`; 0: none): the squared distance (summed over
+    actions) of the policy's mode to the mode of the policy the run started from, on the same
+    states and with z rebuilt from the same noise under each one's high level. Unlike the KL
+    bounds, which hold each step near the target network and so let the policy drift step by
+    step, the anchor pulls toward one fixed policy (the distilled skills) on every state RL
+    visits, so that fine-tuning improves on it without forgetting it."""
 
     def __post_init__(self) -> None:
         require_finite(self)
@@ -162,6 +169,7 @@ class VMPOConfig:
             "value_loss_weight",
             "imitation_weight",
             "min_alpha",
+            "anchor_weight",
         ):
             if getattr(self, name) < 0:
                 raise OptionError(name, getattr(self, name), "must be >= 0")
@@ -237,6 +245,8 @@ class Diagnostics(NamedTuple):
     product_kl: chex.Array
     imitation_loss: chex.Array
     """Squared distance of the policy's mode to the reference action (NaN without a teacher)."""
+    anchor_loss: chex.Array
+    """Squared distance of the policy's mode to the anchor policy's (NaN without an anchor)."""
     temperature: chex.Array
     alpha_mean: chex.Array
     alpha_cov: chex.Array
@@ -332,6 +342,18 @@ class _PolicyParts(NamedTuple):
     target_dist: dists.Distribution | None
 
 
+def _latents(posteriors: list[dists.Gaussian], traj: Trajectory) -> chex.Array:
+    """[T, B, D] z = mu + sigma * eps of each task's posterior, eps the noise the actor drew."""
+    rows = [p.mean.shape[1] for p in posteriors]
+    noise = split_rows(traj.latent_noise, rows, axis=1)
+    return concat_rows([g.mean + g.std * e for g, e in zip(posteriors, noise, strict=True)], 1)
+
+
+def _low_inputs(traj: Trajectory, networks: Networks) -> dict[str, chex.Array]:
+    """The low level's inputs of every task's rows, [T, B, ...]."""
+    return concat_rows([networks.inputs(n, LOW, traj.obs[n]) for n in networks.spec.names], 1)
+
+
 def _policy(
     params: Params,
     target_params: Params,
@@ -354,12 +376,8 @@ def _policy(
             dist=None,
             target_dist=None,
         )
-    noise = split_rows(traj.latent_noise, rows, axis=1)
-    z, z_target = (
-        concat_rows([g[i].mean + g[i].std * e for g, e in zip(posteriors, noise, strict=True)], 1)
-        for i in (0, 1)
-    )
-    low = concat_rows([networks.inputs(n, LOW, traj.obs[n]) for n in names], 1)
+    z, z_target = (_latents([g[i] for g in posteriors], traj) for i in (0, 1))
+    low = _low_inputs(traj, networks)
     dist = networks.low_level_unroll(params, low, z, traj.first, traj.carry)
     target_dist = jax.lax.stop_gradient(
         networks.low_level_unroll(target_params, low, z_target, traj.first, traj.carry)
@@ -412,11 +430,13 @@ def agent_loss(
     config: VMPOConfig,
     imitation_weight: chex.Array | float = 0.0,
     train_low_level: bool = True,
+    anchor_params: Params | None = None,
 ) -> tuple[chex.Array, Diagnostics]:
     """Total loss of one unroll, summed over the batch's tasks: each task's V-MPO policy loss (its
     own E-step and multipliers) + value loss + beta-KL of its high level; the product KL
     regulariser of the low level; imitation_weight * the imitation loss where a task observes
-    'reference_action'. `traj` holds observations already normalised (`normalize_obs`).
+    'reference_action'; with `anchor_params`, `config.anchor_weight` * the anchor loss. `traj`
+    holds observations already normalised (`normalize_obs`).
 
     `train_low_level=False` (a frozen low level): the policy V-MPO improves is the high level,
     whose action is z (`traj.latent`), and the low level is left out of the loss."""
@@ -454,9 +474,29 @@ def agent_loss(
         loss = loss + imitation_weight * imitation
     else:
         imitation = jnp.full((), jnp.nan)
+    anchor = jnp.full((), jnp.nan)
+    if anchor_params is not None and dist is not None:
+        anchor = _anchor(dist, anchor_params, traj, networks)
+        loss = loss + config.anchor_weight * anchor
     return loss, _diagnostics(
-        loss, names, parts, policy, duals, kls, product_kl, imitation, entropy, config.min_alpha
+        loss, names, parts, policy, duals, kls, product_kl, (imitation, anchor), entropy,
+        config.min_alpha,
+    )  # fmt: skip
+
+
+def _anchor(
+    dist: dists.Distribution, anchor_params: Params, traj: Trajectory, networks: Networks
+) -> chex.Array:
+    """The squared distance (summed over actions, averaged over the samples) of the policy's mode
+    to the anchor policy's on `traj`, z rebuilt from the actor's noise under the anchor's own
+    high level (`VMPOConfig.anchor_weight`)."""
+    posteriors = [networks.encode(anchor_params, n, traj.obs[n]) for n in networks.spec.names]
+    z = _latents(posteriors, traj)
+    anchor = networks.low_level_unroll(
+        anchor_params, _low_inputs(traj, networks), z, traj.first, traj.carry
     )
+    target = jax.lax.stop_gradient(dists.mode(anchor))
+    return jnp.mean(jnp.sum((dists.mode(dist) - target) ** 2, axis=-1))
 
 
 def _imitation(
@@ -480,7 +520,7 @@ def _diagnostics(
     duals: dict[str, Duals],
     kls: list[dists.DecoupledKL],
     product_kl: chex.Array,
-    imitation: chex.Array,
+    pulls: tuple[chex.Array, chex.Array],
     entropy: chex.Array,
     min_alpha: float,
 ) -> Diagnostics:
@@ -504,7 +544,8 @@ def _diagnostics(
         value_loss=per_task(lambda i: parts[i].value_loss),
         latent_kl=per_task(lambda i: parts[i].latent_kl),
         product_kl=product_kl,
-        imitation_loss=imitation,
+        imitation_loss=pulls[0],
+        anchor_loss=pulls[1],
         temperature=per_task(lambda i: pos[i].temperature),
         alpha_mean=per_task(lambda i: pos[i].alpha_mean),
         alpha_cov=per_task(lambda i: pos[i].alpha_cov),
