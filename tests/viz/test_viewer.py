@@ -161,8 +161,12 @@ def test_comic_view_serves_until_ctrl_c(clips_dir, lib2020):
     import subprocess
     import sys
 
+    # Ctrl-C as a terminal gives it, even where the tests run with SIGINT ignored (nohup, `&`):
+    # a process started so keeps ignoring it, and Python then installs no handler of its own
+    ctrl_c = "import runpy, signal; signal.signal(signal.SIGINT, signal.default_int_handler); "
+    ctrl_c += "runpy.run_module('comic.cli', run_name='__main__')"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "comic.cli", "view", lib2020.names[0], "--data", str(clips_dir),
+        [sys.executable, "-c", ctrl_c, "view", lib2020.names[0], "--data", str(clips_dir),
          "--port", "0"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
