@@ -103,21 +103,9 @@ def test_a_reset_action_std_is_refused_where_it_cannot_hold(tmp_path, arch, init
 
 
 def _constant_mode(params, value: float):
-    """`params` whose low level's mode is `value` for every action in every state: the mean half
-    of the action head's layer zero weights and bias atanh(value) (the mean is tanh of it)."""
-
-    def reset(tree, in_head=False):
-        if not isinstance(tree, dict):
-            return tree
-        if in_head and set(tree) == {"kernel", "bias"}:
-            a = tree["bias"].shape[-1] // 2
-            return {
-                "kernel": jnp.asarray(tree["kernel"]).at[..., :a].set(0.0),
-                "bias": jnp.asarray(tree["bias"]).at[..., :a].set(np.arctanh(value)),
-            }
-        return {k: reset(v, in_head or k.startswith("GaussianHead")) for k, v in tree.items()}
-
-    return {**params, "low_level": reset(params["low_level"])}
+    """`params` whose low level's mode is `value` for every action in every state (the mean is
+    tanh of the head's mean half, made constant atanh(value))."""
+    return nw.with_constant_head_half(params, "mean", float(np.arctanh(value)))
 
 
 def test_the_anchor_loss_is_the_squared_distance_of_the_modes():

@@ -304,20 +304,28 @@ def make_networks(config: NetworkConfig, spec: AgentSpec) -> Networks:
 
 def with_action_std(params: Params, config: NetworkConfig, std: float) -> Params:
     """`params` with the low level's action std `std` in every state and component: the std half
-    of each action head's output layer (`GaussianHead`, the last axis [mean | std]) given zero
-    weights and the bias that softplus(bias + offset) + min_action_std = std; the mean untouched
-    (except a product's, which weighs its factors by their stds)."""
+    of each action head's output layer given zero weights and the bias that softplus(bias +
+    offset) + min_action_std = std; the mean untouched (except a product's, which weighs its
+    factors by their stds)."""
     offset = _softplus_inverse(config.init_action_std - config.min_action_std)
     bias = _softplus_inverse(std - config.min_action_std) - offset
+    return with_constant_head_half(params, "std", bias)
+
+
+def with_constant_head_half(params: Params, half: Literal["mean", "std"], bias: float) -> Params:
+    """`params` with one half ('mean' or 'std') of each low-level action head's output layer
+    (`GaussianHead`, the last axis [mean | std]) given zero weights and the bias `bias`, so that
+    half of the head's output is the same in every state; the other half untouched."""
 
     def reset(tree: Any, in_head: bool = False) -> Any:
         if not isinstance(tree, dict):
             return tree
         if in_head and set(tree) == {"kernel", "bias"}:
             a = tree["bias"].shape[-1] // 2
+            part = slice(a, None) if half == "std" else slice(None, a)
             return {
-                "kernel": jnp.asarray(tree["kernel"]).at[..., a:].set(0.0),
-                "bias": jnp.asarray(tree["bias"]).at[..., a:].set(bias),
+                "kernel": jnp.asarray(tree["kernel"]).at[..., part].set(0.0),
+                "bias": jnp.asarray(tree["bias"]).at[..., part].set(bias),
             }
         return {k: reset(v, in_head or k.startswith("GaussianHead")) for k, v in tree.items()}
 
