@@ -41,11 +41,20 @@ def test_the_headline_has_a_line_for_the_clips_and_one_for_the_loops():
     assert headlines({"reward_per_step": 0.3, "clip/normalised_episode_length": 0.5}) == []
 
 
+def test_the_headline_gives_the_upright_fraction_where_the_evaluation_counted_it():
+    upright = FIGURES | {"clip/group/clips/upright": 0.8123, "clip/group/loops/upright": 0.0712}
+    assert headlines(upright) == [
+        "15 clips: tracked 0.853, upright 0.812, reward per step 0.378",
+        "2 loops: tracked 0.101, upright 0.071, reward per step 0.283",
+    ]
+
+
 def test_a_group_counts_its_episodes_as_the_whole_evaluation_counts_all():
     """Its tracked fraction is the mean over its episodes, its reward per step over their steps."""
     episodes = Episodes(
         length=np.array([10.0, 30.0, 20.0]),
         normalised_length=np.array([1.0, 0.5, 0.25]),
+        normalised_upright=np.array([1.0, 0.25, 0.25]),
         reward_sum=np.array([5.0, 3.0, 2.0]),
         term_sums={"a": np.array([1.0, 2.0, 3.0])},
         body_pos_error_sum=np.array([0.1, 0.2, 0.3]),
@@ -53,6 +62,8 @@ def test_a_group_counts_its_episodes_as_the_whole_evaluation_counts_all():
     )
     part = episodes.subset((0, 2)).figures()
     assert part["normalised_episode_length"] == pytest.approx(0.625)
+    assert part["normalised_upright_length"] == pytest.approx(0.625)
+    assert episodes.figures()["normalised_upright_length"] == pytest.approx(0.5)
     assert part["reward_per_step"] == pytest.approx(7.0 / 30.0)
     assert part["reward/a"] == pytest.approx(4.0 / 30.0) and part["episodes"] == 1.0
     assert episodes.subset((0, 1, 2)).figures() == episodes.figures()

@@ -402,6 +402,7 @@ def test_episode_figures_by_hand():
     eps = ev.Episodes(
         length=np.array([2.0, 4.0]),
         normalised_length=np.array([0.5, 1.0]),
+        normalised_upright=np.array([0.25, 0.25]),
         reward_sum=np.array([1.0, 2.0]),
         term_sums={"a": np.array([0.6, 0.0])},
         body_pos_error_sum=np.array([0.02, 0.04]),
@@ -412,6 +413,7 @@ def test_episode_figures_by_hand():
             "reward_per_step": 0.5,
             "episode_length": 3.0,
             "normalised_episode_length": 0.75,
+            "normalised_upright_length": 0.25,
             "body_pos_error_cm": 1.0,
             "episodes": 1.0,
             "reward/a": 0.1,

@@ -12,6 +12,7 @@ import pytest
 from comic.errors import UserError
 from comic.experts import commands as cmd
 from comic.experts.planner import PlannerConfig
+from comic.mocap.data import open_library
 
 SEARCH = PlannerConfig(method="cem", horizon=2, commit=1, iterations=1, elites=2)
 
@@ -34,6 +35,9 @@ def test_plan_writes_and_resumes_an_expert_set(tmp_path, lib2020, monkeypatch, c
         assert figures == manifest["clips"][name]
         assert figures["reward_per_step"] == pytest.approx(float(np.mean(rewards)))
         assert figures["core_seconds_per_clip_second"] > 0
+        # the plan replayed: its steps before the root left the reference's height
+        replayed = cmd._replayed(open_library(config.data), name, offsets)
+        assert figures["upright"] == replayed.upright <= figures["tracked"] + 1e-9
         ro = cmd.read_rollouts(tmp_path / "set" / cmd.ROLLOUTS / f"{name}.npz")
         assert ro.label.shape == (3, figures["steps"], 56) and "proprio" in ro.obs
         np.testing.assert_allclose(ro.reward[0][ro.alive[0]], rewards, rtol=1e-5)
@@ -62,6 +66,7 @@ def test_plan_writes_and_resumes_an_expert_set(tmp_path, lib2020, monkeypatch, c
     shown = capsys.readouterr().out
     assert "2 of 2 clips" in shown and all(n in shown for n in lib2020.names)
     assert f"{manifest['clips'][first]['tracked']:.3f}" in shown
+    assert f"upright {manifest['mean']['upright']:.3f}" in shown
     # other options on the same set are refused, and nothing is written
     before = (tmp_path / "set" / cmd.MANIFEST).read_text()
     with pytest.raises(UserError, match="other options"):

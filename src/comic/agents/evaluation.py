@@ -17,17 +17,18 @@ from comic.agents.networks import Networks, Params
 from comic.agents.spec import ObsStats, flatten_obs
 from comic.errors import OptionError
 from comic.tasks import registry
+from comic.tasks.rewards import FALL_HEIGHT
 from comic.tasks.types import BatchedTask, obs_shapes
 
 EVAL_FIGURES = (
     "reward_per_step",
     "normalised_episode_length",
+    "normalised_upright_length",
     "episode_length",
     "body_pos_error_cm",
 )
 """The headline figures of an evaluation, also logged for a task's fixed evaluations under their
 prefix (tracking: 'clip/<figure>')."""
-
 Policy = Callable[[dict[str, np.ndarray], np.ndarray], np.ndarray]
 """`act(obs, first) -> action [B, A]`: flattened observation groups [B, size], first [B] (the
 observation starts an episode)."""
@@ -72,6 +73,10 @@ class Episodes:
     """[B] length over the longest the episode could have been (the task's
     info['max_episode_length'] at its end), at most 1; NaN if the task gives none or it did
     not end."""
+    normalised_upright: np.ndarray
+    """[B] as `normalised_length`, of the steps before the root first left the reference's
+    height by more than `FALL_HEIGHT` (info['root_height_error']; all the episode's if it never
+    did); NaN also if the task gives no such figure."""
     reward_sum: np.ndarray
     """[B] the episode's return (undiscounted reward)."""
     term_sums: dict[str, np.ndarray]
@@ -96,11 +101,15 @@ class Episodes:
         in cm) and over episodes (length, normalised length); see `evaluate_actions`."""
         n = max(float(self.length.sum()), 1.0)
         norm = self.normalised_length
+        upright = self.normalised_upright
         out = {
             "reward_per_step": float(self.reward_sum.sum()) / n,
             "episode_length": float(self.length.mean()),
             "normalised_episode_length": float(np.mean(norm))
             if not np.isnan(norm).all()
+            else math.nan,
+            "normalised_upright_length": float(np.mean(upright))
+            if not np.isnan(upright).all()
             else math.nan,
             "body_pos_error_cm": 100.0 * float(self.body_pos_error_sum.sum()) / n,
             "episodes": float(self.finished.sum()),
@@ -128,7 +137,8 @@ def run_episodes(task: BatchedTask, act: Policy, seed: int, max_steps: int = 100
     term_sums = {k: np.zeros(b) for k in task.reward_terms}
     err_sum = np.zeros(b)
     has_err = True
-    norm_len = np.full(b, np.nan)
+    upright, upright_length = np.ones(b, bool), np.zeros(b)
+    norm_len, norm_up = np.full(b, np.nan), np.full(b, np.nan)
     steps = 0
     while active.any() and steps < max_steps:
         action = act(flatten_obs(ts.obs, shapes), first)
@@ -138,6 +148,7 @@ def run_episodes(task: BatchedTask, act: Policy, seed: int, max_steps: int = 100
             if bound is not None:
                 bound = np.maximum(np.asarray(bound, np.float64)[broken], 1.0)
                 norm_len[broken] = np.minimum(length[broken] / bound, 1.0)
+                norm_up[broken] = np.minimum(upright_length[broken] / bound, 1.0)
             active &= ~broken
             action = np.where(broken[:, None], 0.0, np.reshape(action, (b, -1)))
         ts = task.step(np.clip(action, -1.0, 1.0))
@@ -147,17 +158,24 @@ def run_episodes(task: BatchedTask, act: Policy, seed: int, max_steps: int = 100
         for k, v in term_sums.items():
             v += np.where(active, ts.reward_terms[k], 0.0)
         has_err &= "body_pos_error" in ts.info
+        if "root_height_error" in ts.info:
+            upright &= ~(active & (np.asarray(ts.info["root_height_error"]) > FALL_HEIGHT))
+            upright_length += active & upright
+        else:
+            upright_length[:] = np.nan
         if has_err:
             err_sum += np.where(active, ts.info["body_pos_error"], 0.0)
         done = (np.asarray(ts.terminated) | np.asarray(ts.truncated)) & active
         if done.any() and "max_episode_length" in ts.info:
-            bound = np.asarray(ts.info["max_episode_length"], np.float64)
-            norm_len[done] = np.minimum(length[done] / np.maximum(bound[done], 1.0), 1.0)
+            bound = np.maximum(np.asarray(ts.info["max_episode_length"], np.float64)[done], 1.0)
+            norm_len[done] = np.minimum(length[done] / bound, 1.0)
+            norm_up[done] = np.minimum(upright_length[done] / bound, 1.0)
         active &= ~done
         first = np.asarray(ts.terminated) | np.asarray(ts.truncated)
     return Episodes(
         length=length,
         normalised_length=norm_len,
+        normalised_upright=norm_up,
         reward_sum=reward_sum,
         term_sums=term_sums,
         body_pos_error_sum=err_sum if has_err else np.full(b, np.nan),
@@ -172,8 +190,8 @@ def evaluate_actions(
 
     Returns the average reward per step, each reward term per step, the mean episode length, the
     episode length normalised by the longest the episode could have been (the task's
-    info['max_episode_length'] at its end; NaN if the task gives none), the mean body position
-    error in cm (info['body_pos_error'], metres; NaN if absent), over those episodes.
+    info['max_episode_length'] at its end; NaN if the task gives none), the part of it before the
+    body fell (`FALL_HEIGHT`) on the same scale, the mean body position error in cm (info['body_pos_error'], metres; NaN if absent), over those episodes.
     """
     return run_episodes(task, act, seed, max_steps).figures()
 
@@ -206,9 +224,9 @@ def evaluate_task(
 ) -> dict[str, float]:
     """`evaluate_policy` on `task`, and each fixed evaluation (whose episodes are fixed, so it takes
     no seed) with its headline figures added under its prefix; `per_env` adds each of its
-    environments' episodes: the fraction tracked and the reward per step ('<prefix><name>/tracked',
-    '<prefix><name>/reward_per_step'), and the same of its groups' episodes together, with their
-    number ('<prefix>group/<group>/tracked', '.../reward_per_step', '.../count')."""
+    environments' episodes: the fraction tracked, the fraction tracked upright and the reward per
+    step ('<prefix><name>/tracked', '.../upright', '.../reward_per_step'), and the same of its
+    groups' episodes together, with their number ('<prefix>group/<group>/tracked', '.../reward_per_step', '.../count')."""
     networks = fns.networks
     name = networks.spec.names[0] if name is None else name
     step = fns.act_mean_by_task[name]
@@ -222,10 +240,12 @@ def evaluate_task(
             for group, envs in ev.groups:
                 part = episodes.subset(envs).figures()
                 out[f"{ev.prefix}group/{group}/tracked"] = part["normalised_episode_length"]
+                out[f"{ev.prefix}group/{group}/upright"] = part["normalised_upright_length"]
                 out[f"{ev.prefix}group/{group}/reward_per_step"] = part["reward_per_step"]
                 out[f"{ev.prefix}group/{group}/count"] = float(len(envs))
             for i, env_name in enumerate(ev.names):
                 out[f"{ev.prefix}{env_name}/tracked"] = float(episodes.normalised_length[i])
+                out[f"{ev.prefix}{env_name}/upright"] = float(episodes.normalised_upright[i])
                 per_step = episodes.reward_sum[i] / max(episodes.length[i], 1.0)
                 out[f"{ev.prefix}{env_name}/reward_per_step"] = float(per_step)
     return out

@@ -215,10 +215,14 @@ def source_checkpoint(source: str, where: str, config: TrainConfig) -> dict[str,
     return run.checkpoint(file)
 
 
-def headline(label: str, tracked: float, reward_per_step: float) -> str:
+def headline(
+    label: str, tracked: float, reward_per_step: float, upright: float | None = None
+) -> str:
     """One line of whole-clip figures, as `comic eval`, `comic skills show` and the README give
-    them: '15 clips: tracked 0.853, reward per step 0.378'."""
-    return f"{label}: tracked {tracked:.3f}, reward per step {reward_per_step:.3f}"
+    them: '15 clips: tracked 0.853, reward per step 0.378', with ', upright 0.812' after the
+    tracked fraction where the evaluation counted it (`evaluation.FALL_HEIGHT`)."""
+    up = "" if upright is None or upright != upright else f", upright {upright:.3f}"
+    return f"{label}: tracked {tracked:.3f}{up}, reward per step {reward_per_step:.3f}"
 
 
 def headlines(figures: dict[str, float]) -> list[str]:
@@ -233,7 +237,8 @@ def headlines(figures: dict[str, float]) -> list[str]:
         n = int(figures[key])
         label = f"{head[:-1]} " * bool(head) + f"{n} {group if n != 1 else group[:-1]}"
         base = f"{head}clip/group/{group}/"
-        lines.append(headline(label, figures[f"{base}tracked"], figures[f"{base}reward_per_step"]))
+        lines.append(headline(label, figures[f"{base}tracked"], figures[f"{base}reward_per_step"],
+                              figures.get(f"{base}upright")))  # fmt: skip
     return lines
 
 

@@ -142,6 +142,7 @@ def _plan_one(config: PlanConfig, name: str) -> dict[str, Any]:
     clip_s = len(plan.rewards) * float(lib.dt)
     entry = {
         "tracked": plan.tracked,
+        "upright": _replayed(lib, name, plan.offsets).upright,
         "reward_per_step": plan.reward_per_step,
         "steps": len(plan.rewards),
         "retries": plan.retries,
@@ -266,6 +267,8 @@ def _write_manifest(out: Path, config: PlanConfig, names: list[str], done: dict)
         k: float(np.mean([f[k] for f in figures])) if figures else None
         for k in ("tracked", "reward_per_step", "core_seconds_per_clip_second")
     }
+    if figures and all("upright" in f for f in figures):  # sets planned before it have none
+        summary["upright"] = float(np.mean([f["upright"] for f in figures]))
     manifest = {
         **_identity(config),
         "clips": {n: done.get(n) for n in names},
@@ -320,7 +323,8 @@ def plan(config: OmitArgPrefixes[PlanConfig]) -> None:  # type: ignore[valid-typ
         done[name] = e
         _write_manifest(out, config, names, done)
         print(
-            f"  {name:28s} tracked {e['tracked']:.3f}  reward per step {e['reward_per_step']:.3f}"
+            f"  {name:28s} tracked {e['tracked']:.3f}  upright {e['upright']:.3f}  reward per "
+            f"step {e['reward_per_step']:.3f}"
             f"  retries {e['retries']:3d}  {e['core_seconds_per_clip_second']:.0f} core-s per "
             f"clip-s  ({len(done)}/{len(names)})",
             flush=True,
@@ -352,14 +356,15 @@ def _remake_rollouts(
     for name in names:
         with np.load(out / PLANS / f"{name}.npz") as f:
             offsets = f["offsets"]
-        done[name] = {**done[name], **_write_rollouts_of(config, lib, name, offsets)}
+        done[name] = {**done[name], **_write_rollouts_of(config, lib, name, offsets),
+                      "upright": _replayed(lib, name, offsets).upright}  # fmt: skip
         print(f"  {name:28s} rollouts tracked {done[name].get('rollouts_tracked', 0):.3f}")
 
 
 def show_set(directory: str, /) -> None:
     """Show what an expert set of `comic plan` holds: its data and search, and per clip the
-    expert's figures (fraction tracked, reward per step, retries, core-seconds per clip-second),
-    its rollouts (noisy rows' fraction tracked, labelled steps) and the size on disk.
+    expert's figures (fraction tracked, upright, reward per step, retries, core-seconds per
+    clip-second), its rollouts (noisy rows' fraction tracked, labelled steps) and the size on disk.
 
     Args:
         directory: The expert set (the --out of comic plan).
@@ -379,22 +384,33 @@ def show_set(directory: str, /) -> None:
         files = [out / PLANS / f"{name}.npz", out / ROLLOUTS / f"{name}.npz"]
         size = sum(f.stat().st_size for f in files if f.is_file()) / 1e6
         if e is None:
-            rows.append([name, "not planned", "", "", "", "", "", ""])
+            rows.append([name, "not planned", "", "", "", "", "", "", ""])
             continue
         rows.append([
-            name, f"{e['tracked']:.3f}", f"{e['reward_per_step']:.3f}", str(e["retries"]),
+            name, f"{e['tracked']:.3f}", f"{e.get('upright', float('nan')):.3f}",
+            f"{e['reward_per_step']:.3f}", str(e["retries"]),
             f"{e['core_seconds_per_clip_second']:.0f}",
             f"{e.get('rollouts_tracked', float('nan')):.3f}", str(e.get("rollout_steps", 0)),
             f"{size:.1f}",
         ])  # fmt: skip
-    header = ["clip", "tracked", "reward/step", "retries", "core-s/clip-s", "noisy tracked",
-              "labelled steps", "MB"]  # fmt: skip
+    header = ["clip", "tracked", "upright", "reward/step", "retries", "core-s/clip-s",
+              "noisy tracked", "labelled steps", "MB"]  # fmt: skip
     print(format_table(rows, header))
     if m["mean"]["tracked"] is not None:
+        up = f", upright {m['mean']['upright']:.3f}" if "upright" in m["mean"] else ""
         print(
-            f"mean over the planned clips: tracked {m['mean']['tracked']:.3f}, reward per step "
-            f"{m['mean']['reward_per_step']:.3f}"
+            f"mean over the planned clips: tracked {m['mean']['tracked']:.3f}{up}, reward per "
+            f"step {m['mean']['reward_per_step']:.3f}"
         )
+
+
+def _replayed(lib: Any, name: str, offsets: np.ndarray) -> Any:
+    """The episode of clip `name`'s plan (`offsets`) replayed from the clip's first frame
+    (`rollout_clip`)."""
+    from comic.tasks.tracking import TrackingConfig, TrackingTask, rollout_clip
+
+    task = TrackingTask(lib, TrackingConfig(num_envs=1, nthread=1, reference_action=True))
+    return rollout_clip(task, lib.index(name), _replay(offsets), len(offsets))
 
 
 def _replay(offsets: np.ndarray) -> Any:
@@ -436,6 +452,7 @@ def render_experts(
         print(
             f"{name}: the expert tracked {len(r.reward) / r.max_length:.2f} of the clip "
             f"({len(r.reward) * task.control_timestep:.1f} s; planned {figures['tracked']:.2f}), "
+            f"upright {r.upright:.2f}, "
             f"reward per step {r.reward.mean():.3f}; wrote {path} and {path.with_suffix('.png')}",
             flush=True,
         )

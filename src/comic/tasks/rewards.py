@@ -36,6 +36,13 @@ _AXISANGLE_TOL = 1e-10
 """Below this rotation angle an axis-angle is zero (dm_control's `transformations._TOL`)."""
 
 
+FALL_HEIGHT = 0.25
+"""Metres between the root's height and the reference's at which a body counts as fallen: the
+upright figure of an evaluation (`comic.agents.evaluation`) is the part of each episode before
+it first does (a body on the floor can keep the tracking error, a mean over joints and bodies,
+under its threshold for seconds)."""
+
+
 def quat_diff(source: np.ndarray, target: np.ndarray) -> np.ndarray:
     """[..., 4] rotation from `source` to `target`: conj(source) * target."""
     return quat_mul(quat_conj(source), target)

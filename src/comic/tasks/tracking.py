@@ -33,6 +33,7 @@ from comic.tasks.expert_plans import ExpertPath
 from comic.tasks.reference import (
     Reference,
     reference_observables,
+    root_height_error,
     teacher_actions,
     tracking_terms,
 )
@@ -146,9 +147,11 @@ class TrackingTask(WalkerTask):
     """B environments of multi-clip tracking (implements `comic.tasks.types.BatchedTask`).
 
     `step` returns a `TimeStep` whose `info` holds 'termination_error' [B] (inf for an env whose
-    physics failed), 'body_pos_error' [B] (mean body position error, metres; inf there too), 'max_episode_length'
-    [B] (the most steps the episode of this transition could have lasted: from its start frame to
-    the clip's last usable frame), 'clip_index' [B] and 'time_step' [B] (after any reset) and
+    physics failed), 'body_pos_error' [B] (mean body position error, metres; inf there too),
+    'root_height_error' [B] (|root height - the reference's|, metres; inf there too: what the
+    evaluations' upright figure reads), 'max_episode_length' [B] (the most steps the episode of
+    this transition could have lasted: from its start frame to the clip's last usable frame),
+    'clip_index' [B] and 'time_step' [B] (after any reset) and
     'faults' [B] bool.
     Observation groups: 'proprio' and 'reference' [B, n] (`obs_layout` names their parts),
     'clip_id' [B, 1] int32, 'time_in_clip' [B, 1]; with `TrackingConfig.reference_action`, also
@@ -253,6 +256,7 @@ class TrackingTask(WalkerTask):
         return {
             "termination_error": zeros,
             "body_pos_error": zeros,
+            "root_height_error": zeros,
             "max_episode_length": self._last_step[self.clip_index] - self.start_step,
         }
 
@@ -325,6 +329,9 @@ class TrackingTask(WalkerTask):
         info = {
             "termination_error": np.where(faults, np.inf, err),
             "body_pos_error": np.where(faults, np.inf, body_err),
+            "root_height_error": np.where(
+                faults, np.inf, root_height_error(self.ref, f, self.clip_index, self.time_step)
+            ),
             "max_episode_length": max_len,
         }
         return Transition(terms, terminated, truncated, info)
@@ -486,11 +493,22 @@ class ClipRollout:
     """Steps the episode could have lasted."""
     terms: dict[str, np.ndarray] = field(default_factory=dict)
     """Reward term name -> [n] its weighted share of each step's reward."""
+    root_height_error: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """[n] info['root_height_error'] of each step (metres)."""
 
     @property
     def tracked(self) -> float:
         """The fraction of the clip tracked: the normalised episode length."""
         return min(len(self.reward) / max(self.max_length, 1), 1.0)
+
+    @property
+    def upright(self) -> float:
+        """The fraction of the clip tracked with the root within `rewards.FALL_HEIGHT` of the
+        reference's height: up to the step before it first was not (the evaluations' upright
+        figure)."""
+        out = np.flatnonzero(self.root_height_error > rewards.FALL_HEIGHT)
+        steps = len(self.reward) if out.size == 0 else int(out[0])
+        return min(steps / max(self.max_length, 1), 1.0)
 
 
 Policy = Callable[[dict[str, np.ndarray], np.ndarray], np.ndarray]
@@ -509,6 +527,7 @@ def rollout_clip(
     ref_row = task.ref.offset[c]
     qpos, ref_qpos, reward = [task.sim.qpos[0].copy()], [task.ref.qpos[ref_row]], []
     terms: dict[str, list[float]] = {}
+    height_error: list[float] = []
     obs, first = task.obs, np.ones(n, bool)
     while True:
         flat = {g: v.reshape(n, -1) for g, v in obs.items()}
@@ -516,6 +535,7 @@ def rollout_clip(
         reward.append(float(step.reward[0]))
         for k, v in step.reward_terms.items():
             terms.setdefault(k, []).append(float(v[0]))
+        height_error.append(float(step.info["root_height_error"][0]))
         first = np.asarray(step.terminated) | np.asarray(step.truncated)
         if first[0] or len(reward) == max_steps:
             break
@@ -530,4 +550,5 @@ def rollout_clip(
         terminated=bool(step.terminated[0]),
         max_length=int(step.info["max_episode_length"][0]),
         terms={k: np.array(v) for k, v in terms.items()},
+        root_height_error=np.array(height_error),
     )

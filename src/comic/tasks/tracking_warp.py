@@ -26,7 +26,12 @@ from comic.mocap.library import ClipLibrary
 from comic.sim import mjwarp
 from comic.sim.mjwarp import State, WarpSim
 from comic.tasks import rewards
-from comic.tasks.reference import reference_observables, teacher_actions, tracking_terms
+from comic.tasks.reference import (
+    reference_observables,
+    root_height_error,
+    teacher_actions,
+    tracking_terms,
+)
 from comic.tasks.tracking import TrackingConfig, TrackingTask
 from comic.tasks.types import TimeStep
 from comic.tasks.walker import (
@@ -134,6 +139,7 @@ class WarpTrackingTask:
         info = {
             "termination_error": zeros,
             "body_pos_error": zeros,
+            "root_height_error": zeros,
             "max_episode_length": self._last_step[ep.clip_index] - ep.start_step,
         }
         terms = {k: zeros for k in self.reward_terms}
@@ -321,6 +327,9 @@ class WarpTrackingTask:
         info = {
             "termination_error": jnp.where(faults, jnp.inf, err),
             "body_pos_error": jnp.where(faults, jnp.inf, body_err),
+            "root_height_error": jnp.where(
+                faults, jnp.inf, root_height_error(self.ref, f, clip, t)
+            ),
             "max_episode_length": self._last_step[clip] - ep.start_step,
         }
         ep = ep._replace(time_step=t)
