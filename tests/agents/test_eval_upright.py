@@ -1,6 +1,6 @@
-"""The evaluations' upright figure: the part of each episode before the root first left the
-reference's height by more than `FALL_HEIGHT`, counted by hand from the poses of the same
-episodes (`rollout_clip` keeps them) against what `run_episodes` counts from the task's info."""
+"""The evaluations' upright figure: the part of each episode before the body fell, by hand-worked
+drops, and on real clips from the poses of the same episodes (`rollout_clip` keeps them) against
+what `run_episodes` counts from the task's info."""
 
 from __future__ import annotations
 
@@ -9,8 +9,25 @@ import pytest
 
 from comic.agents.evaluation import run_episodes
 from comic.mocap.data import open_library
-from comic.tasks.rewards import FALL_HEIGHT
+from comic.tasks.rewards import FALL_HEIGHT, FALL_STEPS, upright_steps
 from comic.tasks.tracking import TrackingConfig, TrackingTask, rollout_clip
+
+LOW = FALL_HEIGHT + 0.01
+
+
+def test_a_fall_is_a_stretch_that_stays_low_or_ends_the_episode():
+    assert FALL_STEPS == 10
+    assert upright_steps(np.zeros(30)) == 30
+    # a runner two steps low in a flight phase has not fallen
+    assert upright_steps(np.r_[np.zeros(5), [LOW, LOW], np.zeros(20)]) == 27
+    # ten steps low from step 7: down from step 7, whatever follows
+    assert upright_steps(np.r_[np.zeros(7), np.full(10, LOW), np.zeros(5)]) == 7
+    assert upright_steps(np.r_[np.zeros(7), np.full(9, LOW), np.zeros(5)]) == 21
+    # low at the episode's end (the fall ended it): down from the stretch's first step
+    assert upright_steps(np.r_[np.zeros(12), np.full(3, LOW)]) == 12
+    # above the reference is not down
+    assert upright_steps(np.full(20, -1.0)) == 20
+    assert upright_steps(np.zeros(0)) == 0
 
 
 def _limp(obs: dict[str, np.ndarray], first: np.ndarray) -> np.ndarray:
@@ -23,7 +40,7 @@ def library():
     return open_library("deepmimic")
 
 
-def test_upright_is_the_part_before_the_root_left_the_reference_height(library):
+def test_upright_counts_the_drops_of_the_root_below_the_reference(library):
     names = library.names
     batch = TrackingTask(
         library, TrackingConfig(num_envs=len(names), nthread=1, start_at_clip_start=True)
@@ -35,25 +52,20 @@ def test_upright_is_the_part_before_the_root_left_the_reference_height(library):
         r = rollout_clip(one, c, _limp)
         assert len(r.reward) == episodes.length[c], name
         # the pose after each step but the last (the task resets the episode's last)
-        height_error = np.abs(r.qpos[1:, 2] - r.ref_qpos[1:, 2])
-        out = np.flatnonzero(height_error > FALL_HEIGHT)
-        upright = episodes.normalised_upright[c] * r.max_length
-        if out.size:
-            assert upright == pytest.approx(out[0]), name
-            fell_while_tracked += out[0] < len(r.reward) - 1
-        else:  # upright up to the last kept pose; the last step's is the task's to say
-            assert upright == pytest.approx(len(r.reward) - 1) or upright == pytest.approx(
-                len(r.reward)
-            ), name
-        assert episodes.normalised_upright[c] <= episodes.normalised_length[c]
+        by_hand = r.ref_qpos[1:, 2] - r.qpos[1:, 2]
+        np.testing.assert_allclose(r.root_drop[:-1], by_hand, atol=1e-9, err_msg=name)
+        steps = upright_steps(r.root_drop)
+        assert episodes.normalised_upright[c] * r.max_length == pytest.approx(steps), name
         assert r.upright == pytest.approx(episodes.normalised_upright[c]), name
+        assert episodes.normalised_upright[c] <= episodes.normalised_length[c]
+        fell_while_tracked += steps < len(r.reward) - FALL_STEPS
     # the figure tells apart what the tracking error does not: a body down, its episode going on
-    assert fell_while_tracked >= 3
+    assert fell_while_tracked >= 1
     figures = episodes.figures()
     assert figures["normalised_upright_length"] < figures["normalised_episode_length"]
 
 
-def test_the_upright_figure_is_nan_for_a_task_that_gives_no_root_height(library):
+def test_the_upright_figure_is_nan_for_a_task_that_gives_no_root_height():
     from comic.tasks.toy import ToyTrackingTask
 
     toy = ToyTrackingTask(4)

@@ -17,7 +17,7 @@ from comic.agents.networks import Networks, Params
 from comic.agents.spec import ObsStats, flatten_obs
 from comic.errors import OptionError
 from comic.tasks import registry
-from comic.tasks.rewards import FALL_HEIGHT
+from comic.tasks.rewards import upright_steps
 from comic.tasks.types import BatchedTask, obs_shapes
 
 EVAL_FIGURES = (
@@ -74,9 +74,8 @@ class Episodes:
     info['max_episode_length'] at its end), at most 1; NaN if the task gives none or it did
     not end."""
     normalised_upright: np.ndarray
-    """[B] as `normalised_length`, of the steps before the root first left the reference's
-    height by more than `FALL_HEIGHT` (info['root_height_error']; all the episode's if it never
-    did); NaN also if the task gives no such figure."""
+    """[B] as `normalised_length`, of the steps before the body fell (`rewards.upright_steps` of
+    the task's info['root_drop']); NaN also if the task gives no such figure."""
     reward_sum: np.ndarray
     """[B] the episode's return (undiscounted reward)."""
     term_sums: dict[str, np.ndarray]
@@ -137,8 +136,8 @@ def run_episodes(task: BatchedTask, act: Policy, seed: int, max_steps: int = 100
     term_sums = {k: np.zeros(b) for k in task.reward_terms}
     err_sum = np.zeros(b)
     has_err = True
-    upright, upright_length = np.ones(b, bool), np.zeros(b)
-    norm_len, norm_up = np.full(b, np.nan), np.full(b, np.nan)
+    drops: list[np.ndarray] | None = []
+    norm_len, bounds = np.full(b, np.nan), np.full(b, np.nan)
     steps = 0
     while active.any() and steps < max_steps:
         action = act(flatten_obs(ts.obs, shapes), first)
@@ -148,7 +147,7 @@ def run_episodes(task: BatchedTask, act: Policy, seed: int, max_steps: int = 100
             if bound is not None:
                 bound = np.maximum(np.asarray(bound, np.float64)[broken], 1.0)
                 norm_len[broken] = np.minimum(length[broken] / bound, 1.0)
-                norm_up[broken] = np.minimum(upright_length[broken] / bound, 1.0)
+                bounds[broken] = bound
             active &= ~broken
             action = np.where(broken[:, None], 0.0, np.reshape(action, (b, -1)))
         ts = task.step(np.clip(action, -1.0, 1.0))
@@ -158,20 +157,24 @@ def run_episodes(task: BatchedTask, act: Policy, seed: int, max_steps: int = 100
         for k, v in term_sums.items():
             v += np.where(active, ts.reward_terms[k], 0.0)
         has_err &= "body_pos_error" in ts.info
-        if "root_height_error" in ts.info:
-            upright &= ~(active & (np.asarray(ts.info["root_height_error"]) > FALL_HEIGHT))
-            upright_length += active & upright
+        if drops is not None and "root_drop" in ts.info:
+            drops.append(np.asarray(ts.info["root_drop"], np.float64).copy())
         else:
-            upright_length[:] = np.nan
+            drops = None
         if has_err:
             err_sum += np.where(active, ts.info["body_pos_error"], 0.0)
         done = (np.asarray(ts.terminated) | np.asarray(ts.truncated)) & active
         if done.any() and "max_episode_length" in ts.info:
             bound = np.maximum(np.asarray(ts.info["max_episode_length"], np.float64)[done], 1.0)
             norm_len[done] = np.minimum(length[done] / bound, 1.0)
-            norm_up[done] = np.minimum(upright_length[done] / bound, 1.0)
+            bounds[done] = bound
         active &= ~done
         first = np.asarray(ts.terminated) | np.asarray(ts.truncated)
+    norm_up = np.full(b, np.nan)
+    if drops:
+        drop = np.stack(drops)  # [steps, B]
+        upright = [upright_steps(drop[: int(length[e]), e]) for e in range(b)]
+        norm_up = np.minimum(np.asarray(upright) / bounds, 1.0)
     return Episodes(
         length=length,
         normalised_length=norm_len,
@@ -191,7 +194,7 @@ def evaluate_actions(
     Returns the average reward per step, each reward term per step, the mean episode length, the
     episode length normalised by the longest the episode could have been (the task's
     info['max_episode_length'] at its end; NaN if the task gives none), the part of it before the
-    body fell (`FALL_HEIGHT`) on the same scale, the mean body position error in cm (info['body_pos_error'], metres; NaN if absent), over those episodes.
+    body fell (`rewards.upright_steps`) on the same scale, the mean body position error in cm (info['body_pos_error'], metres; NaN if absent), over those episodes.
     """
     return run_episodes(task, act, seed, max_steps).figures()
 

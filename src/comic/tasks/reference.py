@@ -144,8 +144,9 @@ def tracking_terms(
     return terms, err, rewards.body_position_error(f.body_pos_world, ref.body_pos_world[g])
 
 
-def root_height_error(ref: Reference, f: WalkerFeatures, clip: Any, t: Any) -> Any:
-    """[n] |root height - the reference's| (metres) at frame `t` [n] of clips `clip` [n]: the
-    figure that tells a body that has fallen from one that tracks, where the tracking error (a
-    mean over joints and bodies) can stay under its threshold with the body on the floor."""
-    return abs(f.root_pos[:, 2] - ref.qpos[ref.offset[clip] + t, 2])
+def root_drop(ref: Reference, f: WalkerFeatures, clip: Any, t: Any) -> Any:
+    """[n] the reference's root height at frame `t` [n] of clips `clip` [n] less the body's
+    (metres; negative where the body is higher): what tells a body that has fallen from one that
+    tracks (`rewards.upright_steps`), where the tracking error (a mean over joints and bodies)
+    can stay under its threshold with the body on the floor."""
+    return ref.qpos[ref.offset[clip] + t, 2] - f.root_pos[:, 2]

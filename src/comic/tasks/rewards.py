@@ -37,10 +37,27 @@ _AXISANGLE_TOL = 1e-10
 
 
 FALL_HEIGHT = 0.25
-"""Metres between the root's height and the reference's at which a body counts as fallen: the
-upright figure of an evaluation (`comic.agents.evaluation`) is the part of each episode before
-it first does (a body on the floor can keep the tracking error, a mean over joints and bodies,
-under its threshold for seconds)."""
+"""Metres the root may be below the reference's before the body counts as down (`upright_steps`)."""
+FALL_STEPS = 10
+"""Control steps (0.3 s) the root must stay that low for the body to count as fallen: a runner
+behind its reference in a flight phase is that low for a step or two, a body on the floor for
+good."""
+
+
+def upright_steps(drop: np.ndarray) -> int:
+    """Steps of an episode before its body fell, from `drop` [n], the reference's root height less
+    the body's after each of its n steps (info['root_drop']): the body fell at the first step of
+    the first stretch of steps more than `FALL_HEIGHT` low that lasts `FALL_STEPS` or runs to the
+    episode's end (n where there is none). The upright figure of the evaluations: a body on the
+    floor can keep the tracking error, a mean over joints and bodies, under its threshold for
+    seconds."""
+    low = np.asarray(drop) > FALL_HEIGHT
+    run = 0
+    for t, is_low in enumerate(low):
+        run = run + 1 if is_low else 0
+        if run >= FALL_STEPS:
+            return t + 1 - run
+    return len(low) - run
 
 
 def quat_diff(source: np.ndarray, target: np.ndarray) -> np.ndarray:

@@ -33,7 +33,7 @@ from comic.tasks.expert_plans import ExpertPath
 from comic.tasks.reference import (
     Reference,
     reference_observables,
-    root_height_error,
+    root_drop,
     teacher_actions,
     tracking_terms,
 )
@@ -148,8 +148,8 @@ class TrackingTask(WalkerTask):
 
     `step` returns a `TimeStep` whose `info` holds 'termination_error' [B] (inf for an env whose
     physics failed), 'body_pos_error' [B] (mean body position error, metres; inf there too),
-    'root_height_error' [B] (|root height - the reference's|, metres; inf there too: what the
-    evaluations' upright figure reads), 'max_episode_length' [B] (the most steps the episode of
+    'root_drop' [B] (the reference's root height less the body's, metres; inf there too: what
+    the evaluations' upright figure reads), 'max_episode_length' [B] (the most steps the episode of
     this transition could have lasted: from its start frame to the clip's last usable frame),
     'clip_index' [B] and 'time_step' [B] (after any reset) and
     'faults' [B] bool.
@@ -256,7 +256,7 @@ class TrackingTask(WalkerTask):
         return {
             "termination_error": zeros,
             "body_pos_error": zeros,
-            "root_height_error": zeros,
+            "root_drop": zeros,
             "max_episode_length": self._last_step[self.clip_index] - self.start_step,
         }
 
@@ -329,8 +329,8 @@ class TrackingTask(WalkerTask):
         info = {
             "termination_error": np.where(faults, np.inf, err),
             "body_pos_error": np.where(faults, np.inf, body_err),
-            "root_height_error": np.where(
-                faults, np.inf, root_height_error(self.ref, f, self.clip_index, self.time_step)
+            "root_drop": np.where(
+                faults, np.inf, root_drop(self.ref, f, self.clip_index, self.time_step)
             ),
             "max_episode_length": max_len,
         }
@@ -493,8 +493,8 @@ class ClipRollout:
     """Steps the episode could have lasted."""
     terms: dict[str, np.ndarray] = field(default_factory=dict)
     """Reward term name -> [n] its weighted share of each step's reward."""
-    root_height_error: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    """[n] info['root_height_error'] of each step (metres)."""
+    root_drop: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """[n] info['root_drop'] of each step (metres)."""
 
     @property
     def tracked(self) -> float:
@@ -503,12 +503,9 @@ class ClipRollout:
 
     @property
     def upright(self) -> float:
-        """The fraction of the clip tracked with the root within `rewards.FALL_HEIGHT` of the
-        reference's height: up to the step before it first was not (the evaluations' upright
-        figure)."""
-        out = np.flatnonzero(self.root_height_error > rewards.FALL_HEIGHT)
-        steps = len(self.reward) if out.size == 0 else int(out[0])
-        return min(steps / max(self.max_length, 1), 1.0)
+        """The fraction of the clip tracked before the body fell (`rewards.upright_steps`: the
+        evaluations' upright figure)."""
+        return min(rewards.upright_steps(self.root_drop) / max(self.max_length, 1), 1.0)
 
 
 Policy = Callable[[dict[str, np.ndarray], np.ndarray], np.ndarray]
@@ -527,7 +524,7 @@ def rollout_clip(
     ref_row = task.ref.offset[c]
     qpos, ref_qpos, reward = [task.sim.qpos[0].copy()], [task.ref.qpos[ref_row]], []
     terms: dict[str, list[float]] = {}
-    height_error: list[float] = []
+    drops: list[float] = []
     obs, first = task.obs, np.ones(n, bool)
     while True:
         flat = {g: v.reshape(n, -1) for g, v in obs.items()}
@@ -535,7 +532,7 @@ def rollout_clip(
         reward.append(float(step.reward[0]))
         for k, v in step.reward_terms.items():
             terms.setdefault(k, []).append(float(v[0]))
-        height_error.append(float(step.info["root_height_error"][0]))
+        drops.append(float(step.info["root_drop"][0]))
         first = np.asarray(step.terminated) | np.asarray(step.truncated)
         if first[0] or len(reward) == max_steps:
             break
@@ -550,5 +547,5 @@ def rollout_clip(
         terminated=bool(step.terminated[0]),
         max_length=int(step.info["max_episode_length"][0]),
         terms={k: np.array(v) for k, v in terms.items()},
-        root_height_error=np.array(height_error),
+        root_drop=np.array(drops),
     )

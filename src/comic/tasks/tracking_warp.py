@@ -28,7 +28,7 @@ from comic.sim.mjwarp import State, WarpSim
 from comic.tasks import rewards
 from comic.tasks.reference import (
     reference_observables,
-    root_height_error,
+    root_drop,
     teacher_actions,
     tracking_terms,
 )
@@ -139,7 +139,7 @@ class WarpTrackingTask:
         info = {
             "termination_error": zeros,
             "body_pos_error": zeros,
-            "root_height_error": zeros,
+            "root_drop": zeros,
             "max_episode_length": self._last_step[ep.clip_index] - ep.start_step,
         }
         terms = {k: zeros for k in self.reward_terms}
@@ -327,9 +327,7 @@ class WarpTrackingTask:
         info = {
             "termination_error": jnp.where(faults, jnp.inf, err),
             "body_pos_error": jnp.where(faults, jnp.inf, body_err),
-            "root_height_error": jnp.where(
-                faults, jnp.inf, root_height_error(self.ref, f, clip, t)
-            ),
+            "root_drop": jnp.where(faults, jnp.inf, root_drop(self.ref, f, clip, t)),
             "max_episode_length": self._last_step[clip] - ep.start_step,
         }
         ep = ep._replace(time_step=t)
