@@ -71,3 +71,25 @@ def test_the_upright_figure_is_nan_for_a_task_that_gives_no_root_height():
     toy = ToyTrackingTask(4)
     episodes = run_episodes(toy, lambda obs, first: np.zeros((4, toy.action_size)), 0, 50)
     assert np.isnan(episodes.normalised_upright).all()
+
+
+def test_fall_termination_ends_the_episode_at_the_fall(library):
+    """With `fall_termination` an episode ends at the `FALL_STEPS`-th step of its first stretch
+    low enough and long enough, the figure `upright_steps` counts from the same drops."""
+    names = library.names
+    plain, strict = (
+        TrackingTask(library, TrackingConfig(num_envs=1, nthread=1, fall_termination=on))
+        for on in (False, True)
+    )
+    ended_earlier = 0
+    for c, name in enumerate(names):
+        free, ended = rollout_clip(plain, c, _limp), rollout_clip(strict, c, _limp)
+        steps = upright_steps(free.root_drop)
+        if steps <= len(free.reward) - FALL_STEPS:  # a fall of FALL_STEPS within the episode
+            assert len(ended.reward) == min(steps + FALL_STEPS, len(free.reward)), name
+            assert ended.terminated, name
+            ended_earlier += len(ended.reward) < len(free.reward)
+        else:
+            assert len(ended.reward) == len(free.reward), name
+        np.testing.assert_array_equal(ended.reward, free.reward[: len(ended.reward)])
+    assert ended_earlier >= 1

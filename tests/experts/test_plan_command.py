@@ -128,3 +128,24 @@ def test_a_plan_stopped_within_a_clip_goes_on_from_where_it_was(tmp_path, lib202
                      for d in ("set", "straight"))  # fmt: skip
         np.testing.assert_array_equal(got[0], want[0])
         np.testing.assert_array_equal(got[1], want[1])
+
+
+def test_a_set_planned_with_fall_termination_is_another_set(tmp_path, lib2020):
+    """The search and its rollouts run in a task that ends where the body fell; a resume without
+    the option is refused, as any other option, and a set made before it resumes as it was."""
+    lib2020.save(tmp_path / "clips")
+    config = cmd.PlanConfig(data=str(tmp_path / "clips"), out=str(tmp_path / "set"), samples=4,
+                            search=SEARCH, rollouts=1, clips=(lib2020.names[0],),
+                            fall_termination=True)  # fmt: skip
+    assert cmd._task_config(config, 4).fall_termination
+    assert not cmd._task_config(
+        dataclasses.replace(config, fall_termination=False), 4
+    ).fall_termination
+    cmd.plan(config)
+    manifest = json.loads((tmp_path / "set" / cmd.MANIFEST).read_text())
+    assert manifest["fall_termination"] is True and manifest["planned"] == 1
+    with pytest.raises(UserError, match="other options"):
+        cmd.plan(dataclasses.replace(config, fall_termination=False))
+    assert "fall_termination" not in cmd._identity(
+        dataclasses.replace(config, fall_termination=False)
+    )

@@ -71,6 +71,11 @@ class PlanConfig:
     --rollouts, --noise and --noise-steps (the plans, the costly part, are kept)."""
     search: PlannerConfig = field(default_factory=PlannerConfig)
     """The search and its backtracking."""
+    fall_termination: bool = False
+    """Plan (and roll out) in a task whose episodes also end where the body fell
+    (`TrackingConfig.fall_termination`): a branch on the floor is dead, so the search backtracks
+    from a fall as from a tracking failure, where the tracking error alone lets a plan lie on the
+    floor for seconds and count them tracked."""
 
     def __post_init__(self) -> None:
         for name in ("samples", "workers"):
@@ -89,29 +94,38 @@ class PlanConfig:
 
 
 def _identity(config: PlanConfig, rollouts: bool = True) -> dict[str, Any]:
-    """What makes two plans of a clip the same: the data, samples, seed and search; and, with
-    `rollouts`, the rollouts' options (noise_steps only where set: sets made before it had none)."""
+    """What makes two plans of a clip the same: the data, samples, seed, search and the fall
+    termination; and, with `rollouts`, the rollouts' options (fall_termination and noise_steps
+    only where set: sets made before them had none)."""
     plans = {
         "data": config.data,
         "samples": config.samples,
         "seed": config.seed,
         "search": dataclasses.asdict(config.search),
     }
+    if config.fall_termination:  # only where set: sets made before it had none
+        plans["fall_termination"] = True
     if not rollouts:
         return plans
     burst = {"noise_steps": config.noise_steps} if config.noise_steps else {}
     return {**plans, "rollouts": config.rollouts, "noise": config.noise, **burst}
 
 
+def _task_config(config: PlanConfig, num_envs: int) -> Any:
+    """The tracking task the search plans in and the rollouts run in: the teacher observed."""
+    from comic.tasks.tracking import TrackingConfig
+
+    return TrackingConfig(num_envs=num_envs, nthread=1, reference_action=True,
+                          fall_termination=config.fall_termination)  # fmt: skip
+
+
 def _plan_one(config: PlanConfig, name: str) -> dict[str, Any]:
     """Plan clip `name` in this process and write its file; its manifest entry."""
     from comic.mocap.data import open_library
-    from comic.tasks.tracking import TrackingConfig, TrackingTask
+    from comic.tasks.tracking import TrackingTask
 
     lib = open_library(config.data)
-    task = TrackingTask(
-        lib, TrackingConfig(num_envs=config.samples, nthread=1, reference_action=True)
-    )
+    task = TrackingTask(lib, _task_config(config, config.samples))
     partial = _Partial(Path(config.out) / PLANS / f"{name}{PARTIAL}")
     if partial.was is not None:
         print(f"  {name:28s} goes on from step {partial.was['search']['done']}", flush=True)
@@ -201,13 +215,11 @@ def _write_rollouts_of(
 ) -> dict[str, Any]:
     """Write the rollouts of clip `name`'s expert (`offsets`), if the config asks for any; their
     figures for the manifest."""
-    from comic.tasks.tracking import TrackingConfig, TrackingTask
+    from comic.tasks.tracking import TrackingTask
 
     if not config.rollouts:
         return {}
-    rows = TrackingTask(
-        lib, TrackingConfig(num_envs=config.rollouts, nthread=1, reference_action=True)
-    )
+    rows = TrackingTask(lib, _task_config(config, config.rollouts))
     clip = lib.index(name)
     ro = expert_rollouts(rows, clip, offsets, config.noise, config.seed, config.noise_steps)
     bound = int(rows.ref.num_frames[clip]) - rows.max_ref_step - 1  # the episode's steps
@@ -301,7 +313,8 @@ def plan(config: OmitArgPrefixes[PlanConfig]) -> None:  # type: ignore[valid-typ
         if isinstance(old.get("search"), dict):  # search options added since: their defaults
             old["search"] = {**dataclasses.asdict(PlannerConfig()), **old["search"]}
         same = _identity(config, rollouts=not config.remake_rollouts)
-        if {k: old.get(k) for k in same} != same:
+        ends = bool(old.get("fall_termination")) != config.fall_termination
+        if {k: old.get(k) for k in same} != same or ends:
             raise UserError(
                 f"--out {out}",
                 "holds an expert set planned with other options (its manifest.json): use "

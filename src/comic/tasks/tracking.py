@@ -68,6 +68,11 @@ class TrackingConfig(WalkerConfig):
     """Future frames the reference observation shows, relative to the current one."""
     termination_threshold: float = 0.3
     """τ: the episode terminates when the tracking error exceeds it."""
+    fall_termination: bool = False
+    """The episode also terminates where the body fell (`rewards.FALL_STEPS` steps on end with
+    the root more than `rewards.FALL_HEIGHT` below the reference's; the evaluations' upright
+    figure), where the tracking error alone can let a body lie on the floor for seconds: a
+    stricter end than dm_control's, for an expert's search or a run that must stay up."""
     min_steps: int = 5
     """Episodes start at least `max(ref_steps) + min_steps` frames before a clip's end (dm_control's
     `min_steps`). The default excludes exactly each clip's last 10 frames, as the paper says and as
@@ -161,7 +166,7 @@ class TrackingTask(WalkerTask):
     name = "tracking"
     backend = "cpu"
     reward_terms: tuple[str, ...] = rewards.REWARD_TERMS
-    _state_arrays: tuple[str, ...] = ("clip_index", "time_step", "start_step")
+    _state_arrays: tuple[str, ...] = ("clip_index", "time_step", "start_step", "low_steps")
 
     def __init__(self, library: ClipLibrary, config: TrackingConfig = TrackingConfig()):
         super().__init__(config, float(library.dt), library.body_version)
@@ -191,6 +196,8 @@ class TrackingTask(WalkerTask):
         """[B] current frame of the clip (the reference the reward compares with)."""
         self.start_step = np.zeros(B, dtype=np.int64)
         """[B] frame the episode started at."""
+        self.low_steps = np.zeros(B, dtype=np.int64)
+        """[B] steps on end the root has been `rewards.FALL_HEIGHT` below the reference's."""
         self.expert_offsets: np.ndarray | None = None
         """[frames of all clips, nu] the expert's offsets added to the teacher frame by frame
         (`comic.tasks.expert_plans.frame_offsets`), or None: the teacher alone."""
@@ -313,6 +320,7 @@ class TrackingTask(WalkerTask):
         self.clip_index[envs] = clip
         self.time_step[envs] = frame
         self.start_step[envs] = frame
+        self.low_steps[envs] = 0
         self._place(envs, qpos, qvel, None if act is None else np.asarray(act)[order])
 
     def _transition(self, f: WalkerFeatures, faults: np.ndarray) -> Transition:
@@ -322,16 +330,18 @@ class TrackingTask(WalkerTask):
         )
         # read before the automatic reset replaces the finished episodes' starts
         max_len = self._last_step[self.clip_index] - self.start_step
+        drop = root_drop(self.ref, f, self.clip_index, self.time_step)
+        self.low_steps = np.where(drop > rewards.FALL_HEIGHT, self.low_steps + 1, 0)
         terminated = err > self.config.termination_threshold
+        if self.config.fall_termination:
+            terminated |= self.low_steps >= rewards.FALL_STEPS
         truncated = (self.time_step >= self._last_step[self.clip_index]) & ~terminated
         if self.config.start_priority > 0 and not self.config.start_at_clip_start:
             self.failure_starts.record(self.clip_index, self.time_step, terminated & ~faults)
         info = {
             "termination_error": np.where(faults, np.inf, err),
             "body_pos_error": np.where(faults, np.inf, body_err),
-            "root_drop": np.where(
-                faults, np.inf, root_drop(self.ref, f, self.clip_index, self.time_step)
-            ),
+            "root_drop": np.where(faults, np.inf, drop),
             "max_episode_length": max_len,
         }
         return Transition(terms, terminated, truncated, info)

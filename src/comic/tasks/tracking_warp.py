@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from comic.errors import OptionError
 from comic.mocap.library import ClipLibrary
 from comic.sim import mjwarp
 from comic.sim.mjwarp import State, WarpSim
@@ -72,6 +73,8 @@ class WarpTrackingTask:
         config: TrackingConfig,
         device: str | None = None,
     ):
+        if config.fall_termination:
+            raise OptionError("fall_termination", True, "the warp backend does not have it yet")
         self.config = config
         self.library = library
         self.twin = TrackingTask(library, dataclasses.replace(config, num_envs=1, nthread=1))
