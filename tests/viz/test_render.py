@@ -93,11 +93,13 @@ def test_comic_render_run_writes_one_video_per_clip(lib2020, tmp_path, capsys):
         assert frames.shape == (len(rollout.reward), 64, 96, 3)
         assert iio.imread(run / "videos" / f"{clip}.png").shape == (64, 6 * 96, 3)
         assert f"{clip}: tracked {rollout.tracked:.2f} of the clip" in printed
+        assert f"upright {rollout.upright:.2f}, reward per step" in printed
     # `comic eval` lists the same fractions per clip
     eval_cli(str(run))
     figures = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     for clip in lib2020.names:
         assert figures[f"clip/{clip}/tracked"] == rollouts[clip].tracked
+        assert figures[f"clip/{clip}/upright"] == pytest.approx(rollouts[clip].upright)
     with pytest.raises(UserError, match="not in the run's data"):
         render(run=str(run), clip=("nope",))
     with pytest.raises(UserError, match="one of --playback CLIP, --run RUN or --experts SET"):

@@ -239,7 +239,7 @@ def policy_videos(
         end = "lost track" if r.terminated else "reached the end"
         print(
             f"{name}: tracked {r.tracked:.2f} of the clip ({len(r.reward)} of {r.max_length} "
-            f"steps, {end}), reward per step {r.reward.mean():.3f}; wrote {path} and "
+            f"steps, {end}), upright {r.upright:.2f}, reward per step {r.reward.mean():.3f}; wrote {path} and "
             f"{out / f'{name}.png'} (six of its frames)",
             flush=True,
         )

@@ -70,7 +70,9 @@ def run_loaders(run: str | Path, checkpoint: str | Path | None = None) -> tuple[
                 curves = {"reward": r.reward, **r.terms}
                 curves["tracked"] = np.arange(1, len(r.reward) + 1) / max(r.max_length, 1)
                 end = "lost track" if r.terminated else "reached the end"
-                caption = f"{name}: tracked {r.tracked:.2f} of the clip ({end})"
+                caption = (
+                    f"{name}: tracked {r.tracked:.2f} of the clip ({end}), upright {r.upright:.2f}"
+                )
                 return Track(name, model, r.qpos, fps, r.ref_qpos, curves, caption)
 
             return make
