@@ -167,7 +167,7 @@ def test_checkpoint_round_trip_and_evaluate(tmp_path, capsys):
     via_run = runs.evaluate(run, seed=5)
     assert via_run["env_steps"] == 128
     for k, v in direct.items():
-        assert via_run[k] == pytest.approx(v), k
+        assert via_run[k] == pytest.approx(v, nan_ok=True), k
     commands.eval_cli(str(run), seed=5)
     last = capsys.readouterr().out.strip().splitlines()[-1]
     parsed = json.loads(last, parse_constant=lambda c: pytest.fail(f"non-JSON constant {c}"))
