@@ -255,7 +255,10 @@ def test_eval_prints_the_headline_that_skills_show_prints(exported, capsys):
     printed = capsys.readouterr().out.strip().splitlines()
     figures = json.loads(printed[-1])
     clips = (figures["clip/group/clips/tracked"], figures["clip/group/clips/reward_per_step"])
-    assert printed[-2] == f"2 clips: tracked {clips[0]:.3f}, reward per step {clips[1]:.3f}"
+    upright = figures["clip/group/clips/upright"]
+    assert printed[-2] == (
+        f"2 clips: tracked {clips[0]:.3f}, upright {upright:.3f}, reward per step {clips[1]:.3f}"
+    )
     assert "clip/group/loops/count" not in figures  # no loops: no line for them
     assert clips == (figures["clip/normalised_episode_length"], figures["clip/reward_per_step"])
     main(["skills", "show", str(out)])
