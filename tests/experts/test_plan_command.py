@@ -135,7 +135,7 @@ def test_a_set_planned_with_fall_termination_is_another_set(tmp_path, lib2020):
     the option is refused, as any other option, and a set made before it resumes as it was."""
     lib2020.save(tmp_path / "clips")
     config = cmd.PlanConfig(data=str(tmp_path / "clips"), out=str(tmp_path / "set"), samples=4,
-                            search=SEARCH, rollouts=1, clips=(lib2020.names[0],),
+                            search=SEARCH, rollouts=2, clips=(lib2020.names[0],),
                             fall_termination=True)  # fmt: skip
     assert cmd._task_config(config, 4).fall_termination
     assert not cmd._task_config(
