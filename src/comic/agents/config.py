@@ -32,8 +32,8 @@ tracking's `start_priority`, 4 since the cluster options (`--ray`), 5 since the 
 `hold_start_pose`, 6 since the learner's `value_learning_rate`, `kl_guard` and `min_alpha`, 7
 since `init_from`, 8 since tracking's `experts`, 9 since the network's `value_heads` and tracking's `value_clip_id`, 10 since tracking's
 `residual` and `expert_starts`, 11 since the learner's `value_warmup`, `hold_obs_stats` and `reset_action_std`, 12 since its
-`anchor_weight`, 13 since tracking's `fall_termination`. A config of an earlier version gives each field added since the value that
-reproduces the behaviour of the comic that wrote it: its default, except `kl_guard`, 0 (no guard)
+`anchor_weight`, 13 since tracking's `fall_termination`. A config of an earlier version gives
+each field added since the value that reproduces the behaviour of the comic that wrote it: its default, except `kl_guard`, 0 (no guard)
 there."""
 
 

@@ -194,7 +194,8 @@ def evaluate_actions(
     Returns the average reward per step, each reward term per step, the mean episode length, the
     episode length normalised by the longest the episode could have been (the task's
     info['max_episode_length'] at its end; NaN if the task gives none), the part of it before the
-    body fell (`rewards.upright_steps`) on the same scale, the mean body position error in cm (info['body_pos_error'], metres; NaN if absent), over those episodes.
+    body fell (`rewards.upright_steps`) on the same scale, the mean body position error in cm
+    (info['body_pos_error'], metres; NaN if absent), over those episodes.
     """
     return run_episodes(task, act, seed, max_steps).figures()
 
@@ -229,7 +230,8 @@ def evaluate_task(
     no seed) with its headline figures added under its prefix; `per_env` adds each of its
     environments' episodes: the fraction tracked, the fraction tracked upright and the reward per
     step ('<prefix><name>/tracked', '.../upright', '.../reward_per_step'), and the same of its
-    groups' episodes together, with their number ('<prefix>group/<group>/tracked', '.../reward_per_step', '.../count')."""
+    groups' episodes together, with their number ('<prefix>group/<group>/tracked', '.../upright',
+    '.../reward_per_step', '.../count')."""
     networks = fns.networks
     name = networks.spec.names[0] if name is None else name
     step = fns.act_mean_by_task[name]

@@ -220,7 +220,7 @@ def headline(
 ) -> str:
     """One line of whole-clip figures, as `comic eval`, `comic skills show` and the README give
     them: '15 clips: tracked 0.853, reward per step 0.378', with ', upright 0.812' after the
-    tracked fraction where the evaluation counted it (`evaluation.FALL_HEIGHT`)."""
+    tracked fraction where the evaluation counted it (`rewards.upright_steps`)."""
     up = "" if upright is None or upright != upright else f", upright {upright:.3f}"
     return f"{label}: tracked {tracked:.3f}{up}, reward per step {reward_per_step:.3f}"
 
