@@ -36,7 +36,7 @@ def test_plan_writes_and_resumes_an_expert_set(tmp_path, lib2020, monkeypatch, c
         assert figures["reward_per_step"] == pytest.approx(float(np.mean(rewards)))
         assert figures["core_seconds_per_clip_second"] > 0
         # the plan replayed: its steps before the root left the reference's height
-        replayed = cmd._replayed(open_library(config.data), name, offsets)
+        replayed = cmd._replayed(cmd._replay_task(open_library(config.data)), name, offsets)
         assert figures["upright"] == replayed.upright <= figures["tracked"] + 1e-9
         ro = cmd.read_rollouts(tmp_path / "set" / cmd.ROLLOUTS / f"{name}.npz")
         assert ro.label.shape == (3, figures["steps"], 56) and "proprio" in ro.obs

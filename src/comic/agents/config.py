@@ -33,8 +33,8 @@ tracking's `start_priority`, 4 since the cluster options (`--ray`), 5 since the 
 since `init_from`, 8 since tracking's `experts`, 9 since the network's `value_heads` and tracking's `value_clip_id`, 10 since tracking's
 `residual` and `expert_starts`, 11 since the learner's `value_warmup`, `hold_obs_stats` and `reset_action_std`, 12 since its
 `anchor_weight`, 13 since tracking's `fall_termination`. A config of an earlier version gives
-each field added since the value that reproduces the behaviour of the comic that wrote it: its default, except `kl_guard`, 0 (no guard)
-there."""
+each field added since the value that reproduces the behaviour of the comic that wrote it: its
+default, except `kl_guard`, 0 (no guard) there."""
 
 
 MAX_ENVS = 4096

@@ -29,6 +29,7 @@ EVAL_FIGURES = (
 )
 """The headline figures of an evaluation, also logged for a task's fixed evaluations under their
 prefix (tracking: 'clip/<figure>')."""
+
 Policy = Callable[[dict[str, np.ndarray], np.ndarray], np.ndarray]
 """`act(obs, first) -> action [B, A]`: flattened observation groups [B, size], first [B] (the
 observation starts an episode)."""
@@ -136,7 +137,7 @@ def run_episodes(task: BatchedTask, act: Policy, seed: int, max_steps: int = 100
     term_sums = {k: np.zeros(b) for k in task.reward_terms}
     err_sum = np.zeros(b)
     has_err = True
-    drops: list[np.ndarray] | None = []
+    has_drop, drops = True, []
     norm_len, bounds = np.full(b, np.nan), np.full(b, np.nan)
     steps = 0
     while active.any() and steps < max_steps:
@@ -157,10 +158,9 @@ def run_episodes(task: BatchedTask, act: Policy, seed: int, max_steps: int = 100
         for k, v in term_sums.items():
             v += np.where(active, ts.reward_terms[k], 0.0)
         has_err &= "body_pos_error" in ts.info
-        if drops is not None and "root_drop" in ts.info:
+        has_drop &= "root_drop" in ts.info
+        if has_drop:
             drops.append(np.asarray(ts.info["root_drop"], np.float64).copy())
-        else:
-            drops = None
         if has_err:
             err_sum += np.where(active, ts.info["body_pos_error"], 0.0)
         done = (np.asarray(ts.terminated) | np.asarray(ts.truncated)) & active
@@ -171,7 +171,7 @@ def run_episodes(task: BatchedTask, act: Policy, seed: int, max_steps: int = 100
         active &= ~done
         first = np.asarray(ts.terminated) | np.asarray(ts.truncated)
     norm_up = np.full(b, np.nan)
-    if drops:
+    if has_drop and drops:
         drop = np.stack(drops)  # [steps, B]
         upright = [upright_steps(drop[: int(length[e]), e]) for e in range(b)]
         norm_up = np.minimum(np.asarray(upright) / bounds, 1.0)

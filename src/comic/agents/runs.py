@@ -15,6 +15,7 @@ and shows shipped skills, sits above it. The checkpoint files themselves are
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -221,7 +222,7 @@ def headline(
     """One line of whole-clip figures, as `comic eval`, `comic skills show` and the README give
     them: '15 clips: tracked 0.853, reward per step 0.378', with ', upright 0.812' after the
     tracked fraction where the evaluation counted it (`rewards.upright_steps`)."""
-    up = "" if upright is None or upright != upright else f", upright {upright:.3f}"
+    up = "" if upright is None or math.isnan(upright) else f", upright {upright:.3f}"
     return f"{label}: tracked {tracked:.3f}{up}, reward per step {reward_per_step:.3f}"
 
 

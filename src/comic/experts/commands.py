@@ -156,7 +156,7 @@ def _plan_one(config: PlanConfig, name: str) -> dict[str, Any]:
     clip_s = len(plan.rewards) * float(lib.dt)
     entry = {
         "tracked": plan.tracked,
-        "upright": _replayed(lib, name, plan.offsets).upright,
+        "upright": _replayed(_replay_task(lib), name, plan.offsets).upright,
         "reward_per_step": plan.reward_per_step,
         "steps": len(plan.rewards),
         "retries": plan.retries,
@@ -366,11 +366,12 @@ def _remake_rollouts(
 ) -> None:
     """The rollouts of the planned clips `names` made again from their saved plans."""
     print(f"comic plan: the rollouts of {len(names)} planned clips made again", flush=True)
+    task = _replay_task(lib)
     for name in names:
         with np.load(out / PLANS / f"{name}.npz") as f:
             offsets = f["offsets"]
         done[name] = {**done[name], **_write_rollouts_of(config, lib, name, offsets),
-                      "upright": _replayed(lib, name, offsets).upright}  # fmt: skip
+                      "upright": _replayed(task, name, offsets).upright}  # fmt: skip
         print(f"  {name:28s} rollouts tracked {done[name].get('rollouts_tracked', 0):.3f}")
 
 
@@ -417,13 +418,19 @@ def show_set(directory: str, /) -> None:
         )
 
 
-def _replayed(lib: Any, name: str, offsets: np.ndarray) -> Any:
-    """The episode of clip `name`'s plan (`offsets`) replayed from the clip's first frame
-    (`rollout_clip`)."""
-    from comic.tasks.tracking import TrackingConfig, TrackingTask, rollout_clip
+def _replay_task(lib: Any) -> Any:
+    """One environment of `lib`'s clips with the teacher observed: where `_replayed` replays."""
+    from comic.tasks.tracking import TrackingConfig, TrackingTask
 
-    task = TrackingTask(lib, TrackingConfig(num_envs=1, nthread=1, reference_action=True))
-    return rollout_clip(task, lib.index(name), _replay(offsets), len(offsets))
+    return TrackingTask(lib, TrackingConfig(num_envs=1, nthread=1, reference_action=True))
+
+
+def _replayed(task: Any, name: str, offsets: np.ndarray) -> Any:
+    """The episode of clip `name`'s plan (`offsets`) replayed in `task` (`_replay_task`) from
+    the clip's first frame (`rollout_clip`)."""
+    from comic.tasks.tracking import rollout_clip
+
+    return rollout_clip(task, task.library.index(name), _replay(offsets), len(offsets))
 
 
 def _replay(offsets: np.ndarray) -> Any:
@@ -442,7 +449,6 @@ def render_experts(
     OUT/CLIP.png (default OUT: SET/videos), printing what it tracked. The episode is the plan's
     offsets replayed on the feedback teacher, so it is the plan's, step for step."""
     from comic.mocap.data import open_library
-    from comic.tasks.tracking import TrackingConfig, TrackingTask, rollout_clip
     from comic.viz.render import render_poses
 
     root = Path(directory)
@@ -452,12 +458,12 @@ def render_experts(
     if missing:
         raise UserError(f"--clip {' '.join(missing)}", f"not planned in {root}; planned: {planned}")
     lib = open_library(manifest["data"])
-    task = TrackingTask(lib, TrackingConfig(num_envs=1, nthread=1, reference_action=True))
+    task = _replay_task(lib)
     out_dir = Path(out) if out is not None else root / "videos"
     paths = []
     for name in clips or tuple(planned):
         offsets, _, figures = read_plan(root / PLANS / f"{name}.npz")
-        r = rollout_clip(task, lib.index(name), _replay(offsets), len(offsets))
+        r = _replayed(task, name, offsets)
         path = render_poses(
             task.body, r.qpos, 1.0 / task.control_timestep, out_dir / f"{name}.mp4", r.ref_qpos,
             width=width, height=height, strip=out_dir / f"{name}.png",

@@ -154,10 +154,9 @@ class TrackingTask(WalkerTask):
     `step` returns a `TimeStep` whose `info` holds 'termination_error' [B] (inf for an env whose
     physics failed), 'body_pos_error' [B] (mean body position error, metres; inf there too),
     'root_drop' [B] (the reference's root height less the body's, metres; inf there too: what
-    the evaluations' upright figure reads), 'max_episode_length' [B] (the most steps the episode of
-    this transition could have lasted: from its start frame to the clip's last usable frame),
-    'clip_index' [B] and 'time_step' [B] (after any reset) and
-    'faults' [B] bool.
+    the evaluations' upright figure reads), 'max_episode_length' [B] (the most steps the episode
+    of this transition could have lasted: from its start frame to the clip's last usable frame),
+    'clip_index' [B] and 'time_step' [B] (after any reset) and 'faults' [B] bool.
     Observation groups: 'proprio' and 'reference' [B, n] (`obs_layout` names their parts),
     'clip_id' [B, 1] int32, 'time_in_clip' [B, 1]; with `TrackingConfig.reference_action`, also
     'reference_action' [B, nu], the teacher of the imitation loss (not a policy input).
@@ -197,7 +196,8 @@ class TrackingTask(WalkerTask):
         self.start_step = np.zeros(B, dtype=np.int64)
         """[B] frame the episode started at."""
         self.low_steps = np.zeros(B, dtype=np.int64)
-        """[B] steps on end the root has been `rewards.FALL_HEIGHT` below the reference's."""
+        """[B] steps on end the root has been `rewards.FALL_HEIGHT` below the reference's (counted
+        with `fall_termination` only)."""
         self.expert_offsets: np.ndarray | None = None
         """[frames of all clips, nu] the expert's offsets added to the teacher frame by frame
         (`comic.tasks.expert_plans.frame_offsets`), or None: the teacher alone."""
@@ -331,9 +331,9 @@ class TrackingTask(WalkerTask):
         # read before the automatic reset replaces the finished episodes' starts
         max_len = self._last_step[self.clip_index] - self.start_step
         drop = root_drop(self.ref, f, self.clip_index, self.time_step)
-        self.low_steps = np.where(drop > rewards.FALL_HEIGHT, self.low_steps + 1, 0)
         terminated = err > self.config.termination_threshold
         if self.config.fall_termination:
+            self.low_steps = np.where(drop > rewards.FALL_HEIGHT, self.low_steps + 1, 0)
             terminated |= self.low_steps >= rewards.FALL_STEPS
         truncated = (self.time_step >= self._last_step[self.clip_index]) & ~terminated
         if self.config.start_priority > 0 and not self.config.start_at_clip_start:
