@@ -149,3 +149,16 @@ def test_a_set_planned_with_fall_termination_is_another_set(tmp_path, lib2020):
     assert "fall_termination" not in cmd._identity(
         dataclasses.replace(config, fall_termination=False)
     )
+
+
+def test_a_lookahead_through_falls_needs_the_fall_termination(tmp_path):
+    """`--lookahead-through-falls` without `--fall-termination` would change nothing: an error
+    naming both; with it, the option is part of the set's identity."""
+    from comic.errors import OptionError
+
+    through = dataclasses.replace(SEARCH, lookahead_through_falls=True)
+    with pytest.raises(OptionError, match="fall-termination"):
+        cmd.PlanConfig(out=str(tmp_path / "set"), search=through)
+    config = cmd.PlanConfig(out=str(tmp_path / "set"), search=through, fall_termination=True)
+    assert cmd._identity(config)["search"]["lookahead_through_falls"] is True
+    assert cmd._identity(dataclasses.replace(config, search=SEARCH)) != cmd._identity(config)

@@ -302,3 +302,30 @@ def test_a_beam_search_goes_on_exactly_from_its_saved_state(stricter_task):
         np.testing.assert_array_equal(again.offsets, whole.offsets)
         np.testing.assert_array_equal(again.rewards, whole.rewards)
         assert again.retries == whole.retries
+
+
+def test_a_lookahead_through_falls_scores_the_future_after_a_fall():
+    """`lookahead_through_falls`: in a task whose falls end episodes, the lookahead's scores are
+    those of a task where they do not, and the task ends episodes at falls again after it."""
+    from comic.experts.planner import _lookaheads
+    from comic.mocap.data import open_library
+
+    lib = open_library("deepmimic")
+    roll = lib.index("deepmimic_roll")  # the teacher alone is on the floor within a second
+
+    def scores(fall_termination: bool, through: bool) -> tuple[np.ndarray, bool]:
+        config = TrackingConfig(num_envs=2, nthread=1, reference_action=True,
+                                fall_termination=fall_termination)  # fmt: skip
+        task = TrackingTask(lib, config)
+        task.reset(0)
+        task.reset_to(np.arange(2), np.full(2, roll), np.zeros(2, np.int64))
+        search = PlannerConfig(lookahead=40, lookahead_through_falls=through)
+        got = _lookaheads(task, task.get_state(), 40, search, np.random.default_rng(0))
+        return got, task.config.fall_termination
+
+    free, _ = scores(False, False)
+    stopped, _ = scores(True, False)
+    through, still = scores(True, True)
+    assert (stopped < free).all()  # the fall ends the lookahead's future early
+    np.testing.assert_array_equal(through, free)
+    assert still

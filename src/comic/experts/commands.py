@@ -87,6 +87,10 @@ class PlanConfig:
                 (self.rollouts, self.noise, self.noise_steps),
                 "must be >= 0",
             )
+        if self.search.lookahead_through_falls and not self.fall_termination:
+            raise OptionError(
+                "lookahead_through_falls", True, "needs --fall-termination (no fall ends a plan)"
+            )
         if self.search.method == "cem" and self.samples <= self.search.elites:
             raise OptionError(
                 "samples", self.samples, f"must exceed --elites ({self.search.elites})"

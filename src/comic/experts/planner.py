@@ -20,7 +20,9 @@ which is what noisy rollouts of the expert (the data the distillation learns fro
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import contextlib
+import dataclasses
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Literal, NamedTuple
 
@@ -54,6 +56,11 @@ class PlannerConfig:
     (shared by every branch), their scores averaged: with `lookahead_noise`, a branch ranks by
     how its future holds under several errors rather than under one (costs that many times the
     lookahead's steps)."""
+    lookahead_through_falls: bool = False
+    """Beam, in a task with `fall_termination`: the lookahead runs on through a fall (its future
+    ends only where the tracking error does) while the committed path still ends at one. With the
+    lookahead stopped at falls too, the walk loop's search ended at step 61-66 (seeds 0, 1); with
+    it running through them, at step 255, upright to 245 (BENCHMARKS.md, "Tracked and upright")."""
     error_weight: float = 10.0
     """Beam: weight of the tracking error (the task's termination error) at the end of a window
     in the score, against the reward summed since the clip's first frame."""
@@ -284,14 +291,27 @@ def _lookaheads(task: TrackingTask, after: dict, steps: int, config: PlannerConf
     """[B] `_lookahead` from the snapshot `after` (the task stands in it), averaged over
     `config.lookahead_draws` draws of `config.lookahead_noise`."""
     total = np.zeros(task.num_envs)
-    for k in range(config.lookahead_draws):
-        if k:
-            task.set_state(after)
-        noise = None  # (no draw at 0: the plans of before stay as they were)
-        if config.lookahead_noise:
-            noise = config.lookahead_noise * rng.standard_normal((steps, task.action_size))
-        total += _lookahead(task, steps, noise)
+    with _through_falls(task, config.lookahead_through_falls):
+        for k in range(config.lookahead_draws):
+            if k:
+                task.set_state(after)
+            noise = None  # (no draw at 0: the plans of before stay as they were)
+            if config.lookahead_noise:
+                noise = config.lookahead_noise * rng.standard_normal((steps, task.action_size))
+            total += _lookahead(task, steps, noise)
     return total / config.lookahead_draws
+
+
+@contextlib.contextmanager
+def _through_falls(task: TrackingTask, through: bool) -> Iterator[None]:
+    """Within it (`through`), a fall does not end `task`'s episodes; the task's options after."""
+    kept = task.config
+    if through:
+        task.config = dataclasses.replace(kept, fall_termination=False)
+    try:
+        yield
+    finally:
+        task.config = kept
 
 
 _Best = tuple[list[np.ndarray], list[float]]
