@@ -28,7 +28,9 @@ def show(run: Positional[str] = PRETRAINED) -> None:
         if key.startswith("clip/") and key.endswith("/tracked") and key.count("/") == 2:
             clip = key.split("/")[1]
             reward = figures.get(f"clip/{clip}/reward_per_step", float("nan"))
-            print(f"  {clip:28s} tracked {figures[key]:.2f}  reward per step {reward:.3f}")
+            upright = figures.get(f"clip/{clip}/upright")  # skills made before it have none
+            up = "" if upright is None else f"  upright {upright:.2f}"
+            print(f"  {clip:28s} tracked {figures[key]:.2f}{up}  reward per step {reward:.3f}")
     print(json.dumps(record))
 
 
