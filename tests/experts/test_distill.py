@@ -27,12 +27,13 @@ from comic.tasks import registry
 NETWORK = NetworkConfig(width=16, latent_size=4)
 
 
-def _plan_set(tmp_path_factory, lib, samples, search, rollouts):
+def _plan_set(tmp_path_factory, lib, samples, search, rollouts, fall_termination=False):
     """An expert set of `lib`'s clips planned by `search`; its directory."""
     root = tmp_path_factory.mktemp("experts")
     lib.save(root / "clips")
     config = cmd.PlanConfig(data=str(root / "clips"), out=str(root / "set"), samples=samples,
-                            search=search, rollouts=rollouts)  # fmt: skip
+                            search=search, rollouts=rollouts,
+                            fall_termination=fall_termination)  # fmt: skip
     cmd.plan(config)
     return config.out
 
@@ -282,6 +283,26 @@ def test_distill_with_search_labels_writes_its_rounds(beam_set, expert_set, tmp_
         ds.distill(_config(beam_set, tmp_path / "bad", dagger_labels="search",
                            replan_clips=("no_such_clip",)))  # fmt: skip
     assert not (tmp_path / "cem").exists() and not (tmp_path / "bad").exists()
+
+
+def test_search_labels_search_in_the_sets_task(tmp_path_factory, lib2020, monkeypatch):
+    """`--dagger-labels search` of a set planned with `--fall-termination` searches where falls
+    end episodes, as the set's own search did."""
+    search = PlannerConfig(method="beam", beams=2, window=2, lookahead=2, elites=2,
+                           lookahead_through_falls=True)  # fmt: skip
+    falls = _plan_set(tmp_path_factory, lib2020, 4, search, 1, fall_termination=True)
+    searched = []
+    search_task = ds._Loop._search_task
+
+    def spy(self):
+        searched.append(search_task(self))
+        return searched[-1]
+
+    monkeypatch.setattr(ds._Loop, "_search_task", spy)
+    run = tmp_path_factory.mktemp("runs") / "run"
+    ds.distill(_config(falls, run, steps=40, dagger_every_steps=20, dagger_labels="search",
+                       replan_steps=3, replan_most=1, dagger_envs=1))  # fmt: skip
+    assert searched and all(t.config.fall_termination for t in searched)
 
 
 def test_sequences_start_by_clip_weight_and_rows_know_their_clip(expert_set, lib2020):

@@ -259,6 +259,7 @@ class _Loop:
             raise OptionError("dagger_labels", "search", f"needs a set planned by the beam "
                               f"search; {config.experts} was planned by {self._search.method}")  # fmt: skip
         self._samples = int(manifest["samples"])
+        self._fall_termination = bool(manifest.get("fall_termination"))  # sets before it: none
         self._replanned = self._replanned_clips() if config.dagger_labels == "search" else set()
         self.clip_weights = self._weights()
 
@@ -336,9 +337,11 @@ class _Loop:
                   file=sys.stderr)  # fmt: skip
 
     def _search_task(self) -> TrackingTask:
-        """The task the searches of `--dagger-labels search` run in: the set's samples."""
+        """The task the searches of `--dagger-labels search` run in: the set's samples, and the
+        set's fall termination (its search backtracks from a fall as the set's did)."""
         if self._searcher is None:
-            self._searcher = self._task_with_teacher(num_envs=self._samples, nthread=1)
+            self._searcher = self._task_with_teacher(num_envs=self._samples, nthread=1,
+                                                     fall_termination=self._fall_termination)  # fmt: skip
         return self._searcher
 
     def _reload_dagger(self) -> None:
