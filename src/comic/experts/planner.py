@@ -60,7 +60,9 @@ class PlannerConfig:
     """Beam, in a task with `fall_termination`: the lookahead runs on through a fall (its future
     ends only where the tracking error does) while the committed path still ends at one. With the
     lookahead stopped at falls too, the walk loop's search ended at step 61-66 (seeds 0, 1); with
-    it running through them, at step 255, upright to 245 (BENCHMARKS.md, "Tracked and upright")."""
+    it running through them, at step 255, upright to 245; but roll and spinkick, upright 0.90 and
+    0.89 with the lookahead stopped at falls, are 0.20 and 0.49 through them (BENCHMARKS.md,
+    "Tracked and upright")."""
     error_weight: float = 10.0
     """Beam: weight of the tracking error (the task's termination error) at the end of a window
     in the score, against the reward summed since the clip's first frame."""
